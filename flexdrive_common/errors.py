@@ -1,0 +1,56 @@
+"""The project's one exception hierarchy.
+
+Every error raised by the physics, the estimator or the harness derives from
+:class:`FlexDriveError` and carries the context a user needs to act on it.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+
+class FlexDriveError(Exception):
+    """Base of every error the project raises on purpose."""
+
+
+class ParameterError(FlexDriveError, ValueError):
+    """A parameter is outside its valid range.
+
+    Attributes:
+        name: the FMI variable name of the parameter (``J[2]``, ``k`` ...).
+        value: the value that was refused.
+        reason: what the value must satisfy.
+    """
+
+    def __init__(self, name: str, value: Any, reason: str) -> None:
+        self.name = name
+        self.value = value
+        self.reason = reason
+        super().__init__(f"invalid parameter {name} = {value!r}: {reason}")
+
+
+class InputError(FlexDriveError, ValueError):
+    """An input value cannot be used (not finite, out of range)."""
+
+    def __init__(self, name: str, value: Any, reason: str = "must be finite") -> None:
+        self.name = name
+        self.value = value
+        self.reason = reason
+        super().__init__(f"invalid input {name} = {value!r}: {reason}")
+
+
+def require_positive(name: str, value: float) -> None:
+    """Raise :class:`ParameterError` unless ``value`` is finite and > 0."""
+    if not (isinstance(value, (int, float)) and value == value and abs(value) != float("inf") and value > 0):
+        raise ParameterError(name, value, "must be finite and > 0")
+
+
+def require_non_negative(name: str, value: float) -> None:
+    """Raise :class:`ParameterError` unless ``value`` is finite and >= 0."""
+    if not (isinstance(value, (int, float)) and value == value and abs(value) != float("inf") and value >= 0):
+        raise ParameterError(name, value, "must be finite and >= 0")
+
+
+def require_finite_input(name: str, value: float) -> None:
+    """Raise :class:`InputError` unless ``value`` is a finite number."""
+    if not (value == value and abs(value) != float("inf")):
+        raise InputError(name, value)

@@ -1,0 +1,207 @@
+"""Build the project's FMUs reproducibly into ``dist/``.
+
+PythonFMU does the packaging (``FmuBuilder.build_FMU``); this module stages exactly the
+sources each FMU needs, then rewrites what PythonFMU leaves out or makes
+non-reproducible (NOTES.md, "Anchors for the FMI side"):
+
+- ``<UnitDefinitions>`` and a ``unit`` on every Real (PythonFMU's XML has none);
+- ``dependencies=""`` on every output: the measurements are taken at the end of the
+  step, nothing feeds through, so a master sees there is no algebraic loop;
+- a GUID derived from the FMU's contents instead of a fresh random one, and no
+  generation date;
+- a zip with sorted entries and fixed timestamps, so the same sources give the same
+  bytes.
+"""
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import logging
+import shutil
+import sys
+import tempfile
+import uuid
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable
+from xml.dom import minidom
+from xml.etree import ElementTree as ET
+
+from flexdrive_common.errors import FlexDriveError
+from flexdrive_common.fmu_facade import UNIT_DEFINITIONS
+
+log = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parent.parent
+DIST = ROOT / "dist"
+_GUID_NAMESPACE = uuid.UUID("6f1c2a52-8d0e-4b6a-9d55-5b7f5d1c9e01")
+_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+
+
+class BuildError(FlexDriveError):
+    """An FMU could not be built."""
+
+
+@dataclass(frozen=True)
+class FmuSpec:
+    """What goes into one FMU.
+
+    Attributes:
+        name: model identifier (the facade's class name) and default file stem.
+        script: the facade script, relative to the repository root.
+        packages: importable packages bundled as resources (``*.py`` and ``README.md``).
+        newargs: build options passed to the facade's ``__init__`` (e.g. ``n_loads``).
+        readme: documentation shipped in ``documentation/``.
+    """
+
+    name: str
+    script: str
+    packages: tuple[str, ...]
+    newargs: dict[str, int] = field(default_factory=dict)
+    readme: str | None = None
+
+    def filename(self) -> str:
+        """The file name in ``dist/``: the model identifier, plus the build options."""
+        suffix = "".join(f"_{k}{v}" for k, v in sorted(self.newargs.items()))
+        return f"{self.name}{suffix}.fmu"
+
+
+def plant_spec(n_loads: int = 3) -> FmuSpec:
+    """The plant FMU for ``n_loads`` load inertias (3 by default, the paper's rig)."""
+    if n_loads < 1:
+        raise BuildError(f"the plant needs n_loads >= 1, got {n_loads}")
+    return FmuSpec("FlexibleDrive", "plant_models/FlexibleDrive.py",
+                   ("flexdrive_common", "plant_models"),
+                   {} if n_loads == 3 else {"n_loads": n_loads}, "plant_models/README.md")
+
+
+def controller_spec(n_loads: int = 3) -> FmuSpec:
+    """The controller FMU for a chain of ``n_loads`` load inertias."""
+    if n_loads < 1:
+        raise BuildError(f"the controller needs n_loads >= 1, got {n_loads}")
+    return FmuSpec("SensorlessPID", "fmu_src/SensorlessPID.py",
+                   ("flexdrive_common", "fmu_src"),
+                   {} if n_loads == 3 else {"n_loads": n_loads}, "fmu_src/README.md")
+
+
+def default_specs() -> list[FmuSpec]:
+    """The FMUs committed in ``dist/``: those whose facade exists."""
+    return [s for s in (plant_spec(), controller_spec()) if (ROOT / s.script).exists()]
+
+
+def _stage(spec: FmuSpec, stage: Path) -> Path:
+    """Copy the facade and its packages' sources (nothing else) into ``stage``."""
+    script = stage / Path(spec.script).name
+    shutil.copy2(ROOT / spec.script, script)
+    for pkg in spec.packages:
+        dst = stage / pkg
+        dst.mkdir()
+        for src in sorted((ROOT / pkg).iterdir()):
+            if src.suffix == ".py" and src.name != script.name or src.name == "README.md":
+                shutil.copy2(src, dst / src.name)
+    return script
+
+
+def _facade_units(script: Path, class_name: str, newargs: dict[str, int]) -> dict[str, str]:
+    """Instantiate the facade (as PythonFMU does) and read its variables' units."""
+    spec = importlib.util.spec_from_file_location(f"_flexdrive_build_{class_name}", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    instance = getattr(module, class_name)(instance_name="build", **newargs)
+    return dict(instance.units)
+
+
+def _rewrite_description(xml: bytes, units: dict[str, str], guid: str) -> bytes:
+    """Add units and output dependencies, fix the GUID, drop the date."""
+    root = ET.fromstring(xml)
+    root.set("guid", "{" + guid + "}")
+    root.attrib.pop("generationDateAndTime", None)
+    used = sorted(set(units.values()))
+    if used:
+        defs = ET.Element("UnitDefinitions")
+        for name in used:
+            unit = ET.SubElement(defs, "Unit", {"name": name})
+            ET.SubElement(unit, "BaseUnit", {k: str(v) for k, v in UNIT_DEFINITIONS[name].items()})
+        children = list(root)
+        pos = next(i for i, c in enumerate(children) if c.tag == "CoSimulation") + 1
+        root.insert(pos, defs)
+    for sv in root.iter("ScalarVariable"):
+        unit = units.get(sv.get("name"))
+        real = sv.find("Real")
+        if unit is not None and real is not None:
+            real.set("unit", unit)
+    outputs = root.find("ModelStructure/Outputs")
+    if outputs is not None:
+        for unknown in outputs:
+            unknown.set("dependencies", "")
+    text = minidom.parseString(ET.tostring(root, encoding="utf-8")).toprettyxml(
+        indent="  ", encoding="UTF-8")
+    return b"\n".join(line for line in text.splitlines() if line.strip()) + b"\n"
+
+
+def _content_guid(members: dict[str, bytes], spec: FmuSpec) -> str:
+    digest = hashlib.sha256(repr(sorted(spec.newargs.items())).encode())
+    for name in sorted(members):
+        if name != "modelDescription.xml":
+            digest.update(name.encode() + b"\0" + members[name])
+    return str(uuid.uuid5(_GUID_NAMESPACE, digest.hexdigest()))
+
+
+def fmu_members(spec: FmuSpec) -> dict[str, bytes]:
+    """Build ``spec`` in a temporary folder and return the FMU's members by name."""
+    from pythonfmu.builder import FmuBuilder
+
+    with tempfile.TemporaryDirectory(prefix="flexdrive_build_") as tmp:
+        tmp_path = Path(tmp)
+        stage = tmp_path / "stage"
+        stage.mkdir()
+        script = _stage(spec, stage)
+        doc = None
+        if spec.readme:
+            doc = tmp_path / "doc"
+            doc.mkdir()
+            shutil.copy2(ROOT / spec.readme, doc / "README.md")
+        out = tmp_path / "out" / f"{spec.name}.fmu"
+        saved_path = list(sys.path)
+        try:
+            FmuBuilder.build_FMU(script, dest=out,
+                                 project_files=[stage / p for p in spec.packages],
+                                 documentation_folder=doc,
+                                 newargs=spec.newargs or None,
+                                 canGetAndSetFMUstate=True, canSerializeFMUstate=True,
+                                 canHandleVariableCommunicationStepSize=True)
+        except Exception as err:  # PythonFMU raises plain exceptions: give them context
+            raise BuildError(f"PythonFMU could not build {spec.name}: {err}") from err
+        finally:
+            sys.path[:] = saved_path
+        with zipfile.ZipFile(out) as zf:
+            members = {i.filename: zf.read(i) for i in zf.infolist() if not i.is_dir()}
+        units = _facade_units(script, spec.name, spec.newargs)
+    members["modelDescription.xml"] = _rewrite_description(
+        members["modelDescription.xml"], units, _content_guid(members, spec))
+    return members
+
+
+def write_fmu(members: dict[str, bytes], path: Path) -> None:
+    """Write an FMU zip with sorted entries and fixed timestamps (reproducible bytes)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".fmu.part")
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name in sorted(members):
+            info = zipfile.ZipInfo(name, date_time=_ZIP_DATE)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, members[name])
+    tmp.replace(path)
+
+
+def build(specs: Iterable[FmuSpec] | None = None, dest: Path = DIST) -> list[Path]:
+    """Build every FMU in ``specs`` (default: the committed ones) into ``dest``."""
+    paths = []
+    for spec in (default_specs() if specs is None else specs):
+        path = Path(dest) / spec.filename()
+        log.info("building %s", path)
+        write_fmu(fmu_members(spec), path)
+        paths.append(path)
+    return paths

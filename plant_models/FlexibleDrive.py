@@ -1,0 +1,118 @@
+"""FMI 2.0 co-simulation facade of the flexible drive (built with PythonFMU).
+
+All physics lives in :mod:`plant_models.flexible_drive_model`; this class maps the
+contract's variables (``../shared/INTERFACE.md``) onto it.  ``n_loads`` is a build
+option (``flexdrive build --plant-n N``).
+"""
+from __future__ import annotations
+
+from dataclasses import fields
+from typing import Any
+
+from pythonfmu import DefaultExperiment, Fmi2Causality
+
+from flexdrive_common.errors import FlexDriveError
+from flexdrive_common.fmu_facade import FacadeBase
+from plant_models.flexible_drive_model import DEFAULT_J, DriveParameters, FlexibleDriveModel
+
+_P, _IN, _OUT = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
+
+
+class FlexibleDrive(FacadeBase):
+    """DC motor driving a chain of lumped inertias through spring/damper joints."""
+
+    author = "flexdrive-sensorless"
+    description = ("Flexible multi-inertia drive: DC motor, n load inertias on identical "
+                   "spring/damper joints, current loop, sensor noise, encoder, friction")
+    default_experiment = DefaultExperiment(start_time=0.0, stop_time=10.0, step_size=1e-3)
+
+    def __init__(self, n_loads: int = 3, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        n = int(n_loads)
+        self.n = n
+        d = DriveParameters()
+        self.par: dict[str, Any] = {f.name: getattr(d, f.name) for f in fields(d)
+                                    if f.name not in ("J", "friction_substeps")}
+        self.J = [DEFAULT_J[i] if i < len(DEFAULT_J) else DEFAULT_J[-1] for i in range(n)]
+        self.i_ref = 0.0
+        self.tau_ext = 0.0
+        self.model: FlexibleDriveModel | None = None
+
+        def par_real(name: str, unit: str, text: str) -> None:
+            self.add_real(name, _P, text, unit, lambda: self.par[name],
+                          lambda v: self.par.__setitem__(name, float(v)))
+
+        par_real("J_m", "kg.m2", "true rotor inertia (Table 1: 209 g cm^2)")
+        for i in range(n):
+            self.add_real(f"J[{i + 1}]", _P, f"true inertia of load {i + 1}", "kg.m2",
+                          lambda i=i: self.J[i], lambda v, i=i: self.J.__setitem__(i, float(v)))
+        par_real("k", "N.m/rad", "true joint stiffness (1.627 kN/m at a 10 mm lever arm)")
+        par_real("B", "N.m.s/rad", "true joint damping (0.0882 N s/m at a 10 mm lever arm)")
+        par_real("k_t", "N.m/A", "true motor torque constant")
+        par_real("tau_coulomb", "N.m", "Coulomb friction torque on the motor")
+        par_real("b_visc", "N.m.s/rad", "viscous friction on the motor")
+        par_real("current_bandwidth", "rad/s", "current-loop bandwidth; 0 = ideal (i = i_ref)")
+        par_real("current_noise", "A", "standard deviation of the current sensor's noise")
+        for name, text in (("encoder_cpr", "encoder counts per revolution; 0 = ideal encoder "
+                                            "(omega_m = exact mean velocity over the step)"),
+                           ("seed", "seed of all noise; same seed, same trace")):
+            self.add_integer(name, _P, text, lambda name=name: self.par[name],
+                             lambda v, name=name: self.par.__setitem__(name, int(v)))
+
+        self.add_real("i_ref", _IN, "current command to the motor's current amplifier", "A",
+                      lambda: self.i_ref, lambda v: setattr(self, "i_ref", float(v)))
+        self.add_real("tau_ext", _IN, "external torque on the last load inertia", "N.m",
+                      lambda: self.tau_ext, lambda v: setattr(self, "tau_ext", float(v)))
+
+        def out(name: str, unit: str | None, text: str, get: Any) -> None:
+            self.add_real(name, _OUT, text, unit, lambda: get(self.model.outputs) if self.model else 0.0)
+
+        out("i_a", "A", "measured motor current (current sensor, with its noise)", lambda o: o.i_a)
+        out("omega_m", "rad/s", "measured motor velocity: encoder count difference over the step",
+            lambda o: o.omega_m)
+        out("theta_m", "rad", "true motor angle (ground truth)", lambda o: o.theta_m)
+        out("omega_m_true", "rad/s", "true motor velocity (ground truth)", lambda o: o.omega_m_true)
+        for i in range(n):
+            out(f"theta[{i + 1}]", "rad", f"true angle of load {i + 1} (ground truth)",
+                lambda o, i=i: o.theta[i])
+        for i in range(n):
+            out(f"omega[{i + 1}]", "rad/s", f"true velocity of load {i + 1} (ground truth)",
+                lambda o, i=i: o.omega[i])
+        out("tau_ref", "N.m", "true reflected torque k(theta_m-theta[1]) + B(omega_m_true-omega[1])",
+            lambda o: o.tau_ref)
+        out("i_motor", "A", "true motor current (after the current loop)", lambda o: o.i_motor)
+        self.add_integer("encoder_count", _OUT, "encoder count (floor of theta_m / (2 pi/cpr))",
+                         lambda: self.model.outputs.encoder_count if self.model else 0)
+
+    def parameters(self) -> DriveParameters:
+        """The current parameter values as the model's dataclass."""
+        return DriveParameters(J=tuple(self.J), **self.par)
+
+    def exit_initialization_mode(self) -> None:
+        try:
+            self.model = FlexibleDriveModel(self.parameters())
+        except FlexDriveError as err:
+            self.fail(err, "initialisation")
+
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        # A bad input is refused with fmi2Discard and the state left as it was, so
+        # the master loses nothing (PythonFMU 0.7 turns exceptions into fmi2Fatal).
+        try:
+            self.model.step(self.i_ref, self.tau_ext, step_size)
+        except FlexDriveError as err:
+            return self.refuse(err, f"do_step at t = {current_time!r}")
+        return True
+
+    def _get_fmu_state(self) -> dict[str, Any]:
+        return {"par": dict(self.par), "J": list(self.J), "i_ref": self.i_ref,
+                "tau_ext": self.tau_ext,
+                "model": self.model.get_state() if self.model else None}
+
+    def _set_fmu_state(self, state: dict[str, Any]) -> None:
+        self.par = dict(state["par"])
+        self.J = list(state["J"])
+        self.i_ref, self.tau_ext = state["i_ref"], state["tau_ext"]
+        if state["model"] is not None:
+            if self.model is None or self.model.p != self.parameters():
+                self.model = FlexibleDriveModel(self.parameters())
+            self.model.set_state(state["model"])
