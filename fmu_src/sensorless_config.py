@@ -1,0 +1,94 @@
+"""Configuration of the sensorless controller: one small dataclass, validated once.
+
+Names follow ``../shared/INTERFACE.md``; SI units throughout.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
+
+#: Table 1 of the paper (SI units): nominal actuator data and the known load inertias.
+NOMINAL_J = (5.15299e-4, 5.15299e-4, 6.192707e-4)
+
+MODE_FULL, MODE_IDENTIFY, MODE_CONTROL = 0, 1, 2
+OBSERVER_KALMAN, OBSERVER_RECURSIVE = 0, 1
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Everything the controller is told; nothing about the plant's true values.
+
+    Attributes:
+        J_m_nom: nominal rotor inertia (kg m^2), the data sheet's.
+        k_t_nom: nominal torque constant (N m/A), the data sheet's.
+        J: known load inertias (kg m^2), n >= 1.
+        g_dist: disturbance-observer cut-off (rad/s), Table 1: 100.
+        g_lpf: velocity-filter cut-off (rad/s), Table 1: 100.
+        f_init: fundamental of the identification excitation (rad/s), Table 1: 1.
+        mode: 0 identify then control, 1 identify only, 2 control with the start values.
+        k_hat_start, B_hat_start: stiffness (N m/rad) and damping (N m s/rad) for mode 2.
+        controlled_mass: which load's estimate is controlled, 1..n.
+        theta_ref: set-point of the controlled load (rad), relative to the start.
+        kp, ki, kd: outer PID gains on the controlled load's estimate (A/rad, A/(rad s),
+            A s/rad).
+        i_max: current limit (A).
+        observer: 0 the Kalman observer feeds the controller, 1 the paper's recursive chain.
+        sample_time: the communication step the observers are designed for (s).
+        trajectory_time: duration of the smooth move to ``theta_ref`` (s); 0 = a step.
+        seed: seed of the identification excitation's phases.
+    """
+
+    J_m_nom: float = 2.09e-5
+    k_t_nom: float = 0.0406
+    J: tuple[float, ...] = NOMINAL_J
+    g_dist: float = 100.0
+    g_lpf: float = 100.0
+    f_init: float = 1.0
+    mode: int = MODE_FULL
+    k_hat_start: float = 0.1627
+    B_hat_start: float = 8.82e-6
+    controlled_mass: int = 3
+    theta_ref: float = math.pi / 2
+    kp: float = 1.0
+    ki: float = 1.0
+    kd: float = 1.0
+    i_max: float = 2.0
+    observer: int = OBSERVER_KALMAN
+    sample_time: float = 1e-3
+    trajectory_time: float = 2.0
+    seed: int = 1
+
+    @property
+    def n(self) -> int:
+        """Number of load inertias."""
+        return len(self.J)
+
+    def validate(self) -> None:
+        """Raise :class:`ParameterError` naming the first invalid parameter."""
+        require_positive("J_m_nom", self.J_m_nom)
+        require_positive("k_t_nom", self.k_t_nom)
+        if self.n < 1:
+            raise ParameterError("J", self.J, "at least one load inertia")
+        for i, Ji in enumerate(self.J, start=1):
+            require_positive(f"J[{i}]", Ji)
+        for name in ("g_dist", "g_lpf", "f_init", "i_max", "sample_time"):
+            require_positive(name, getattr(self, name))
+        if self.mode not in (MODE_FULL, MODE_IDENTIFY, MODE_CONTROL):
+            raise ParameterError("mode", self.mode, "must be 0, 1 or 2")
+        if self.mode == MODE_CONTROL:
+            require_positive("k_hat_start", self.k_hat_start)
+        require_non_negative("B_hat_start", self.B_hat_start)
+        if not 1 <= self.controlled_mass <= self.n:
+            raise ParameterError("controlled_mass", self.controlled_mass, f"must be in 1..{self.n}")
+        for name in ("kp", "ki", "kd", "trajectory_time"):
+            require_non_negative(name, getattr(self, name))
+        if not math.isfinite(self.theta_ref):
+            raise ParameterError("theta_ref", self.theta_ref, "must be finite")
+        if self.observer not in (OBSERVER_KALMAN, OBSERVER_RECURSIVE):
+            raise ParameterError("observer", self.observer, "must be 0 (Kalman) or 1 (recursive)")
+        if self.g_dist * self.sample_time > 1.0:
+            raise ParameterError("g_dist", self.g_dist,
+                                 f"too high for the sample time {self.sample_time} s "
+                                 "(g_dist * sample_time must be <= 1)")
