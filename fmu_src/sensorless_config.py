@@ -38,6 +38,9 @@ class ControllerConfig:
         sample_time: the communication step the observers are designed for (s).
         trajectory_time: duration of the smooth move to ``theta_ref`` (s); 0 = a step.
         seed: seed of the identification excitation's phases.
+        excitation: experiment 2's input: 0 the paper's single sine at ``f_init``,
+            1 a Fourier-synthesised multi-sine on multiples of ``f_init`` below the
+            first resonance.
     """
 
     J_m_nom: float = 2.09e-5
@@ -59,6 +62,7 @@ class ControllerConfig:
     sample_time: float = 1e-3
     trajectory_time: float = 2.0
     seed: int = 1
+    excitation: int = 1
 
     @property
     def n(self) -> int:
@@ -88,6 +92,8 @@ class ControllerConfig:
             raise ParameterError("theta_ref", self.theta_ref, "must be finite")
         if self.observer not in (OBSERVER_KALMAN, OBSERVER_RECURSIVE):
             raise ParameterError("observer", self.observer, "must be 0 (Kalman) or 1 (recursive)")
+        if self.excitation not in (0, 1):
+            raise ParameterError("excitation", self.excitation, "must be 0 (sine) or 1 (multi-sine)")
         if self.g_dist * self.sample_time > 1.0:
             raise ParameterError("g_dist", self.g_dist,
                                  f"too high for the sample time {self.sample_time} s "
