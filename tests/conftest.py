@@ -1,0 +1,97 @@
+"""Shared fixtures: FMUs extracted once per session, and FMI 2.0 co-simulation slaves
+whose log messages are captured (for tests that check what an FMU reports)."""
+from __future__ import annotations
+
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+DIST = ROOT / "dist"
+
+
+@dataclass
+class CapturedLog:
+    """Log messages an FMU sent to its logger callback: (status, category, message)."""
+
+    records: list[tuple[int, str, str]] = field(default_factory=list)
+
+    def messages(self, min_status: int = 0) -> list[str]:
+        """Messages whose FMI status is at least ``min_status`` (3 = fmi2Error)."""
+        return [m for s, _, m in self.records if s >= min_status]
+
+    def clear(self) -> None:
+        self.records.clear()
+
+
+@pytest.fixture(scope="session")
+def extract_fmu() -> Iterator[Callable[[Path], Path]]:
+    """``extract(path) -> folder``: unzip an FMU once per session (cached by path)."""
+    import fmpy
+
+    tmp = Path(tempfile.mkdtemp(prefix="flexdrive_tests_"))
+    cache: dict[Path, Path] = {}
+
+    def extract(path: Path) -> Path:
+        path = Path(path).resolve()
+        if path not in cache:
+            cache[path] = Path(fmpy.extract(str(path), unzipdir=str(tmp / f"{len(cache)}_{path.stem}")))
+        return cache[path]
+
+    yield extract
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def plant_fmu_dir(extract_fmu: Callable[[Path], Path]) -> Path:
+    """The committed plant FMU, dist/FlexibleDrive.fmu, extracted."""
+    path = DIST / "FlexibleDrive.fmu"
+    if not path.exists():
+        pytest.fail(f"{path} is missing: run `flexdrive build`")
+    return extract_fmu(path)
+
+
+@pytest.fixture
+def make_slave() -> Iterator[Callable[..., tuple[object, CapturedLog]]]:
+    """``make(unzipdir, name="inst") -> (FMU2Slave, CapturedLog)``, instantiated with
+    logging on and a logger that records every message.  Slaves are freed at teardown."""
+    from fmpy import read_model_description
+    from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                           fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+    from ctypes import byref
+    from fmpy.fmi2 import calloc, free
+
+    made: list[tuple[object, object]] = []
+
+    def make(unzipdir: Path, name: str = "inst") -> tuple[object, CapturedLog]:
+        md = read_model_description(str(unzipdir))
+        log = CapturedLog()
+
+        def logger(_env, _inst, status, category, message):  # noqa: ANN001 (ctypes)
+            log.records.append((int(status), (category or b"").decode(),
+                                (message or b"").decode()))
+
+        callbacks = fmi2CallbackFunctions()
+        callbacks.logger = fmi2CallbackLoggerTYPE(logger)
+        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        slave = FMU2Slave(guid=md.guid, unzipDirectory=str(unzipdir),
+                          modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
+        slave.instantiate(callbacks=callbacks, loggingOn=True)
+        made.append((slave, callbacks))  # keep the ctypes callbacks alive
+        return slave, log
+
+    yield make
+    for slave, _ in made:
+        try:
+            slave.terminate()
+        except Exception:  # an instance refused at initialisation cannot terminate
+            pass
+        try:
+            slave.freeInstance()
+        except Exception:
+            pass
