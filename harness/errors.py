@@ -1,0 +1,48 @@
+"""Errors the harness raises (all derive from :class:`FlexDriveError`, so the CLI turns
+them into exit code 2 with a one-line reason)."""
+from __future__ import annotations
+
+from flexdrive_common.errors import FlexDriveError
+
+
+class HarnessError(FlexDriveError):
+    """Base of the harness's errors: a run, a file or a scenario cannot be used."""
+
+
+class FmuLoadError(HarnessError):
+    """An FMU cannot be read, extracted, instantiated or does not follow the contract."""
+
+
+class StartValueError(HarnessError):
+    """A start value names no settable variable of the FMU, or has the wrong type."""
+
+
+class CoSimulationError(HarnessError):
+    """An FMU failed during a run.
+
+    Attributes:
+        role: ``"plant"`` or ``"controller"``.
+        function: the FMI function that failed (``fmi2DoStep`` ...).
+        status: its FMI status (2 discard, 3 error, 4 fatal).
+        step: the step index ``k`` (None: during initialisation).
+        time: ``t_k`` (None: during initialisation).
+        fmu_message: the FMU's last log message ("" if it logged none).
+    """
+
+    def __init__(self, role: str, function: str, status: int, step: int | None,
+                 time: float | None, fmu_message: str) -> None:
+        self.role, self.function, self.status = role, function, status
+        self.step, self.time, self.fmu_message = step, time, fmu_message
+        label = {2: "discard", 3: "error", 4: "fatal"}.get(status, str(status))
+        where = ("during initialisation" if step is None
+                 else f"at step {step} (t = {time!r} s)")
+        said = f": the FMU said: {fmu_message}" if fmu_message else " (the FMU logged nothing)"
+        super().__init__(f"{role} FMU failed {where}: {function} returned {label}{said}")
+
+
+class RecordingError(HarnessError):
+    """A trace file cannot be written or read."""
+
+
+class ScenarioError(HarnessError):
+    """A scenario file is missing or invalid (the message names the file and the key)."""
