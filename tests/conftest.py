@@ -10,6 +10,12 @@ from typing import Callable, Iterator
 
 import pytest
 
+# Import the installed PythonFMU (with its binaries) before any FMU is loaded: a PythonFMU
+# FMU puts its own resources/ first on sys.path and imports the copy of pythonfmu it
+# bundles, which has no binaries; a build later in the same process (harness.build)
+# would then silently produce an FMU without binaries/.
+import pythonfmu.builder  # noqa: F401,E402
+
 ROOT = Path(__file__).resolve().parent.parent
 DIST = ROOT / "dist"
 
