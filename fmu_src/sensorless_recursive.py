@@ -20,18 +20,29 @@ recursion integrated exactly, with the stiff pole ``-k/B`` (about -18,000 1/s)
 handled by the matrix exponential instead of by an explicit integration.
 
 ``P_i`` and ``Q_i`` are improper for ``i > 1`` (derivatives of order ``2(i-1)``), so they
-are realised filtered (NOTES.md):
+are realised filtered, in *deflection form* (NOTES.md):
 
-    th_hat_i = F_i(s) [ P_i(s) L(s) th_m + Q_i(s) tau_ref_hat ],
+    th_hat_i = th_m + F_i(s) [ (P_i(s) - 1) L(s) th_m + Q_i(s) tau_ref_hat ],
     L = g_dist/(s + g_dist),  F_i = (g_lpf/(s + g_lpf))^{m_i}.
 
-``tau_ref_hat`` from the disturbance observer already carries the lag ``L`` (it is
-``L tau_ref``); ``th_m`` is given the same lag, so ``th_hat_i = F_i L th_i`` for exact
-parameters: the estimate is the true angle through a known low-pass, nothing else.
-The default order ``m_i = max(0, 2 i - 3)`` is the smallest that keeps the noise gain of
-the ``2(i-1)``-th derivative bounded within the sampled band (``k/B`` lies far above
-the Nyquist frequency, so ``P_i`` grows like ``(J s^2/k)^{i-1}`` up to it): load 1 gets
-only the DOB's lag (Eq. 17 exactly), load 2 one extra pole, load 3 three.
+``tau_ref_hat`` from the disturbance observer carries the lag ``L`` (it is
+``L tau_ref``); every term combined with it (the motor-angle part of the deflection)
+is given the same lag, so for exact parameters
+
+    th_hat_i = th_m + F_i L (th_i - th_m):
+
+the estimate is the exact count angle plus the true joint deflection through a known
+low-pass, nothing else.  Only the deflection is lagged, not the whole angle (the rigid
+motion passes unfiltered).  For load 1 with ``m_1 = 0`` this is literally Eq. (16)-(17):
+``th_hat_1 = th_m - tau_ref_hat/(B s + k)``.  ``lag_motor_angle=True`` lags ``th_m`` too
+(``th_hat_i = F_i L th_i``), the literal reading of "filter everything the same way".
+
+Default order ``m_i = 3(i-1)``.  Because ``k/B`` lies far above the Nyquist frequency,
+``P_i`` grows like ``(J s^2/k)^{i-1}`` over the whole sampled band; ``m_i = 2(i-1)``
+would only make that gain flat, ``3(i-1)`` makes it fall.  Measured (tests): with
+``2(i-1)`` the encoder's quantisation and the first-order-hold aliasing give load 3
+errors of several times its motion; with ``3(i-1)`` load 3 is within 28 % of its lagged
+truth with realistic sensors.  More order (``4(i-1)``) halves the noise but adds lag.
 
 Discretisation: both inputs are taken as linear between their samples (first-order
 hold): for the motor angle from count differences this is exact (``omega_m`` is the
@@ -84,7 +95,7 @@ def chain_polynomials(J: Sequence[float], k: float, B: float,
 
 
 def default_filter_orders(n: int) -> list[int]:
-    """Extra low-pass order ``m_i = max(0, 2i-3)`` per load (module docstring)."""
+    """Extra low-pass order ``m_i = 3(i-1)`` per load (module docstring)."""
     return [3 * (i - 1) for i in range(1, n + 1)]
 
 
@@ -115,10 +126,14 @@ class RecursiveChainObserver:
         g_dist: cut-off of the disturbance observer that made ``tau_ref_hat`` (rad/s).
         g_lpf: cut-off of the extra low-pass that makes the derivatives realisable (rad/s).
         h: sample time (s).
-        filter_orders: extra low-pass order per load (default ``max(0, 2i-3)``).
+        filter_orders: extra low-pass order per load (default ``3(i-1)``).
+        lag_motor_angle: False (default): deflection form, ``th_m + F_i L (th_i - th_m)``;
+            True: ``F_i L th_i`` (module docstring).
 
-    ``theta_hat_i`` equals ``F_i(s) L(s) theta_i`` for exact parameters (see
-    :meth:`lag_response`): the lag is known and the same for the velocities.
+    For exact parameters the estimate is the truth through the known lag of
+    :meth:`lag_response` / :meth:`lag_filter` (on the deflection, or on the whole angle
+    with ``lag_motor_angle``); :attr:`omega_hat` is the derivative of the same signal.
+    Cost: two dense matrix-vector products per step (20 states for n = 3, 17 us).
     """
 
     def __init__(self, model: IdentifiedModel, g_dist: float, g_lpf: float, h: float,
@@ -192,7 +207,11 @@ class RecursiveChainObserver:
         self.n_states = ns
 
     def reset(self) -> None:
-        """Everything at rest, all angles 0 (the start of the simulation)."""
+        """Everything at rest, all angles 0 (the start of the simulation).
+
+        :attr:`velocities_available` is False when a path is not strictly proper (low
+        ``filter_orders``, or ``B = 0`` on load 1): :attr:`omega_hat` is then NaN.
+        """
         self.x = np.zeros(self.n_states)
         self.theta_hat = np.zeros(self.n)
         self.omega_hat = np.zeros(self.n)
@@ -200,9 +219,10 @@ class RecursiveChainObserver:
     def step(self, tau_ref_hat: float, theta_m: float, omega_m: float | None = None) -> np.ndarray:
         """One sample: DOB output (N m) and exact count angle (rad) at ``t_k``.
 
-        ``omega_m`` (rad/s) is not needed: the first-order hold of ``theta_m`` already
-        has the count-difference velocity as its slope.  Returns ``theta_hat`` (rad,
-        n loads); :attr:`omega_hat` holds the velocities (rad/s).
+        ``omega_m`` (rad/s) is not needed for the angles (the first-order hold of
+        ``theta_m`` has the count-difference velocity as its slope); in the deflection
+        form it is the motor part of :attr:`omega_hat` (None: taken as 0).  Returns
+        ``theta_hat`` (rad, n loads); :attr:`omega_hat` holds the velocities (rad/s).
         """
         require_finite_input("tau_ref_hat", tau_ref_hat)
         require_finite_input("theta_m", theta_m)
@@ -214,6 +234,8 @@ class RecursiveChainObserver:
         if not self.lag_motor_angle:  # th_m passes unfiltered (deflection form)
             self.theta_hat += theta_m
             self.omega_hat += 0.0 if omega_m is None else omega_m
+        if not self.velocities_available:
+            self.omega_hat[:] = np.nan
         return self.theta_hat
 
     # ---------------------------------------------------------------- analysis
@@ -255,7 +277,7 @@ class RecursiveChainObserver:
         """JSON-able state (python floats) for a bit-exact restore."""
         return {"x": [float(v) for v in self.x],
                 "theta_hat": [float(v) for v in self.theta_hat],
-                "omega_hat": [float(v) for v in self.omega_hat]}
+                "omega_hat": [float(v) for v in self.omega_hat] if self.velocities_available else []}
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore :meth:`get_state`'s dict."""
@@ -264,4 +286,5 @@ class RecursiveChainObserver:
             raise ParameterError("state.x", len(x), f"needs {self.n_states} values")
         self.x = x
         self.theta_hat = np.array(state["theta_hat"], dtype=float)
-        self.omega_hat = np.array(state["omega_hat"], dtype=float)
+        self.omega_hat = (np.array(state["omega_hat"], dtype=float) if self.velocities_available
+                          else np.full(self.n, np.nan))

@@ -116,6 +116,7 @@ def realistic_run() -> dict:
     ((4e-4,), 0.12, 2e-5),
     ((3e-4, 6e-4), 0.22, 8.82e-6),
     ((5e-4, 4e-4, 6e-4, 3e-4), 0.1627, 1e-5),
+    ((5e-4, 6e-4), 0.1627, 0.0),  # no joint damping: Eq. (16) degenerates to a static law
 ])
 def test_chain_transfer_is_the_exact_chain(J, k, B):
     """Eq. (16)-(20) as transfer functions: ``P_i th_m + Q_i tau_ref = th_i`` for the chain
@@ -124,6 +125,8 @@ def test_chain_transfer_is_the_exact_chain(J, k, B):
     A, G = chain_state_space(J_m, J, k, B)
     n = len(J)
     obs = RecursiveChainObserver(IdentifiedModel(J_m, tuple(J), k, B, 0.0406), G_DIST, G_LPF, H)
+    obs_lagged = RecursiveChainObserver(IdentifiedModel(J_m, tuple(J), k, B, 0.0406), G_DIST, G_LPF, H,
+                                        lag_motor_angle=True)
     for w in (0.5, 3.0, 11.0, 25.0, 40.0):
         s = 1j * w
         X = np.linalg.solve(s * np.eye(A.shape[0]) - A, G[:, 0])
@@ -135,6 +138,9 @@ def test_chain_transfer_is_the_exact_chain(J, k, B):
         want = thm + obs.lag_response(w) * (th - thm)
         got = Hm * thm + Ht * (G_DIST / (s + G_DIST)) * tau
         np.testing.assert_allclose(got, want, rtol=1e-7, atol=1e-10 * abs(thm))
+        Hm, Ht = obs_lagged.filtered_response(w)  # every angle lagged: F_i L th_i
+        got = Hm * thm + Ht * (G_DIST / (s + G_DIST)) * tau
+        np.testing.assert_allclose(got, obs.lag_response(w) * th, rtol=1e-7, atol=1e-10 * abs(thm))
 
 
 def test_load_one_is_eq17_integrated_exactly():
@@ -240,12 +246,13 @@ def test_realistic_sensors_accuracy(realistic_run):
     the identified value).  A priori noise budget, from the observer's and the DOB's own
     impulse responses: the count angle's error (uniform, variance q^2/12, white) enters
     the observer directly and through the DOB's velocity term; the current noise through
-    ``k_t Lag``.  The measured error must stay within that budget plus the DOB sampling
-    part (at most the ideal run's, scaled); load 1 good, load 3 much worse."""
+    ``k_t Lag``; the friction compensation's sign errors (from the truth) through the DOB.
+    The DOB's sampling error (ideal run: < 1e-3) is negligible beside these.  Load 1
+    good, load 3 much worse."""
     r = realistic_run
     obs: RecursiveChainObserver = r["obs"]
     p = REALISTIC
-    q = 2.0 * math.pi / p.encoder_cpr
+    q = 2.0 * math.pi / p.encoder_cpr if p.encoder_cpr else 0.0
     L_imp = 3000
     # impulse responses of the error paths (linear blocks, fresh instances)
     o_q, d_q = RecursiveChainObserver(_model(p), G_DIST, G_LPF, H), ReflectedTorqueObserver(p.J_m, p.k_t, G_DIST, H)
@@ -259,15 +266,24 @@ def test_realistic_sensors_accuracy(realistic_run):
         hi.append(o_i.step(d_i.step(1.0 if k == 1 else 0.0, 0.0), 0.0).copy())
     hq, hi = np.array(hq), np.array(hi)
     sigma = np.sqrt(q ** 2 / 12.0 * np.sum(hq ** 2, axis=0) + p.current_noise ** 2 * np.sum(hi ** 2, axis=0))
+    # friction compensation with the sign of the count-difference velocity (0 below one
+    # count per step): its error tau_c (sign w - sign w~) acts like a current error
+    sgn = np.sign
+    e_f = p.tau_coulomb * (sgn(r["wmt"]) - sgn(r["wm"]))
+    d_f = ReflectedTorqueObserver(p.J_m, p.k_t, G_DIST, H)
+    o_f = RecursiveChainObserver(_model(p), G_DIST, G_LPF, H)
+    fric = np.array([o_f.step(d_f.step(e / p.k_t, 0.0), 0.0).copy() for e in e_f])
     rels = []
     for i in range(obs.n):
         ref = _lagged_truth(obs, r, i)
         rel = _rel_rms(r["est"][:, i] - ref, r["th"][:, i])
         raw = _rel_rms(r["est"][:, i] - r["th"][:, i], r["th"][:, i])
-        budget = sigma[i] / np.std(r["th"][SKIP:, i])
-        print(f"realistic load {i + 1}: rel RMS err vs lagged truth {rel:.3f} "
-              f"(noise budget {budget:.3f}); vs raw truth {raw:.3f}")
-        assert rel < 1.5 * budget + 0.01
+        noise = sigma[i] / np.std(r["th"][SKIP:, i])
+        friction = _rel_rms(fric[:, i], r["th"][:, i])
+        budget = math.hypot(noise, friction)
+        print(f"realistic load {i + 1}: rel RMS err vs lagged truth {rel:.3f} (budget {budget:.3f}: "
+              f"sensor noise {noise:.3f}, friction sign {friction:.3f}); vs raw truth {raw:.3f}")
+        assert rel < 1.5 * budget + 0.005
         rels.append(rel)
     assert rels[0] < 0.05  # load 1: good
     assert rels[-1] > 3.0 * rels[0]  # down the chain the noise grows
