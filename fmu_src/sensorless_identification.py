@@ -386,8 +386,8 @@ class ChainExperiment:
         excitation: ``"multisine"`` (default, lines ``l f0``, l = 1..n_lines) or
             ``"sine"`` (the paper's single sine at ``f0``).
         n_lines: number of lines of the multi-sine.
-        amplitude: motor-angle amplitude per line (rad); the single sine uses
-            ``amplitude * sqrt(n_lines)``.
+        amplitude: motor-angle amplitude per line of the multi-sine (rad).
+        sine_amplitude: motor-angle amplitude of the single sine (rad).
         drift: drift speed as a multiple of the excitation's peak speed (> 1: no reversal).
         t_ramp, t_settle: ramp and settling times (s) before each analysis period (the
             closed loop's transients leak into the lines: 1.5 s gave 0.3 % bias on k,
@@ -399,6 +399,7 @@ class ChainExperiment:
 
     def __init__(self, cfg: ControllerConfig, actuator: ActuatorEstimate,
                  excitation: str = "multisine", n_lines: int = 5, amplitude: float = 0.3,
+                 sine_amplitude: float = 2.0,
                  drift: float = 1.25, t_ramp: float = 1.5, t_settle: float = 3.0,
                  t_final: float = 1.0, theta_m0: float = 0.0) -> None:
         cfg.validate()
@@ -414,7 +415,7 @@ class ChainExperiment:
             ph = -math.pi * ls * (ls - 1) / n_lines
             amp = np.full(n_lines, float(amplitude))
         else:
-            ls, ph, amp = np.array([1]), np.array([0.0]), np.array([amplitude * math.sqrt(n_lines)])
+            ls, ph, amp = np.array([1]), np.array([0.0]), np.array([float(sine_amplitude)])
         self.lines_w = ls * self.f0
         self.amp, self.phase = amp, ph
         tt = np.arange(self.N0) * h
@@ -538,7 +539,10 @@ class ChainExperiment:
 
     def _paper_regression(self) -> tuple[np.ndarray, np.ndarray]:
         """Eq. (10)-(15): ``tau_ref_hat = k xi + B eta`` with ``c1 t + c2`` per analysis
-        period in the same least squares.  ``theta_m`` and ``omega_m`` pass through the
+        period in the same least squares, and a ``t^2`` term per period: a residual
+        friction error ``d`` (experiment 1's, ~2e-5 N m) is a constant torque while the
+        drift keeps the motor from reversing, and the double integral of Eq. (10) turns
+        it into ``d t^2 / (2 sum J)`` (0.1 rad over a period, more than the deflection).  ``theta_m`` and ``omega_m`` pass through the
         DOB's low-pass so that they line up with ``tau_ref_hat`` (NOTES.md)."""
         h = self.h
         w = np.asarray(self.omega_m)
@@ -557,11 +561,12 @@ class ChainExperiment:
         for j, (a0, b0) in enumerate(self.windows):
             sl = slice(a0, b0)
             tt = np.arange(a0, b0) * h - a0 * h
-            cols = np.zeros((b0 - a0, 2 + 2 * nwin))
+            cols = np.zeros((b0 - a0, 2 + 3 * nwin))
             cols[:, 0] = th_f[sl] - th_hat[sl]  # xi (Eq. 12)
             cols[:, 1] = w_f[sl] - w_mean[sl]  # eta
-            cols[:, 2 + 2 * j] = tt
-            cols[:, 3 + 2 * j] = 1.0
+            cols[:, 2 + 3 * j] = tt
+            cols[:, 3 + 3 * j] = 1.0
+            cols[:, 4 + 3 * j] = tt * tt
             rows.append(cols)
             ys.append(tau[sl])
         A = np.vstack(rows)
@@ -574,6 +579,22 @@ class ChainExperiment:
         if not self.done:
             raise ParameterError("ChainExperiment", self.k, "result() before done")
         (k, B, s), (k_ci, B_ci, s_ci), rms = self._impedance_fit()
+        # The covariance assumes white residuals; the closed loop's transients leak into
+        # the lines systematically.  The two periods (forward, backward) are replicates:
+        # their spread (standard error of the mean |x1 - x2| / 2, at 1.96) is added in
+        # quadrature, so the interval also covers what differs between them.
+        if len(self.windows) == 2:
+            wins = self.windows
+            per = []
+            for wsel in ([wins[0]], [wins[1]]):
+                self.windows = wsel
+                try:
+                    per.append(self._impedance_fit()[0])
+                finally:
+                    self.windows = wins
+            spread = 1.96 * np.abs(per[0] - per[1]) / 2.0
+            k_ci, B_ci, s_ci = (float(math.hypot(c, d)) for c, d in
+                                zip((k_ci, B_ci, s_ci), spread))
         (kp, Bp), (kp_ci, Bp_ci) = self._paper_regression()
         g = stiffness_gamma(self.cfg.J)
         return ChainEstimate(

@@ -1,0 +1,167 @@
+"""The two off-line identification experiments against the plant's true parameters.
+
+Each plant runs experiment 1 then experiment 2 in a plain Python closed loop with the
+drive's one-step delay (the command computed at step k acts over [t_{k+1}, t_{k+2}]).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from fmu_src.sensorless_config import ControllerConfig
+from fmu_src.sensorless_identification import (ActuatorEstimate, ActuatorExperiment,
+                                               ChainEstimate, ChainExperiment,
+                                               driving_point_impedance, identify,
+                                               stiffness_gamma)
+from plant_models.flexible_drive_model import DEFAULT_J, DriveParameters, FlexibleDriveModel
+
+H = 1e-3
+REAL = dict(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=7)
+J3 = (DEFAULT_J[0], DEFAULT_J[1], 1.2e-3)
+PLANTS = {
+    "realistic": (DriveParameters(**REAL), DEFAULT_J),
+    "realistic_bw2000": (DriveParameters(**REAL, current_bandwidth=2000.0), DEFAULT_J),
+    "k0.12": (DriveParameters(**REAL, k=0.12), DEFAULT_J),
+    "k0.22_B5e-5": (DriveParameters(**REAL, k=0.22, B=5e-5), DEFAULT_J),
+    "J3": (DriveParameters(**REAL, J=J3), J3),
+    "kt5_Jm10": (DriveParameters(**REAL, k_t=0.0406 * 1.05, J_m=2.09e-5 * 1.1), DEFAULT_J),
+    "friction": (DriveParameters(**{**REAL, "tau_coulomb": 1e-3}, b_visc=1e-5), DEFAULT_J),
+}
+
+
+def _run(exp, plant: FlexibleDriveModel) -> list[float]:
+    """Closed loop with the one-step delay; returns the commands."""
+    u_prev = 0.0
+    y = plant.outputs
+    out = []
+    while not exp.done:
+        u = exp.step(y.i_a, y.omega_m)
+        out.append(u)
+        y = plant.step(u_prev, 0.0, H)
+        u_prev = u
+    return out
+
+
+_CACHE: dict[tuple, tuple] = {}
+
+
+def identified(name: str, excitation: str = "multisine"):
+    key = (name, excitation)
+    if key not in _CACHE:
+        p, J = PLANTS[name] if name in PLANTS else (DriveParameters(), DEFAULT_J)
+        cfg = ControllerConfig(J=J)
+        plant = FlexibleDriveModel(p)
+        e1 = ActuatorExperiment(cfg)
+        _run(e1, plant)
+        act = e1.result()
+        end1 = plant.outputs
+        e2 = ChainExperiment(cfg, act, excitation=excitation, theta_m0=e1.theta_m)
+        _run(e2, plant)
+        _CACHE[key] = (p, cfg, e1, act, end1, e2, e2.result(), plant.outputs)
+    return _CACHE[key]
+
+
+@pytest.mark.parametrize("name", list(PLANTS))
+def test_stiffness_within_half_percent_and_in_ci(name: str) -> None:
+    p, cfg, _, act, _, _, ch, _ = identified(name)
+    assert abs(ch.k_hat / p.k - 1) < 0.005, ch.k_hat
+    assert abs(ch.k_hat - p.k) <= ch.k_ci, (ch.k_hat, ch.k_ci)
+    assert ch.k_ci / p.k < 0.005  # the interval is informative too
+    model = identify(act, ch, cfg)
+    assert model.k == ch.k_hat and model.J == tuple(cfg.J) and model.J_m == cfg.J_m_nom
+    # the torque scale gives k_t (5 % off the nominal in "kt5_Jm10")
+    assert abs(model.k_t / p.k_t - 1) < 0.003, model.k_t
+
+
+@pytest.mark.parametrize("name", ["realistic", "friction"])
+def test_friction(name: str) -> None:
+    """Coulomb within 15 % + 2e-5 N m; viscous within 1e-5 N m s/rad (6e-5 N m at the
+    top plateau speed): the viscous part is the weak one (see the report)."""
+    p, cfg, _, act, _, _, ch, _ = identified(name)
+    model = identify(act, ch, cfg)
+    assert abs(model.tau_coulomb - p.tau_coulomb) <= 0.15 * p.tau_coulomb + 2e-5
+    assert abs(act.b_visc - p.b_visc) <= 1e-5
+    assert abs(act.k_t / p.k_t - 1) < 0.01  # experiment 1 alone
+
+
+def test_b_is_reported_with_an_interval() -> None:
+    """B is barely identifiable below the first mode (NOTES.md): only its interval is
+    asserted to be finite and positive; the report gives the numbers."""
+    *_, ch, _ = identified("k0.22_B5e-5")
+    assert np.isfinite(ch.B_hat) and 0.0 < ch.B_ci < 1e-3
+
+
+def test_paper_regression_bias_and_gamma_correction_on_ideal_data() -> None:
+    """Eq. (15) as printed returns k/gamma (NOTES.md: -38 % on the rig); gamma fixes it."""
+    p, cfg, _, _, _, _, ch, _ = identified("ideal", "sine")
+    g = stiffness_gamma(cfg.J)
+    assert g == pytest.approx(1.61, abs=0.01)
+    assert ch.k_hat_paper_raw / p.k - 1 == pytest.approx(1 / g - 1, abs=0.04)
+    assert abs(ch.k_hat_paper / p.k - 1) < 0.05
+
+
+def test_durations_and_return_to_start() -> None:
+    p, _, e1, _, end1, e2, _, end2 = identified("realistic")
+    assert e1.duration <= 10.0 and e2.duration <= 30.0
+    assert abs(end1.theta_m) < 0.1 and np.max(np.abs(end1.theta)) < 0.1
+    assert np.max(np.abs(end1.omega)) < 0.5
+    assert abs(end2.theta_m) < 0.05 and np.max(np.abs(end2.theta)) < 0.05
+    assert np.max(np.abs(end2.omega)) < 0.2
+
+
+def test_no_reversal_in_analysis_windows() -> None:
+    *_, e2, _, _ = identified("realistic")
+    w = np.asarray(e2.omega_m)
+    for a, b in e2.windows:
+        assert np.all(np.sign(w[a:b]) == np.sign(w[a]))
+
+
+def test_impedance_is_rigid_at_low_frequency() -> None:
+    """Z(jw) -> -w^2 (J_m + sum J) as w -> 0; next term -w^4 sum S_j^2 / k."""
+    J, k = DEFAULT_J, 0.1627
+    w = np.array([0.01, 0.1])
+    Z = driving_point_impedance(w, 0.0, J, k, 0.0)
+    S = np.cumsum(np.asarray(J)[::-1])[::-1]
+    approx = -w ** 2 * S[0] - w ** 4 * np.sum(S ** 2) / k
+    assert np.allclose(Z.real, approx, rtol=1e-6)
+
+
+@pytest.mark.parametrize("cls", ["actuator", "chain"])
+def test_state_restore_is_bit_exact(cls: str) -> None:
+    cfg = ControllerConfig()
+    p = DriveParameters(**REAL)
+    act = ActuatorEstimate(k_t=0.0406, i_coulomb=2e-4 / 0.0406, i_visc=0.0,
+                           tau_coulomb=2e-4, b_visc=0.0)
+    make = (lambda: ActuatorExperiment(cfg)) if cls == "actuator" else (
+        lambda: ChainExperiment(cfg, act, t_settle=0.5))
+    exp, plant = make(), FlexibleDriveModel(p)
+    u_prev, y = 0.0, plant.outputs
+    for _ in range(2500):
+        u = exp.step(y.i_a, y.omega_m)
+        y = plant.step(u_prev, 0.0, H)
+        u_prev = u
+    saved = json.loads(json.dumps(exp.get_state()))
+    psaved = json.loads(json.dumps(plant.get_state()))
+    runs = []
+    for attempt in range(2):
+        if attempt:
+            exp = make()
+            exp.set_state(saved)
+            plant.set_state(psaved)
+        up, yy, us = u_prev, plant.outputs, []
+        for _ in range(1500):
+            u = exp.step(yy.i_a, yy.omega_m)
+            us.append(u)
+            yy = plant.step(up, 0.0, H)
+            up = u
+        runs.append(us)
+    assert runs[0] == runs[1]
+
+
+def test_results_round_trip() -> None:
+    _, _, _, act, _, _, ch, _ = identified("realistic")
+    assert ActuatorEstimate.from_dict(json.loads(json.dumps(act.to_dict()))) == act
+    assert ChainEstimate.from_dict(json.loads(json.dumps(ch.to_dict()))) == ch
