@@ -64,12 +64,12 @@ def plant_fmu_dir(extract_fmu: Callable[[Path], Path]) -> Path:
 @pytest.fixture
 def make_slave() -> Iterator[Callable[..., tuple[object, CapturedLog]]]:
     """``make(unzipdir, name="inst") -> (FMU2Slave, CapturedLog)``, instantiated with
-    logging on and a logger that records every message.  Slaves are freed at teardown."""
+    logging on and a logger that records every message.  Slaves are freed at teardown;
+    ``make.free(slave)`` frees one earlier (never call ``freeInstance`` twice)."""
     from fmpy import read_model_description
     from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                            fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
-    from ctypes import byref
-    from fmpy.fmi2 import calloc, free
+    from fmpy.fmi2 import calloc as c_calloc, free as c_free
 
     made: list[tuple[object, object]] = []
 
@@ -83,21 +83,27 @@ def make_slave() -> Iterator[Callable[..., tuple[object, CapturedLog]]]:
 
         callbacks = fmi2CallbackFunctions()
         callbacks.logger = fmi2CallbackLoggerTYPE(logger)
-        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(c_calloc)
+        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(c_free)
         slave = FMU2Slave(guid=md.guid, unzipDirectory=str(unzipdir),
                           modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
         slave.instantiate(callbacks=callbacks, loggingOn=True)
         made.append((slave, callbacks))  # keep the ctypes callbacks alive
         return slave, log
 
-    yield make
-    for slave, _ in made:
+    def free(slave: object) -> None:
+        """Terminate (if it can) and free ``slave`` now; teardown then skips it."""
+        for i, (made_slave, _) in enumerate(made):
+            if made_slave is slave:
+                del made[i]
+                break
         try:
             slave.terminate()
         except Exception:  # an instance refused at initialisation cannot terminate
             pass
-        try:
-            slave.freeInstance()
-        except Exception:
-            pass
+        slave.freeInstance()
+
+    make.free = free  # type: ignore[attr-defined]
+    yield make
+    for slave, _ in list(made):
+        free(slave)

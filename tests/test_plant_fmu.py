@@ -165,6 +165,21 @@ def test_invalid_parameter_refused_at_initialisation(make_slave, plant_fmu_dir: 
     assert hits, f"no error log naming {name} = {shown}: {plant.log.records}"
 
 
+def test_host_survives_freeing_refused_instances(make_slave, plant_fmu_dir: Path) -> None:
+    """PythonFMU 0.7 released its references twice when a refused instance was freed,
+    and the next refused instance crashed the process; the facade balances them."""
+    for j in range(3):
+        bad = Plant(make_slave, plant_fmu_dir, name=f"refused{j}")
+        bad.set("k", -1.0)
+        with pytest.raises(FMICallException):
+            bad.init()
+        make_slave.free(bad.slave)
+    good = Plant(make_slave, plant_fmu_dir, name="after")
+    good.init()
+    u, d = excitation(50)
+    np.testing.assert_array_equal(good.run(0, u, d), run_model(DriveParameters(), u, d))
+
+
 @pytest.mark.parametrize("which, value", [("i_ref", math.nan), ("tau_ext", math.nan),
                                           ("i_ref", math.inf)])
 def test_bad_input_is_discarded_and_state_kept(make_slave, plant_fmu_dir: Path,
