@@ -45,12 +45,18 @@ errors of several times its motion; with ``3(i-1)`` load 3 is within 28 % of its
 truth with realistic sensors.  More order (``4(i-1)``) halves the noise but adds lag.
 
 Discretisation: both inputs are taken as linear between their samples (first-order
-hold): for the motor angle from count differences this is exact (``omega_m`` is the
-mean velocity over the step, i.e. the angle is linear between samples); for
-``tau_ref_hat`` it is the natural reconstruction of a sampled signal.  The continuous
-system is realised in scaled time (``s = g_lpf sigma``), balanced, and discretised
-with ``scipy.signal.cont2discrete(method='foh')`` (matrix exponentials; exact for that
-input).
+hold), which for the motor angle is what the count-difference velocity says (it is
+the angle's slope over each step) and for ``tau_ref_hat`` the natural reconstruction of
+a sampled signal.  The continuous system is realised in scaled time
+(``s = g_lpf sigma``), balanced, and discretised with
+``scipy.signal.cont2discrete(method='foh')`` (matrix exponentials; exact for that input).
+
+Limits (measured in tests/test_recursive_observer.py).  The chain's inverse amplifies
+any error by the ratio of motor to load motion, which exceeds 1e3 above ~45 rad/s for
+load 3.  With ideal sensors the remaining error is the DOB's own sampling error
+(``tau_ref_hat - L tau_ref = J_m g [(w - L w)(t_k) - (w~ - Lag w~)_k]``, ``w~`` the held
+mean velocity): 1e-3 of the motion for forcing up to 35 rad/s, but 0.44 (load 2) and
+2.4 (load 3) for forcing up to 100 rad/s.  Noise: see the test's budget.
 """
 from __future__ import annotations
 
@@ -264,7 +270,7 @@ class RecursiveChainObserver:
         return np.array([L * (self.g_lpf / (s + self.g_lpf)) ** m for m in self.filter_orders])
 
     def lag_filter(self, i: int) -> tuple[list[float], list[float]]:
-        """``F_i L`` as (zeros-free) transfer function ``(num, den)``, descending powers of s."""
+        """``F_i L`` as an all-pole transfer function ``(num, den)``, descending powers of s."""
         if not 1 <= i <= self.n:
             raise ParameterError("i", i, f"must be in 1..{self.n}")
         den = np.polynomial.polynomial.polymul(
