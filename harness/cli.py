@@ -1,18 +1,94 @@
-"""Command-line interface: ``flexdrive <command>`` (see ``flexdrive --help``)."""
+"""Command-line interface: ``flexdrive <command>`` (see ``flexdrive --help``).
+
+Exit codes: 0 pass, 1 a comparison or a target failed, 2 a usage or run error (with a
+one-line reason on stderr).
+
+Adding a command (``identify``, ``report`` ...) is one small function::
+
+    def _identify_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("run_csv", help="...")
+
+    @subcommand("identify", help="one line for the command list",
+                description="what it does, its inputs and its outputs",
+                example="flexdrive identify runs/x.csv", configure=_identify_args)
+    def cmd_identify(args: argparse.Namespace) -> int:
+        ...            # return 0, or 1 when a check fails; raise FlexDriveError on errors
+        return 0
+
+Commands appear in ``--help`` in the order they are defined. Only this module prints;
+everything else logs.
+"""
 from __future__ import annotations
 
 import argparse
 import logging
 import sys
+import textwrap
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, NoReturn, Sequence
 
 from flexdrive_common.errors import FlexDriveError
 
 log = logging.getLogger("harness")
 
+ROOT = Path(__file__).resolve().parent.parent
 
-def _cmd_build(args: argparse.Namespace) -> int:
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line usage error (exit 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+@dataclass(frozen=True)
+class Subcommand:
+    """One ``flexdrive`` command: its help texts, its arguments and what it runs."""
+
+    name: str
+    help: str
+    description: str
+    example: str
+    configure: Callable[[argparse.ArgumentParser], None] | None
+    run: Callable[[argparse.Namespace], int]
+
+
+COMMANDS: list[Subcommand] = []
+
+
+def subcommand(name: str, *, help: str, description: str, example: str,
+               configure: Callable[[argparse.ArgumentParser], None] | None = None
+               ) -> Callable[[Callable[[argparse.Namespace], int]], Callable[[argparse.Namespace], int]]:
+    """Register ``run(args) -> exit code`` as the command ``name``."""
+    def register(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+        COMMANDS[:] = [c for c in COMMANDS if c.name != name]
+        COMMANDS.append(Subcommand(name, help, description, example, configure, run))
+        return run
+    return register
+
+
+def _say(text: str) -> None:
+    print(text)
+
+
+# --------------------------------------------------------------------------- build
+def _build_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dest", default=str(ROOT / "dist"),
+                   help="output folder (default: the repository's dist/)")
+    p.add_argument("--plant-n", type=int, default=None, metavar="N",
+                   help="build the plant for N load inertias (file FlexibleDrive_n_loadsN.fmu)")
+    p.add_argument("--controller-n", type=int, default=None, metavar="N",
+                   help="build the controller for N load inertias")
+
+
+@subcommand("build", help="build every FMU into dist/ (reproducible bytes)",
+            description="Build dist/FlexibleDrive.fmu and dist/SensorlessPID.fmu (n = 3). "
+                        "With --plant-n/--controller-n, build only those FMUs for another "
+                        "number of load inertias. Output: the .fmu files.",
+            example="flexdrive build\n  flexdrive build --plant-n 5 --dest /tmp/fmus",
+            configure=_build_args)
+def cmd_build(args: argparse.Namespace) -> int:
     from harness import build as b
 
     if args.plant_n is None and args.controller_n is None:
@@ -24,29 +100,201 @@ def _cmd_build(args: argparse.Namespace) -> int:
         if args.controller_n is not None:
             specs.append(b.controller_spec(args.controller_n))
     for path in b.build(specs, Path(args.dest)):
-        print(f"built {path}")
+        _say(f"built {path}")
     return 0
 
 
-def make_parser() -> argparse.ArgumentParser:
-    """The argument parser with every sub-command."""
-    parser = argparse.ArgumentParser(
-        prog="flexdrive",
-        description="Build, run and check the sensorless flexible-drive FMUs.")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+# ---------------------------------------------------------------------------- list
+@subcommand("list", help="list the scenarios with their descriptions",
+            description="List the packaged scenarios (harness/scenarios/*.toml): name, "
+                        "plant-only or closed loop, duration, description. Input: none. "
+                        "Output: one line per scenario on stdout.",
+            example="flexdrive list")
+def cmd_list(args: argparse.Namespace) -> int:
+    from harness.scenarios import list_scenarios
 
-    p = sub.add_parser("build", help="build every FMU into dist/ (reproducible bytes)",
-                       description="Build dist/FlexibleDrive.fmu and dist/SensorlessPID.fmu "
-                                   "(n = 3). With --plant-n/--controller-n, build only those "
-                                   "FMUs for another number of load inertias.")
-    p.add_argument("--dest", default=str(Path(__file__).resolve().parent.parent / "dist"),
-                   help="output folder (default: the repository's dist/)")
-    p.add_argument("--plant-n", type=int, default=None, metavar="N",
-                   help="build the plant for N load inertias (file FlexibleDrive_n_loadsN.fmu)")
-    p.add_argument("--controller-n", type=int, default=None, metavar="N",
-                   help="build the controller for N load inertias")
-    p.set_defaults(func=_cmd_build)
+    scns = list_scenarios()
+    width = max((len(s.name) for s in scns), default=0)
+    for s in scns:
+        kind = "closed loop" if s.closed_loop else "plant only"
+        _say(f"{s.name:<{width}}  {kind:<11}  {s.duration:g} s  {s.description}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- run
+def _fmu_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--plant", metavar="FMU", default=None,
+                   help="plant FMU (default dist/FlexibleDrive.fmu)")
+    p.add_argument("--controller", metavar="FMU", default=None,
+                   help="controller FMU for closed-loop scenarios (default "
+                        "dist/SensorlessPID.fmu); any FMU following INTERFACE.md's coupling")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", metavar="SCENARIO",
+                   help="a scenario name (see `flexdrive list`) or a path to a .toml file")
+    p.add_argument("--out", metavar="DIR", default="runs",
+                   help="folder for the trace, written as DIR/<scenario>.csv (default runs/)")
+    p.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
+                   help="override a start value (plant.k=0.12, controller.kp=2) or "
+                        "duration/step/seed; repeatable")
+    p.add_argument("--check", action="store_true",
+                   help="also compare the trace with the scenario's reference (exit 1 if "
+                        "a signal leaves its tube)")
+    _fmu_args(p)
+
+
+def _run(scn: "object", out: Path, args: argparse.Namespace) -> "object":
+    """Run with the FMUs of ``args``; on an FMU failure, say where the partial trace is."""
+    from harness.errors import CoSimulationError
+    from harness.scenarios import run_scenario
+
+    try:
+        return run_scenario(scn, out, plant=args.plant, controller=args.controller,
+                            progress=not args.no_progress)
+    except CoSimulationError as err:
+        rows = 0
+        if out.is_file():
+            with out.open(encoding="utf-8") as f:
+                rows = max(sum(1 for _ in f) - 1, 0)
+        raise CoSimulationError(err.role, err.function, err.status, err.step, err.time,
+                                err.fmu_message + f" [trace up to the failure: {out}, "
+                                f"{rows} rows]") from err
+
+
+@subcommand("run", help="run a scenario and write its trace (CSV)",
+            description="Run SCENARIO's co-simulation (the plant alone, or the plant with a "
+                        "controller FMU on the contract's coupling, 1 ms steps) and write "
+                        "every recorded signal to DIR/<scenario>.csv (a quoted header, time "
+                        "first, exact values). Prints a one-line summary. If an FMU fails "
+                        "mid-way: exit 2, naming the FMU, step, time and its message; the "
+                        "CSV keeps every row before the failure.",
+            example="flexdrive run plant_multisine --out runs\n"
+                    "  flexdrive run plant_multisine --set plant.k=0.12 --set duration=2\n"
+                    "  flexdrive run my_pd.toml --controller /tmp/PD.fmu --check",
+            configure=_run_args)
+def cmd_run(args: argparse.Namespace) -> int:
+    from harness.scenarios import check_reference, load_scenario, parse_set
+
+    scn = load_scenario(args.scenario).with_overrides(parse_set(args.sets))
+    out = Path(args.out) / f"{scn.name}.csv"
+    run = _run(scn, out, args)
+    r = run.result
+    warn = sum(r.extra.get("fmu_warnings", {}).values())
+    _say(f"{scn.name}: {r.steps_done} steps of {r.step:g} s in {r.wall_time:.2f} s "
+         f"({r.us_per_step:.0f} us/step); wrote {out} ({len(r.names) - 1} signals, {r.rows} rows)"
+         + (f"; the FMUs logged {warn} warnings (-v shows them)" if warn else ""))
+    if args.check:
+        res = check_reference(scn, run.traces)
+        _say(res.summary())
+        if not res.passed:
+            print(f"flexdrive run: {len(res.failures)} signals leave their tubes "
+                  f"against {scn.reference_path()}", file=sys.stderr)
+            return 1
+    return 0
+
+
+# ------------------------------------------------------------------------- compare
+def _compare_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_csv", metavar="RUN.csv", help="the trace to check")
+    p.add_argument("reference_csv", metavar="REFERENCE.csv", help="the reference trace")
+    p.add_argument("--scenario", metavar="NAME", default=None,
+                   help="take the per-signal tolerances from this scenario")
+    for name, text in (("abs", "absolute tolerance (signal units)"),
+                       ("rel", "relative tolerance (fraction of |reference value|)"),
+                       ("time", "time tolerance (s)")):
+        p.add_argument(f"--{name}", type=float, default=None,
+                       help=f"default {text} for signals without their own "
+                            "(default: the scenario's, else abs 1e-9, rel 1e-3, time 1e-3)")
+
+
+@subcommand("compare", help="check a trace against a reference inside tolerance tubes",
+            description="Compare every signal of REFERENCE.csv with RUN.csv: each point of "
+                        "the run must lie in the reference's tube (band max(abs, rel*|value|) "
+                        "widened by the time tolerance on both sides). Missing signals fail. "
+                        "Output: a headline, then each failing signal: where it first leaves "
+                        "its tube and its largest excess. Exit 0 if all pass, 1 if not.",
+            example="flexdrive compare runs/plant_multisine.csv "
+                    "tests/reference/plant_multisine.csv --scenario plant_multisine",
+            configure=_compare_args)
+def cmd_compare(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from harness.comparison import compare_files
+    from harness.scenarios import DEFAULT_TOLERANCE, load_scenario
+
+    tols, default = {}, DEFAULT_TOLERANCE
+    if args.scenario:
+        scn = load_scenario(args.scenario)
+        tols, default = scn.tolerances, scn.default_tolerance
+    over = {k: getattr(args, k) for k in ("abs", "rel", "time") if getattr(args, k) is not None}
+    if over:
+        default = replace(default, **over)
+    res = compare_files(args.run_csv, args.reference_csv, tols, default)
+    _say(res.summary())
+    if not res.passed:
+        worst = res.failures[0]
+        print(f"flexdrive compare: {len(res.failures)} of {len(res.signals)} signals fail; "
+              f"first: {worst.describe()}", file=sys.stderr)
+        return 1
+    return 0
+
+
+# ----------------------------------------------------------------------- reference
+def _reference_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("scenario", metavar="SCENARIO", nargs="?", help="the scenario to regenerate")
+    g.add_argument("--all", action="store_true", help="regenerate every scenario's reference")
+    _fmu_args(p)
+
+
+@subcommand("reference", help="regenerate tests/reference/<scenario>.csv",
+            description="Run SCENARIO (or every scenario with --all) and write its trace as "
+                        "the new reference, tests/reference/<reference file>. Do this only "
+                        "when a change of the results is intended, and say why in the commit.",
+            example="flexdrive reference plant_multisine\n  flexdrive reference --all",
+            configure=_reference_args)
+def cmd_reference(args: argparse.Namespace) -> int:
+    from harness.scenarios import list_scenarios, load_scenario
+
+    scns = list_scenarios() if args.all else [load_scenario(args.scenario)]
+    failed = []
+    for scn in scns:
+        try:
+            run = _run(scn, scn.reference_path(), args)
+        except FlexDriveError as err:
+            if not args.all:
+                raise
+            print(f"flexdrive reference: {scn.name}: {err}", file=sys.stderr)
+            failed.append(scn.name)
+            continue
+        _say(f"wrote {scn.reference_path()} ({run.result.rows} rows)")
+    if failed:
+        print(f"flexdrive reference: failed: {', '.join(failed)}", file=sys.stderr)
+        return 2
+    return 0
+
+
+# ---------------------------------------------------------------------------- main
+def make_parser() -> argparse.ArgumentParser:
+    """The argument parser with every registered sub-command."""
+    parser = _Parser(
+        prog="flexdrive",
+        description="Build, run and check the sensorless flexible-drive FMUs. "
+                    "Start with `flexdrive list`, then `flexdrive run SCENARIO`.",
+        epilog="exit codes: 0 pass, 1 a comparison or target failed, 2 usage or run error. "
+               "`flexdrive COMMAND --help` explains each command.")
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="log progress details and every FMU message")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for c in COMMANDS:
+        p = sub.add_parser(c.name, help=c.help, description=textwrap.fill(c.description, 79),
+                           epilog=f"example:\n  {c.example}",
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        if c.configure is not None:
+            c.configure(p)
+        p.set_defaults(func=c.run)
     return parser
 
 
@@ -59,11 +307,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(exc.code or 0)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    # Without -v the FMUs' own messages are not echoed: a failure's message is part of
+    # the one-line reason, warnings are counted in the run summary.
+    fmu_log = logging.getLogger("harness.fmu")
+    saved = fmu_log.level
+    fmu_log.setLevel(logging.DEBUG if args.verbose else logging.CRITICAL)
     try:
         return args.func(args)
     except FlexDriveError as err:
         print(f"flexdrive {args.command}: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"flexdrive {args.command}: interrupted", file=sys.stderr)
+        return 2
+    finally:
+        fmu_log.setLevel(saved)
 
 
 if __name__ == "__main__":

@@ -612,7 +612,9 @@ class CoSimulation:
                 s.close()
         log.info("ran %d steps of %g s in %.3f s (%.1f us/step)", n_steps, step, wall,
                  1e6 * wall / n_steps)
-        return RunResult(header, n_steps, n_steps, rows, wall, step, start_time)
+        warnings = {u.role: sum(1 for m in u.messages if m.status >= 1) for u in self.units}
+        return RunResult(header, n_steps, n_steps, rows, wall, step, start_time,
+                         {"fmu_warnings": warnings})
 
     def close(self) -> None:
         """Free both instances."""

@@ -118,8 +118,9 @@ def read_trace(path: str | Path) -> dict[str, np.ndarray]:
     """Read a trace CSV (the format above, or any CSV with a header of names and a
     ``time`` column first) into ``{name: float64 array}``, in file order.
 
-    A last line cut short (a writer killed mid-line) is dropped with a warning; any
-    other malformed row raises :class:`RecordingError` naming the line."""
+    A last line without its newline (a writer killed mid-line, possibly mid-number)
+    is dropped with a warning; any other malformed row raises :class:`RecordingError`
+    naming the line."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -136,21 +137,19 @@ def read_trace(path: str | Path) -> dict[str, np.ndarray]:
         dup = sorted({n for n in names if names.count(n) > 1})
         raise RecordingError(f"{p}: duplicate column names {dup}")
     body = lines[1:]
-    complete = text.endswith("\n")
     if body and body[-1] == "":
+        body.pop()
+    elif body:  # no final newline: the writer was cut mid-line (even mid-number)
+        log.warning("%s: dropping the unterminated last line %d", p, len(body) + 1)
         body.pop()
     rows: list[list[float]] = []
     for i, line in enumerate(body, start=2):
         parts = line.split(",")
-        last = i == len(body) + 1
         try:
             if len(parts) != len(names):
                 raise ValueError(f"{len(parts)} fields, header has {len(names)}")
             rows.append([float(x) for x in parts])
         except ValueError as err:
-            if last and not complete:
-                log.warning("%s: dropping the incomplete last line %d", p, i)
-                break
             raise RecordingError(f"{p}, line {i}: {err}") from err
     data = np.array(rows, dtype=float).reshape(len(rows), len(names))
     return {n: data[:, j].copy() for j, n in enumerate(names)}

@@ -13,8 +13,10 @@ from __future__ import annotations
 import atexit
 import functools
 import shutil
+import subprocess
 import sys
 import tempfile
+import zipfile
 from pathlib import Path
 
 SCRIPT = '''
@@ -65,18 +67,24 @@ _TMP: list[Path] = []
 
 @functools.lru_cache(maxsize=None)
 def build_pd_fmu() -> Path:
-    """Build ``HarnessTestPD.fmu`` once per process; returns its path."""
-    from pythonfmu.builder import FmuBuilder
+    """Build ``HarnessTestPD.fmu`` once per process; returns its path.
 
+    The build runs in a subprocess: once a PythonFMU FMU is loaded in this process,
+    ``import pythonfmu`` resolves to the copy bundled in that FMU's resources, which
+    has no binaries, and an in-process build silently produces an FMU without them."""
     tmp = Path(tempfile.mkdtemp(prefix="harness_testfmu_"))
     _TMP.append(tmp)
     script = tmp / "harness_test_pd.py"   # module name unique across FMUs (sys.modules)
     script.write_text(SCRIPT)
-    saved = list(sys.path)
-    try:
-        return Path(FmuBuilder.build_FMU(script, dest=tmp / "HarnessTestPD.fmu"))
-    finally:
-        sys.path[:] = saved
+    proc = subprocess.run([sys.executable, "-m", "pythonfmu", "build", "-f", str(script),
+                           "-d", str(tmp)], capture_output=True, text=True, cwd=tmp)
+    fmu = tmp / "HarnessTestPD.fmu"
+    if proc.returncode != 0 or not fmu.is_file():
+        raise RuntimeError(f"building the test FMU failed: {proc.stdout}{proc.stderr}")
+    with zipfile.ZipFile(fmu) as zf:
+        if not any(n.startswith("binaries/") for n in zf.namelist()):
+            raise RuntimeError("the test FMU has no binaries")
+    return fmu
 
 
 @atexit.register

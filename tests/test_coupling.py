@@ -1,0 +1,206 @@
+"""The co-simulation master (harness.coupling): timing against a plain Python loop
+(the contract's one-step delay), reuse by reset, start values, failures and logging."""
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from harness.coupling import CoSimulation, FmuUnit
+from harness.errors import CoSimulationError, FmuLoadError, HarnessError, StartValueError
+from harness.recording import CsvTraceWriter, MemoryTrace, read_trace
+from harness_testfmu import build_pd_fmu
+from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
+
+ROOT = Path(__file__).resolve().parent.parent
+PLANT = ROOT / "dist" / "FlexibleDrive.fmu"
+H = 1e-3
+
+
+@pytest.fixture(scope="session")
+def fmu_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("fmu_cache")
+
+
+@pytest.fixture(scope="session")
+def pd_fmu() -> Path:
+    """A contract-following motor PD controller FMU (not ours): tests/harness_testfmu.py."""
+    return build_pd_fmu()
+
+
+@pytest.fixture(scope="module")
+def loop(pd_fmu: Path, fmu_cache: Path):
+    with CoSimulation(PLANT, pd_fmu, cache_dir=fmu_cache) as sim:
+        yield sim
+
+
+@pytest.fixture(scope="module")
+def plant_only(fmu_cache: Path):
+    with CoSimulation(PLANT, cache_dir=fmu_cache) as sim:
+        yield sim
+
+
+def run(sim: CoSimulation, duration: float, **kw) -> dict[str, np.ndarray]:
+    mem = MemoryTrace()
+    sim.run(duration, H, sinks=[mem], progress=False, **kw)
+    return mem.arrays()
+
+
+def python_closed_loop(n: int, kp: float, kd: float, ref: float, params: DriveParameters):
+    """INTERFACE.md's plain loop with the same PD: u_next = ctrl(y_k); y = plant.step(u_prev)."""
+    plant = FlexibleDriveModel(params)
+    y = plant.outputs
+    theta_hat, u_prev = 0.0, 0.0
+    rows = [(0.0, y.theta_m, y.theta[2], u_prev)]
+    for k in range(n):
+        theta_hat += y.omega_m * H
+        u_next = kp * (ref - theta_hat) - kd * y.omega_m
+        y = plant.step(u_prev, 0.0, H)
+        u_prev = u_next
+        rows.append(((k + 1) * H, y.theta_m, y.theta[2], u_prev))
+    return np.array(rows)
+
+
+def test_closed_loop_timing_equals_the_contract_loop(loop: CoSimulation) -> None:
+    # The realistic sensors make the feedback depend on every sample's timing.
+    plant = {"encoder_cpr": 8000, "current_noise": 2e-3, "tau_coulomb": 2e-4, "seed": 5}
+    gains = {"kp": 0.5, "kd": 0.05, "theta_ref": 1.0}
+    tr = run(loop, 2.0, plant_start=plant, controller_start=gains,
+             record=["plant.theta_m", "plant.theta[3]", "controller.i_ref"])
+    exp = python_closed_loop(2000, 0.5, 0.05, 1.0, DriveParameters(
+        encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=5))
+    # time from the step counter, exactly
+    assert np.array_equal(tr["time"], np.arange(2001) * H)
+    assert np.array_equal(tr["plant.theta_m"], exp[:, 1])
+    assert np.array_equal(tr["plant.theta[3]"], exp[:, 2])
+    # the row of t_k shows the command applied over [t_k, t_{k+1}]
+    assert np.array_equal(tr["controller.i_ref"], exp[:, 3])
+    assert tr["controller.i_ref"][0] == 0.0 and tr["plant.theta_m"][1] == 0.0
+    assert 0.3 < tr["plant.theta_m"][-1] < 1.5   # and the PD does move the drive to 1 rad
+
+
+def test_plant_alone_with_external_inputs(plant_only: CoSimulation) -> None:
+    def i_ref(t: float) -> float:
+        return 0.05 * math.sin(3.0 * t) + 0.01
+
+    def tau(t: float) -> float:
+        return 1e-3 if t >= 0.3 else 0.0
+
+    tr = run(plant_only, 0.6, inputs={"i_ref": i_ref, "plant.tau_ext": tau},
+             record=["plant.theta[3]", "plant.tau_ext", "plant.i_ref"])
+    m = FlexibleDriveModel(DriveParameters())
+    th = [0.0] + [m.step(i_ref(k * H), tau(k * H), H).theta[2] for k in range(600)]
+    assert np.array_equal(tr["plant.theta[3]"], np.array(th))
+    # recorded inputs: the value held over [t_k, t_{k+1}]
+    assert np.array_equal(tr["plant.i_ref"], [i_ref(k * H) for k in range(601)])
+    assert tr["plant.tau_ext"][299] == 0.0 and tr["plant.tau_ext"][300] == 1e-3
+
+
+def test_default_signals_are_every_output_prefixed(loop: CoSimulation) -> None:
+    names = loop.default_signals()
+    assert names[:2] == ["plant.i_a", "plant.omega_m"]
+    assert "plant.theta[3]" in names and "plant.encoder_count" in names
+    assert names[-2:] == ["controller.i_ref", "controller.theta_hat_m"]
+
+
+def test_reset_and_rerun_equals_a_fresh_run(loop: CoSimulation, pd_fmu: Path, fmu_cache: Path) -> None:
+    other = run(loop, 0.5, plant_start={"k": 0.12, "current_noise": 1e-3, "seed": 9},
+                controller_start={"kp": 1.0})
+    again = run(loop, 0.5, plant_start={"current_noise": 1e-3, "seed": 2})  # the rest: defaults
+    with CoSimulation(PLANT, pd_fmu, cache_dir=fmu_cache) as fresh:
+        first = run(fresh, 0.5, plant_start={"current_noise": 1e-3, "seed": 2})
+    assert set(first) == set(again)
+    for name in first:
+        assert np.array_equal(first[name], again[name]), name
+    assert not np.array_equal(other["plant.theta[1]"], first["plant.theta[1]"])
+
+
+def test_start_values_by_name(plant_only: CoSimulation) -> None:
+    with pytest.raises(StartValueError, match=r"'kk'.*near names: k"):
+        plant_only.run(0.01, plant_start={"kk": 0.1}, progress=False)
+    with pytest.raises(StartValueError, match="encoder_cpr is an Integer"):
+        plant_only.run(0.01, plant_start={"encoder_cpr": 10.5}, progress=False)
+    with pytest.raises(StartValueError, match="theta_m"):   # an output cannot be set
+        plant_only.run(0.01, plant_start={"theta_m": 1.0}, progress=False)
+    with pytest.raises(StartValueError, match="no controller"):
+        plant_only.run(0.01, record=["controller.i_ref"], progress=False)
+    with pytest.raises(HarnessError, match="whole number of steps"):
+        plant_only.run(0.0105, progress=False)
+    # Integer given as an integral float is fine; the instance still works afterwards
+    tr = run(plant_only, 0.01, plant_start={"encoder_cpr": 8000.0}, record=["plant.omega_m"])
+    assert len(tr["time"]) == 11
+
+
+def test_closed_loop_refuses_an_input_on_the_command(loop: CoSimulation) -> None:
+    with pytest.raises(HarnessError, match="driven by the controller"):
+        loop.run(0.01, inputs={"i_ref": lambda t: 0.0}, progress=False)
+
+
+def test_pair_not_following_the_contract(fmu_cache: Path) -> None:
+    with pytest.raises(FmuLoadError, match="controller input i_a"):
+        CoSimulation(PLANT, PLANT, cache_dir=fmu_cache)
+
+
+def test_controller_failure_names_fmu_step_time_message(loop: CoSimulation, tmp_path: Path,
+                                                        caplog: pytest.LogCaptureFixture) -> None:
+    csv_path = tmp_path / "fail.csv"
+    mem = MemoryTrace()
+    with caplog.at_level(logging.ERROR, logger="harness.fmu"):
+        with pytest.raises(CoSimulationError) as info:
+            loop.run(1.0, controller_start={"fail_time": 0.3}, progress=False,
+                     sinks=[mem, CsvTraceWriter(csv_path, flush_every=7)])
+    err = info.value
+    assert (err.role, err.step, err.time, err.status) == ("controller", 300, 0.3, 2)
+    assert "refusing the step at t = 0.3" in err.fmu_message
+    assert "step 300" in str(err) and "t = 0.3 s" in str(err) and "refusing" in str(err)
+    # the FMU's message went to Python logging too
+    assert any(r.name == "harness.fmu.controller" and "refusing" in r.getMessage()
+               for r in caplog.records)
+    # everything before the failing step is kept: rows t_0 .. t_300
+    part = read_trace(csv_path)
+    assert len(part["time"]) == 301 and part["time"][-1] == 0.3
+    assert len(mem.rows) == 301
+    # the broken instance is replaced on the next run
+    tr = run(loop, 0.05)
+    assert len(tr["time"]) == 51
+
+
+def test_nan_command_makes_the_plant_fail_with_its_message(loop: CoSimulation) -> None:
+    mem = MemoryTrace()
+    with pytest.raises(CoSimulationError) as info:
+        loop.run(1.0, controller_start={"nan_time": 0.2}, sinks=[mem], progress=False)
+    err = info.value
+    # computed at t = 0.2, applied over [0.201, 0.202]: the plant refuses at step 201
+    assert (err.role, err.step) == ("plant", 201)
+    assert err.time == pytest.approx(0.201, abs=1e-15)
+    assert "invalid input i_ref = nan" in err.fmu_message
+    assert math.isnan(mem.arrays()["controller.i_ref"][-1])
+    assert len(mem.rows) == 202
+
+
+def test_messages_are_routed_to_the_right_fmu(loop: CoSimulation) -> None:
+    # PythonFMU 0.7 hands every message to the callback registered last; the master
+    # routes by instance name, so the plant's message is the plant's.
+    with pytest.raises(CoSimulationError):
+        loop.run(1.0, controller_start={"nan_time": 0.01}, progress=False)
+    assert loop.plant.messages and all(m.role == "plant" for m in loop.plant.messages)
+    assert all("HarnessTestPD" in m.text for m in loop.controller.messages) or not loop.controller.messages
+
+
+def test_extraction_is_cached_by_content(fmu_cache: Path) -> None:
+    a = FmuUnit(PLANT, "plant", fmu_cache)
+    b = FmuUnit(PLANT, "plant", fmu_cache)
+    assert a.unzipdir == b.unzipdir and (a.unzipdir / "modelDescription.xml").is_file()
+
+
+def test_overhead_figure(plant_only: CoSimulation, loop: CoSimulation) -> None:
+    """Prints the master's cost per step (not a timed assertion)."""
+    r1 = plant_only.run(1.0, inputs={"i_ref": lambda t: 0.01}, record=["plant.theta_m"],
+                        progress=False)
+    r2 = loop.run(1.0, record=["plant.theta_m"], progress=False)
+    r3 = loop.run(1.0, sinks=[MemoryTrace()], progress=False)
+    print(f"\nplant alone: {r1.us_per_step:.1f} us/step; plant+PD: {r2.us_per_step:.1f} us/step; "
+          f"plant+PD recording all {len(r3.names) - 1} outputs in memory: {r3.us_per_step:.1f} us/step")
