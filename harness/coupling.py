@@ -302,11 +302,14 @@ class FmuUnit:
             raise StartValueError(f"{self.role}.{name}: cannot use {value!r}: {err}") from err
 
     def last_message(self) -> str:
-        """The FMU's last message of warning status or worse, else its last message."""
-        for m in reversed(self.messages):
-            if m.status >= 1:
-                return m.text
-        return self.messages[-1].text if self.messages else ""
+        """What the FMU said about its failure, on one line: its last (up to 3) messages
+        of discard status or worse since the run started, joined by `` | ``; else its
+        last warning; else its last message; "" if it said nothing."""
+        bad = [m.text for m in self.messages if m.status >= 2][-3:]
+        if not bad:
+            warn = [m.text for m in self.messages if m.status == 1]
+            bad = warn[-1:] or [m.text for m in self.messages][-1:]
+        return " | ".join(" ".join(t.split()) for t in bad)
 
     def mark_broken(self) -> None:
         """After a failed call: the next :meth:`start` frees and re-instantiates."""
@@ -523,45 +526,49 @@ class CoSimulation:
                                    "external input in a closed-loop run")
         if self.controller is None and controller_start:
             raise StartValueError("controller start values given, but this run has no controller")
-        stop = start_time + n_steps * step
-        for u, sv in ((self.plant, plant_start), (self.controller, controller_start)):
-            if u is not None:
-                u.start(sv, start_time, stop)
-
-        # Pre-bound FMI calls (the loop below is the hot path).
-        p_step = self.plant.stepper()
-        ext_names = list(ext)
-        ext_funcs = [ext[n] for n in ext_names]
-        if self.controller is not None:
-            c_step = self.controller.stepper()
-            read_y = self.plant.reader([s for s, _ in MEASUREMENTS])
-            read_u = self.controller.reader([COMMAND[0]])
-            set_p = self.plant.real_writer([COMMAND[1]] + ext_names)
-            set_c = self.controller.real_writer([d for _, d in MEASUREMENTS])
-        else:
-            set_p = self.plant.real_writer(ext_names) if ext_names else None
-        rec_p = self.plant.reader([v for _, v in per_role["plant"]]) if per_role["plant"] else None
-        rec_c = (self.controller.reader([v for _, v in per_role["controller"]])
-                 if per_role["controller"] else None)
-        # Row layout: time, then the recorded names in the order asked.
-        order = [pos for pos, _ in per_role["plant"]] + [pos for pos, _ in per_role["controller"]]
-        identity = order == list(range(len(names)))
-        inverse = [0] * len(names)
-        for i, pos in enumerate(order):
-            inverse[pos] = i
-
         header = ["time"] + names
-        for s in sinks:
+        for s in sinks:          # begun first: a failed start leaves a header-only file
             s.begin(header)
+        try:
+            stop = start_time + n_steps * step
+            for u, sv in ((self.plant, plant_start), (self.controller, controller_start)):
+                if u is not None:
+                    u.start(sv, start_time, stop)
+
+            # Pre-bound FMI calls (the loop below is the hot path).
+            p_step = self.plant.stepper()
+            ext_names = list(ext)
+            ext_funcs = [ext[n] for n in ext_names]
+            if self.controller is not None:
+                c_step = self.controller.stepper()
+                read_y = self.plant.reader([s for s, _ in MEASUREMENTS])
+                read_u = self.controller.reader([COMMAND[0]])
+                set_p = self.plant.real_writer([COMMAND[1]] + ext_names)
+                set_c = self.controller.real_writer([d for _, d in MEASUREMENTS])
+            else:
+                set_p = self.plant.real_writer(ext_names) if ext_names else None
+            rec_p = self.plant.reader([v for _, v in per_role["plant"]]) if per_role["plant"] else None
+            rec_c = (self.controller.reader([v for _, v in per_role["controller"]])
+                     if per_role["controller"] else None)
+            # Row layout: time, then the recorded names in the order asked.
+            order = [pos for pos, _ in per_role["plant"]] + [pos for pos, _ in per_role["controller"]]
+            identity = order == list(range(len(names)))
+            inverse = [0] * len(names)
+            for i, pos in enumerate(order):
+                inverse[pos] = i
+        except BaseException:
+            for s in sinks:
+                s.close()
+            raise
         bar = None
-        if progress:
-            from tqdm import tqdm
-            bar = tqdm(total=n_steps, delay=1.5, unit="step", leave=False, dynamic_ncols=True,
-                       desc=f"{self.plant.md.modelName}" + (f"+{self.controller.md.modelName}"
-                                                            if self.controller else ""))
         role, k, t, rows = "plant", 0, start_time, 0
         wall0 = _time.perf_counter()
         try:
+            if progress:  # shown only once the run has taken 1.5 s
+                from tqdm import tqdm
+                bar = tqdm(total=n_steps, delay=1.5, unit="step", leave=False, dynamic_ncols=True,
+                           desc=f"{self.plant.md.modelName}" + (
+                               f"+{self.controller.md.modelName}" if self.controller else ""))
             for k in range(n_steps + 1):
                 t = start_time + k * step
                 # 1-2: exchange at t_k (Jacobi: both read before either steps)

@@ -204,3 +204,15 @@ def test_overhead_figure(plant_only: CoSimulation, loop: CoSimulation) -> None:
     r3 = loop.run(1.0, sinks=[MemoryTrace()], progress=False)
     print(f"\nplant alone: {r1.us_per_step:.1f} us/step; plant+PD: {r2.us_per_step:.1f} us/step; "
           f"plant+PD recording all {len(r3.names) - 1} outputs in memory: {r3.us_per_step:.1f} us/step")
+
+
+def test_failed_initialisation_is_reported_and_recovered(plant_only: CoSimulation, tmp_path: Path) -> None:
+    csv_path = tmp_path / "init.csv"
+    with pytest.raises(CoSimulationError) as info:
+        plant_only.run(0.1, plant_start={"k": -1.0}, progress=False,
+                       sinks=[CsvTraceWriter(csv_path)], record=["plant.theta_m"])
+    err = info.value
+    assert err.step is None and err.role == "plant" and "during initialisation" in str(err)
+    assert "invalid parameter k = -1.0" in err.fmu_message and "\n" not in str(err)
+    assert csv_path.read_text() == '"time","plant.theta_m"\n'   # header only, no stale rows
+    assert len(run(plant_only, 0.1, record=["plant.theta_m"])["time"]) == 101
