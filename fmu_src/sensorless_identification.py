@@ -511,31 +511,43 @@ class ChainExperiment:
         Th = np.concatenate(Th_list)
         wl = np.concatenate([lw] * len(self.windows))
         fit_scale = self.excitation == "multisine"
-        k0 = cfg.k_hat_start if cfg.k_hat_start > 0 else 0.1
+        # The fit is T = c Z(jw; k, B) Theta, c = 1/s (computed per true torque), so
+        # that no parameter value makes the residual vanish trivially (s -> 0, k -> 0).
+        # Start value without k_hat_start (that is mode 2's input): a log grid over k
+        # with B = 0 and c solved linearly.
+        best = (math.inf, 1.0)
+        for k_try in np.logspace(-3, 3, 121):
+            ZT = driving_point_impedance(wl, cfg.J_m_nom, cfg.J, k_try, 0.0, act.b_visc) * Th
+            c_try = float(np.real(np.vdot(ZT, T)) / np.real(np.vdot(ZT, ZT))) if fit_scale else 1.0
+            cost = float(np.sum(np.abs(T - c_try * ZT) ** 2))
+            if cost < best[0]:
+                best = (cost, float(k_try))
+        k0 = best[1]
         scale_T = float(np.max(np.abs(T)))
 
         def model(p: np.ndarray) -> np.ndarray:
             k, B = p[0] * k0, p[1] * 1e-5
-            s = p[2] if fit_scale else 1.0
+            c = p[2] if fit_scale else 1.0
             Z = driving_point_impedance(wl, cfg.J_m_nom, cfg.J, k, B, act.b_visc)
-            r = (s * T - Z * Th) / scale_T
+            r = (T - c * Z * Th) / scale_T
             return np.concatenate([r.real, r.imag])
 
-        p0 = np.array([1.0, 0.5, 1.0]) if fit_scale else np.array([1.0, 0.5])
-        # Start from the rigid+first-order estimate is not needed: the problem is mild.
+        p0 = np.array([1.0, 0.0, 1.0]) if fit_scale else np.array([1.0, 0.0])
         sol = least_squares(model, p0, method="lm", x_scale="jac")
         Jac = sol.jac
         dof = max(1, Jac.shape[0] - Jac.shape[1])
         s2 = float(np.sum(sol.fun ** 2)) / dof
         cov = s2 * np.linalg.pinv(Jac.T @ Jac)
         ci = student_t.ppf(0.975, dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
-        x = sol.x.copy()
-        units = np.array([k0, 1e-5, 1.0])[: len(x)]
         rms = math.sqrt(float(np.mean(sol.fun ** 2))) * scale_T
-        if not fit_scale:
-            x, ci = np.append(x, 1.0), np.append(ci, 0.0)
-            units = np.array([k0, 1e-5, 1.0])
-        return x * units, ci * units, rms
+        k, B = sol.x[0] * k0, sol.x[1] * 1e-5
+        k_ci, B_ci = ci[0] * k0, ci[1] * 1e-5
+        if fit_scale:
+            c, c_ci = float(sol.x[2]), float(ci[2])
+            s_hat, s_ci = 1.0 / c, c_ci / (c * c)
+        else:
+            s_hat, s_ci = 1.0, 0.0
+        return np.array([k, B, s_hat]), np.array([k_ci, B_ci, s_ci]), rms
 
     def _paper_regression(self) -> tuple[np.ndarray, np.ndarray]:
         """Eq. (10)-(15): ``tau_ref_hat = k xi + B eta`` with ``c1 t + c2`` per analysis
@@ -596,6 +608,17 @@ class ChainExperiment:
             k_ci, B_ci, s_ci = (float(math.hypot(c, d)) for c, d in
                                 zip((k_ci, B_ci, s_ci), spread))
         (kp, Bp), (kp_ci, Bp_ci) = self._paper_regression()
+        if len(self.windows) == 2:  # replicate spread, as for the impedance fit
+            wins = self.windows
+            per = []
+            for wsel in ([wins[0]], [wins[1]]):
+                self.windows = wsel
+                try:
+                    per.append(self._paper_regression()[0])
+                finally:
+                    self.windows = wins
+            spread = 1.96 * np.abs(per[0] - per[1]) / 2.0
+            kp_ci, Bp_ci = float(math.hypot(kp_ci, spread[0])), float(math.hypot(Bp_ci, spread[1]))
         g = stiffness_gamma(self.cfg.J)
         return ChainEstimate(
             k_hat=float(k), k_ci=float(k_ci), B_hat=float(B), B_ci=float(B_ci),
