@@ -391,7 +391,7 @@ class ChainExperiment:
         drift: drift speed as a multiple of the excitation's peak speed (> 1: no reversal).
         t_ramp, t_settle: ramp and settling times (s) before each analysis period (the
             closed loop's transients leak into the lines: 1.5 s gave 0.3 % bias on k,
-            3 s below 0.1 % on the paper's rig).
+            2 s below 0.1 % over the test plants; a shorter ramp excites more).
         t_final: rest at the end (s).
         theta_m0: the motor's count angle at the start (rad), e.g. where experiment 1
             ended; the reference is absolute, so the run ends at angle 0.
@@ -400,7 +400,7 @@ class ChainExperiment:
     def __init__(self, cfg: ControllerConfig, actuator: ActuatorEstimate,
                  excitation: str = "multisine", n_lines: int = 5, amplitude: float = 0.3,
                  sine_amplitude: float = 2.0,
-                 drift: float = 1.25, t_ramp: float = 1.5, t_settle: float = 3.0,
+                 drift: float = 1.25, t_ramp: float = 1.5, t_settle: float = 2.0,
                  t_final: float = 1.0, theta_m0: float = 0.0) -> None:
         cfg.validate()
         if excitation not in ("multisine", "sine"):

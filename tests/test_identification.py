@@ -165,3 +165,30 @@ def test_results_round_trip() -> None:
     _, _, _, act, _, _, ch, _ = identified("realistic")
     assert ActuatorEstimate.from_dict(json.loads(json.dumps(act.to_dict()))) == act
     assert ChainEstimate.from_dict(json.loads(json.dumps(ch.to_dict()))) == ch
+
+
+@pytest.mark.parametrize("f_init", [1.0, 4.0])
+def test_online_rigid_motion_estimate_fig5(f_init: float) -> None:
+    """Eq. (10) with c1 = c2 = 0 follows every load (lagged by the DOB's filter) at
+    1 rad/s within 3 % of the sine's amplitude; at 4 rad/s the chain flexes and it does
+    not (paper Fig. 5).  Exact actuator data, ideal plant: only the rigid assumption
+    is tested."""
+    from fmu_src.sensorless_dob import FirstOrderLag
+
+    p = DriveParameters()
+    cfg = ControllerConfig(f_init=f_init)
+    act = ActuatorEstimate(k_t=p.k_t, i_coulomb=0.0, i_visc=0.0, tau_coulomb=0.0, b_visc=0.0)
+    exp = ChainExperiment(cfg, act, excitation="sine", t_settle=0.0, sine_amplitude=2.0)
+    plant = FlexibleDriveModel(p)
+    lags = [FirstOrderLag(cfg.g_dist, H) for _ in p.J]
+    u_prev, y, err = 0.0, plant.outputs, 0.0
+    for _ in range(8000):
+        u = exp.step(y.i_a, y.omega_m)
+        for lag, th in zip(lags, y.theta):
+            err = max(err, abs(exp.theta_hat_rigid - lag.step(float(th))))
+        y = plant.step(u_prev, 0.0, H)
+        u_prev = u
+    if f_init == 1.0:
+        assert err < 0.03 * 2.0
+    else:
+        assert err > 0.1 * 2.0
