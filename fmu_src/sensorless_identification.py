@@ -390,8 +390,9 @@ class ChainExperiment:
         sine_amplitude: motor-angle amplitude of the single sine (rad).
         drift: drift speed as a multiple of the excitation's peak speed (> 1: no reversal).
         t_ramp, t_settle: ramp and settling times (s) before each analysis period (the
-            closed loop's transients leak into the lines: 1.5 s gave 0.3 % bias on k,
-            2 s below 0.1 % over the test plants; a shorter ramp excites more).
+            closed loop's transients leak into the lines: 1.5 s gave 0.3 % bias on k;
+            2 s kept k within 0.1 % on the test plants but widened the interval to
+            0.6 % on the heavier J3 = 1.2e-3 chain; 3 s keeps it below 0.5 %).
         t_final: rest at the end (s).
         theta_m0: the motor's count angle at the start (rad), e.g. where experiment 1
             ended; the reference is absolute, so the run ends at angle 0.
@@ -400,7 +401,7 @@ class ChainExperiment:
     def __init__(self, cfg: ControllerConfig, actuator: ActuatorEstimate,
                  excitation: str = "multisine", n_lines: int = 5, amplitude: float = 0.3,
                  sine_amplitude: float = 2.0,
-                 drift: float = 1.25, t_ramp: float = 1.5, t_settle: float = 2.0,
+                 drift: float = 1.25, t_ramp: float = 1.5, t_settle: float = 3.0,
                  t_final: float = 1.0, theta_m0: float = 0.0) -> None:
         cfg.validate()
         if excitation not in ("multisine", "sine"):
