@@ -39,7 +39,7 @@ import numpy as np
 from numpy.polynomial import Polynomial
 from scipy.linalg import solve_discrete_are
 
-from flexdrive_common.chain import chain_state_space, zoh
+from flexdrive_common.chain import chain_matrices, chain_state_space, zoh
 from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
 from fmu_src.sensorless_config import ControllerConfig
 from fmu_src.sensorless_kalman import ChainEstimates
@@ -201,6 +201,8 @@ class LqrWeights:
         w_vel: controlled load's velocity error (s^2/rad^2), scaled by cfg.kd.
         w_int: integral of the controlled load's error (1/(rad s)^2), scaled by cfg.ki.
         w_motor_vel: motor velocity (collocated damping), s^2/rad^2.
+        r_du: weight of the feedback command's change per step (relative to 1 for the
+            command itself): rolls the compensator off against the count noise.
     """
 
     w_energy: float = 2e5
@@ -208,6 +210,7 @@ class LqrWeights:
     w_vel: float = 0.0
     w_int: float = 1e5
     w_motor_vel: float = 0.0
+    r_du: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -223,6 +226,9 @@ class ControlOptions:
         band: accepted final error of the motor count's centre (rad); None = 0.6 q
             (then the true angle is within 1.1 q of the set-point).
         settle_time: time after the reference arrives before the dead band may hold.
+        dither: amplitude (A) of a current dither alternating in sign every sample
+            (Nyquist, 500 Hz at 1 ms) that keeps the motor slipping through Coulomb
+            friction; None = 3 tau_coulomb / k_t of the identified model.
     """
 
     weights: LqrWeights = LqrWeights()
@@ -231,6 +237,8 @@ class ControlOptions:
     encoder_cpr: int = 8000
     band: float | None = None
     settle_time: float = 0.3
+    dither: float | None = 0.0
+    friction_from_estimate: bool = False
 
 
 class EstimationController:
@@ -266,6 +274,10 @@ class EstimationController:
         self.holding = False
         self.u_hold = 0.0
         self.u_last = 0.0
+        self.u_fb_last = 0.0
+        self.k = 0
+        d = self.opt.dither
+        self.dither = 3.0 * model.tau_coulomb / model.k_t if d is None else float(d)
 
     # ------------------------------------------------------------------ design
     def _lqr(self) -> tuple[np.ndarray, float]:
@@ -273,24 +285,32 @@ class EstimationController:
         A, G = chain_state_space(mod.J_m, mod.J, mod.k, mod.B, mod.b_visc)
         Phi, Gam = zoh(A, G[:, :1] * mod.k_t, self.h)
         m, nc = self.m, 2 * self.m
-        Pa = np.eye(nc + 1)
+        # z = [x, xi, u_fb_prev]: xi+ = xi + h (theta_j - ref); u_fb_prev+ = u_fb.
+        nz = nc + 2
+        Pa = np.eye(nz)
         Pa[:nc, :nc] = Phi
-        Pa[nc, self.j] = self.h  # xi+ = xi + h (theta_j - ref)
-        Ga = np.zeros((nc + 1, 1))
+        Pa[nc, self.j] = self.h
+        Pa[nc + 1, nc + 1] = 0.0
+        Ga = np.zeros((nz, 1))
         Ga[:nc] = Gam
-        from flexdrive_common.chain import chain_matrices
+        Ga[nc + 1, 0] = 1.0
         M, _, Kmat = chain_matrices(mod.J_m, mod.J, mod.k, mod.B)
-        Q = np.zeros((nc + 1, nc + 1))
+        Q = np.zeros((nz, nz))
         Q[:m, :m] = w.w_energy * Kmat
         Q[m:nc, m:nc] = w.w_energy * M
         Q[self.j, self.j] += w.w_pos * cfg.kp
         Q[m + self.j, m + self.j] += w.w_vel * cfg.kd
         Q[m, m] += w.w_motor_vel
         Q[nc, nc] = w.w_int * cfg.ki
-        R = np.array([[1.0]])
-        P = solve_discrete_are(Pa, Ga, Q, R)
-        K = np.linalg.solve(R + Ga.T @ P @ Ga, Ga.T @ P @ Pa).ravel()
+        # r_du (u - u_prev)^2 = r_du u^2 - 2 r_du u_prev u + r_du u_prev^2
+        Q[nc + 1, nc + 1] += w.r_du
+        R = np.array([[1.0 + w.r_du]])
+        N = np.zeros((nz, 1))
+        N[nc + 1, 0] = -w.r_du
+        P = solve_discrete_are(Pa, Ga, Q, R, s=N)
+        K = np.linalg.solve(R + Ga.T @ P @ Ga, Ga.T @ P @ Pa + N.T).ravel()
         self.closed_loop_eigs = np.linalg.eigvals(Pa - Ga @ K[None, :])
+        self.Ku = float(K[nc + 1])
         return K[:nc].copy(), float(K[nc])
 
     # ------------------------------------------------------------------ reference
@@ -327,6 +347,8 @@ class EstimationController:
         x_ref1, _ = self.reference(t1)
         _, tau_ff = self.reference(t1 + 0.5 * h)  # torque held over [t1, t1 + h]
         omega_ref_m = float(self.reference(t1 + 0.5 * h)[0][self.m])
+        if self.opt.friction_from_estimate and not self._moving(t):
+            omega_ref_m = float(est.x_next[self.m])
         self.tau_fric = self.friction_torque(omega_ref_m)
         e = float(est.theta[self.j] - x_ref0[self.j])
         moving = self._moving(t)
@@ -337,20 +359,26 @@ class EstimationController:
                 if not self.holding:
                     self.holding = True
                     self.u_hold = self.u_last
+                self.k = 0  # the dither restarts centred after a hold
                 return self.u_hold
             self.holding = False
         d_m, tau_ext = est.d_motor, est.tau_ext
         dx = est.x_next - x_ref1
         xi_new = self.xi + h * e
-        u = ((tau_ff + self.tau_fric - d_m - tau_ext) / mod.k_t
-             - float(self.K @ dx) - self.Ki * xi_new)
+        u_fb = -float(self.K @ dx) - self.Ki * xi_new - self.Ku * self.u_fb_last
+        u = (tau_ff + self.tau_fric - d_m - tau_ext) / mod.k_t + u_fb
         i_max = self.cfg.i_max
         u_sat = min(max(u, -i_max), i_max)
         # Anti-windup: integrate only when not saturated (or when it unwinds).
         if u == u_sat or (u > i_max and e < 0) or (u < -i_max and e > 0):
             self.xi = xi_new
+        self.u_fb_last = u_fb + (u_sat - u)
         self.u_last = u_sat
-        return u_sat
+        # Dither (not fed back, but part of the command the observer is given).
+        sgn = 1.0 if self.k % 2 == 0 else -1.0
+        dith = self.dither * sgn * (0.5 if self.k == 0 else 1.0)
+        self.k += 1
+        return min(max(u_sat + dith, -i_max), i_max)
 
     def _t_end(self) -> float:
         tr = self.traj
@@ -371,7 +399,7 @@ class EstimationController:
     # ------------------------------------------------------------------ state
     def get_state(self) -> dict[str, Any]:
         st: dict[str, Any] = {"xi": self.xi, "started": self.started, "holding": self.holding,
-                              "u_hold": self.u_hold, "u_last": self.u_last,
+                              "u_hold": self.u_hold, "u_last": self.u_last, "u_fb_last": self.u_fb_last, "k": self.k,
                               "tau_fric": getattr(self, "tau_fric", 0.0)}
         if isinstance(self.traj, SmoothMove):
             st["traj"] = self.traj.to_dict()
@@ -383,6 +411,8 @@ class EstimationController:
         self.holding = bool(state["holding"])
         self.u_hold = float(state["u_hold"])
         self.u_last = float(state["u_last"])
+        self.u_fb_last = float(state["u_fb_last"])
+        self.k = int(state["k"])
         self.tau_fric = float(state["tau_fric"])
         if "traj" in state:
             self.traj = SmoothMove(**state["traj"])

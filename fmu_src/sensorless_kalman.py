@@ -48,6 +48,12 @@ class KalmanTuning:
         w_load: white torque noise on every load (N m / sqrt(Hz)): model errors.
         w_dm: random-walk intensity of the motor disturbance (N m/s / sqrt(Hz)).
         w_ext: random-walk intensity of the external torque (N m/s / sqrt(Hz)).
+        t_leak: correlation time (s) of both disturbances (first-order Gauss-Markov).
+            A static torque held by the motor cannot be split between the motor side
+            and the last load from the motor angle (a constant d_m = -tau_ext only
+            squeezes the chain): only transients separate them. A long but finite
+            correlation time keeps the Riccati equation well posed and the split set
+            by the transients for the duration of a run.
     """
 
     encoder_cpr: int = 8000
@@ -55,13 +61,15 @@ class KalmanTuning:
     w_motor: float = 1e-2
     w_load: float = 1e-4
     w_dm: float = 2e-2
-    w_ext: float = 2e-3
+    w_ext: float = 2e-2
+    t_leak: float = 100.0
 
     def validate(self) -> None:
         """Raise :class:`ParameterError` naming the first invalid value."""
         if int(self.encoder_cpr) != self.encoder_cpr or self.encoder_cpr < 0:
             raise ParameterError("encoder_cpr", self.encoder_cpr, "must be an integer >= 0")
         require_positive("sigma_angle", self.sigma_angle)
+        require_positive("t_leak", self.t_leak)
         for name in ("w_motor", "w_load", "w_dm", "w_ext"):
             require_non_negative(name, getattr(self, name))
 
@@ -145,6 +153,7 @@ class KalmanChainObserver:
         Aa[:nc, :nc] = A
         Aa[:nc, nc] = G[:, 0]
         Aa[:nc, nc + 1] = G[:, 1]
+        Aa[nc, nc] = Aa[nc + 1, nc + 1] = -1.0 / self.tuning.t_leak
         # Inputs: u = [current (A), known motor torque (N m)]; process noise: torque on
         # each body, then the two disturbance derivatives.
         Ga = np.zeros((nx, 2 + self.m + 2))
