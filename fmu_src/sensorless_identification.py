@@ -42,6 +42,7 @@ from typing import Any, Sequence
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.signal import lfilter
 from scipy.stats import t as student_t
 
 from flexdrive_common.chain import chain_matrices
@@ -157,11 +158,10 @@ def driving_point_impedance(w: np.ndarray, J_m: float, J: Sequence[float], k: fl
     motor coordinate.  With ``J_m = b_visc = 0`` it is the load chain's
     ``tau_ref / theta_m``."""
     M, D, K = chain_matrices(J_m, J, k, B, b_visc)
-    out = np.empty(len(w), dtype=complex)
-    for idx, wi in enumerate(np.asarray(w, dtype=float)):
-        Z = -wi * wi * M + 1j * wi * D + K
-        out[idx] = Z[0, 0] - Z[0, 1:] @ np.linalg.solve(Z[1:, 1:], Z[1:, 0])
-    return out
+    w = np.asarray(w, dtype=float)[:, None, None]
+    Z = -w * w * M + 1j * w * D + K  # (nw, n+1, n+1)
+    x = np.linalg.solve(Z[:, 1:, 1:], Z[:, 1:, :1])[..., 0]
+    return Z[:, 0, 0] - np.einsum("fi,fi->f", Z[:, 0, 1:], x)
 
 
 def _ramp(tau: float, T: float) -> tuple[float, float, float]:
@@ -494,8 +494,11 @@ class ChainExperiment:
         E = np.exp(-1j * np.outer(self.lines_w, kk * self.h))
         return E @ x[a:b]
 
-    def _impedance_fit(self) -> tuple[np.ndarray, np.ndarray, float]:
-        """Fit ``s k_t I = Z(jw; k, B) Theta`` at the lines; returns (x, ci, rms)."""
+    def _impedance_fit(self, k_start: float | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, float]:
+        """Fit ``k_t I = c Z(jw; k, B) Theta`` (``c = 1/s``) at the lines over
+        ``self.windows``; returns ``([k, B, s], 95 % half-widths, rms residual)``.
+        ``k_start``: start value (else a grid search)."""
         i = np.asarray(self.i_a)
         w = np.asarray(self.omega_m)
         h, cfg, act = self.h, self.cfg, self.act
@@ -506,8 +509,12 @@ class ChainExperiment:
         zoh = np.exp(1j * lw * h / 2)
         T_list, Th_list = [], []
         for a, b in self.windows:
-            T_list.append(act.k_t * self._spectra(i, a, b) * zoh)
-            Th_list.append(self._spectra(w, a, b) * h / (1.0 - np.exp(-1j * lw * h)))
+            key = (a, b)
+            if key not in self._spec_cache:
+                self._spec_cache[key] = (self._spectra(i, a, b), self._spectra(w, a, b))
+            Si, Sw = self._spec_cache[key]
+            T_list.append(act.k_t * Si * zoh)
+            Th_list.append(Sw * h / (1.0 - np.exp(-1j * lw * h)))
         T = np.concatenate(T_list)
         Th = np.concatenate(Th_list)
         wl = np.concatenate([lw] * len(self.windows))
@@ -516,8 +523,8 @@ class ChainExperiment:
         # that no parameter value makes the residual vanish trivially (s -> 0, k -> 0).
         # Start value without k_hat_start (that is mode 2's input): a log grid over k
         # with B = 0 and c solved linearly.
-        best = (math.inf, 1.0)
-        for k_try in np.logspace(-3, 3, 121):
+        best = (math.inf, 1.0 if k_start is None else float(k_start))
+        for k_try in (np.logspace(-3, 3, 121) if k_start is None else ()):
             ZT = driving_point_impedance(wl, cfg.J_m_nom, cfg.J, k_try, 0.0, act.b_visc) * Th
             c_try = float(np.real(np.vdot(ZT, T)) / np.real(np.vdot(ZT, ZT))) if fit_scale else 1.0
             cost = float(np.sum(np.abs(T - c_try * ZT) ** 2))
@@ -563,7 +570,6 @@ class ChainExperiment:
         S = self.S_total
         theta_m = self.theta_m0 + np.cumsum(w) * h  # exact count angle
         a = math.exp(-self.cfg.g_dist * h)
-        from scipy.signal import lfilter
         th_f = lfilter([1 - a], [1, -a], theta_m)
         w_f = lfilter([1 - a], [1, -a], w)
         w_end = np.cumsum(tau) * h / S
@@ -591,6 +597,7 @@ class ChainExperiment:
         """Evaluate both methods on the recorded data."""
         if not self.done:
             raise ParameterError("ChainExperiment", self.k, "result() before done")
+        self._spec_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         (k, B, s), (k_ci, B_ci, s_ci), rms = self._impedance_fit()
         # The covariance assumes white residuals; the closed loop's transients leak into
         # the lines systematically.  The two periods (forward, backward) are replicates:
@@ -602,7 +609,7 @@ class ChainExperiment:
             for wsel in ([wins[0]], [wins[1]]):
                 self.windows = wsel
                 try:
-                    per.append(self._impedance_fit()[0])
+                    per.append(self._impedance_fit(k_start=k)[0])
                 finally:
                     self.windows = wins
             spread = 1.96 * np.abs(per[0] - per[1]) / 2.0
