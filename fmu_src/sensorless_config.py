@@ -41,6 +41,12 @@ class ControllerConfig:
         excitation: experiment 2's input: 0 the paper's single sine at ``f_init``,
             1 a Fourier-synthesised multi-sine on multiples of ``f_init`` below the
             first resonance.
+        encoder_cpr: the drive's encoder resolution (counts/rev; data sheet), which
+            sets the observer's measurement noise and the controller's dead band;
+            0 = an ideal encoder.
+        forcing_amplitude: when > 0 (A), the control phase is replaced by the
+            estimation test of Fig. 7: a multi-sine current with energy at the
+            resonances under a weak collocated motor loop, both observers running.
     """
 
     J_m_nom: float = 2.09e-5
@@ -63,6 +69,8 @@ class ControllerConfig:
     trajectory_time: float = 2.0
     seed: int = 1
     excitation: int = 1
+    encoder_cpr: int = 8000
+    forcing_amplitude: float = 0.0
 
     @property
     def n(self) -> int:
@@ -86,7 +94,9 @@ class ControllerConfig:
         require_non_negative("B_hat_start", self.B_hat_start)
         if not 1 <= self.controlled_mass <= self.n:
             raise ParameterError("controlled_mass", self.controlled_mass, f"must be in 1..{self.n}")
-        for name in ("kp", "ki", "kd", "trajectory_time"):
+        if self.encoder_cpr < 0:
+            raise ParameterError("encoder_cpr", self.encoder_cpr, "must be >= 0")
+        for name in ("kp", "ki", "kd", "trajectory_time", "forcing_amplitude"):
             require_non_negative(name, getattr(self, name))
         if not math.isfinite(self.theta_ref):
             raise ParameterError("theta_ref", self.theta_ref, "must be finite")
