@@ -388,3 +388,90 @@ def test_get_set_state_reproduces_bit_for_bit() -> None:
     again = simulate(model, u[600:], d[600:])
     for key in first:
         np.testing.assert_array_equal(first[key], again[key], err_msg=key)
+
+
+# ---------------------------------------------------------------- friction vs hybrid ODE
+def hybrid_reference(p: DriveParameters, i_ref: np.ndarray, tau_ext: np.ndarray) -> np.ndarray:
+    """Stick/slip written here as a hybrid ODE: solve_ivp with events at the motor's
+    zero crossing (slip -> stop) and where the holding torque reaches tau_c
+    (stick -> slip).  Ideal current loop.  Returns the states after each step."""
+    M, D, K = reference_matrices(p.J_m, p.J, p.k, p.B, p.b_visc)
+    m = M.shape[0]
+    Minv = np.linalg.inv(M)
+    tc = p.tau_coulomb
+
+    def holding(x: np.ndarray, u: float) -> float:
+        return p.k_t * u - float(K[0] @ x[:m] + D[0] @ x[m:])
+
+    def rhs(mode: int, u: float, d: float):  # mode: +1/-1 slipping, 0 stuck
+        def f(_t: float, x: np.ndarray) -> np.ndarray:
+            T = np.zeros(m)
+            T[0] = p.k_t * u - tc * mode if mode else 0.0
+            T[-1] += d
+            acc = Minv @ (T - D @ x[m:] - K @ x[:m])
+            dx = np.r_[x[m:], acc]
+            if mode == 0:  # the motor is held: friction supplies the holding torque
+                dx[0] = dx[m] = 0.0
+            return dx
+        return f
+
+    x = np.zeros(2 * m)
+    out = np.empty((len(i_ref), 2 * m))
+    for k, (u, d) in enumerate(zip(i_ref, tau_ext)):
+        t, t_end = 0.0, H
+        for _ in range(100):  # switches per step; more would be a Zeno loop
+            if t >= t_end:
+                break
+            if x[m] != 0.0:
+                mode = 1 if x[m] > 0 else -1
+            else:
+                th = holding(x, u)
+                mode = 0 if abs(th) <= tc else (1 if th > 0 else -1)
+                if mode:  # break away: nudge the speed off zero in the pushing direction
+                    x[m] = mode * 1e-12
+            if mode:
+                ev = lambda _t, y: y[m]  # noqa: E731
+                ev.direction = -mode
+            else:
+                # just past tau_c, so that the break-away is decided without ambiguity
+                ev = lambda _t, y: abs(holding(y, u)) - tc * (1 + 1e-9)  # noqa: E731
+                ev.direction = 1
+            ev.terminal = True
+            sol = solve_ivp(rhs(mode, u, d), (t, t_end), x, method="DOP853", rtol=1e-10,
+                            atol=1e-13, events=ev)
+            x = sol.y[:, -1].copy()
+            t = sol.t[-1]
+            if sol.status == 1 and mode:  # stopped (the next pass decides stick or slip)
+                x[m] = 0.0
+        else:
+            raise RuntimeError(f"hybrid reference: no progress in step {k}")
+        out[k] = x
+    return out
+
+
+def test_stick_slip_matches_hybrid_ode() -> None:
+    """Reversing drive with strong friction, then free ringing held by friction: the
+    plant's sub-step rule against an event-located hybrid solution.  A switch is
+    located to within one sub-step (20 us) and only the motor's speed is reset there,
+    so the error is second order in the sub-step (measured 7e-8 of the ranges at 50
+    sub-steps, 2e-9 at 500): 1e-6 leaves a margin of ten."""
+    p = DriveParameters(tau_coulomb=5e-3, B=2e-4)
+    N = 1500
+    t = np.arange(N) * H
+    i_ref = 0.25 * np.sin(2 * np.pi * 1.5 * t) * (t < 1.0)
+    tau = np.zeros(N)
+    model = FlexibleDriveModel(p)
+    sim = simulate(model, i_ref, tau)
+    ref = hybrid_reference(p, i_ref, tau)
+    m = p.n + 1
+    stuck_ref = ref[:, m] == 0.0
+    stuck = sim["omega_m_true"] == 0.0
+    assert stuck_ref.sum() > 100, "the scenario should stick"
+    assert np.sum(stuck != stuck_ref) <= 2, "stick/slip decided differently"
+    errs = {"theta_m": max_rel_err(sim["theta_m"], ref[:, 0]),
+            "omega_m_true": max_rel_err(sim["omega_m_true"], ref[:, m])}
+    for i in range(p.n):
+        errs[f"theta[{i + 1}]"] = max_rel_err(sim["theta"][:, i], ref[:, 1 + i])
+        errs[f"omega[{i + 1}]"] = max_rel_err(sim["omega"][:, i], ref[:, m + 1 + i])
+    worst = max(errs, key=errs.get)
+    assert errs[worst] <= 1e-6, f"{worst}: {errs[worst]:.3g} ({errs})"
