@@ -8,6 +8,7 @@ and the value, and keeps the FMU state a plain JSON-able dict.
 """
 from __future__ import annotations
 
+import ctypes
 from typing import Any, Callable, Optional
 
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
@@ -27,6 +28,21 @@ UNIT_DEFINITIONS: dict[str, dict[str, int]] = {
     "N.m.s/rad": {"kg": 1, "m": 2, "s": -1, "rad": -1},
     "N.m/A": {"kg": 1, "m": 2, "s": -2, "A": -1},
 }
+
+
+def survive_fatal(instance: Any) -> None:
+    """Balance PythonFMU 0.7's reference counts before an exception leaves a callback.
+
+    On an exception its C++ wrapper (``handle_py_exception``) releases the wrapper's
+    references to the slave class, the instance and its log queue, and
+    ``fmi2FreeInstance`` releases them a second time: after one refused instance is
+    freed, the next one crashes the host process (segmentation fault; seen with two
+    invalid-parameter instances in a row through FMPy).  One extra reference to each
+    makes the two releases balance; a host that never frees the instance leaks three
+    small objects.
+    """
+    for obj in (type(instance), instance, instance._get_log_queue()):
+        ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
 
 
 class FacadeBase(Fmi2Slave):
@@ -69,6 +85,7 @@ class FacadeBase(Fmi2Slave):
         PythonFMU 0.7 turns any exception into fmi2Fatal: used where the instance
         cannot go on (an invalid parameter at initialisation).
         """
+        survive_fatal(self)
         self.log(f"{self.instance_name}: {where}: {err}", Fmi2Status.error)
         raise err
 

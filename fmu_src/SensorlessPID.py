@@ -5,8 +5,6 @@ class maps the contract's variables (``../shared/INTERFACE.md``) onto it, valida
 parameters at initialisation and refuses non-finite inputs.  ``n_loads`` is a build
 option (``flexdrive build --controller-n N``).
 """
-from __future__ import annotations
-
 from dataclasses import fields
 from typing import Any
 

@@ -29,6 +29,11 @@ from typing import Iterable
 from xml.dom import minidom
 from xml.etree import ElementTree as ET
 
+# Imported at load: an FMU built with PythonFMU puts its own resources/ first on
+# sys.path, and its bundled pythonfmu copy has no binaries; the installed one must win.
+import pythonfmu
+from pythonfmu.builder import FmuBuilder
+
 from flexdrive_common.errors import FlexDriveError
 from flexdrive_common.fmu_facade import UNIT_DEFINITIONS
 
@@ -151,8 +156,6 @@ def _content_guid(members: dict[str, bytes], spec: FmuSpec) -> str:
 
 def fmu_members(spec: FmuSpec) -> dict[str, bytes]:
     """Build ``spec`` in a temporary folder and return the FMU's members by name."""
-    from pythonfmu.builder import FmuBuilder
-
     with tempfile.TemporaryDirectory(prefix="flexdrive_build_") as tmp:
         tmp_path = Path(tmp)
         stage = tmp_path / "stage"
@@ -178,6 +181,9 @@ def fmu_members(spec: FmuSpec) -> dict[str, bytes]:
             sys.path[:] = saved_path
         with zipfile.ZipFile(out) as zf:
             members = {i.filename: zf.read(i) for i in zf.infolist() if not i.is_dir()}
+        if not any(name.startswith("binaries/") for name in members):
+            raise BuildError(f"{spec.name} has no binaries: pythonfmu was imported from "
+                             f"{pythonfmu.__file__}, not from its installed package")
         units = _facade_units(script, spec.name, spec.newargs)
     members["modelDescription.xml"] = _rewrite_description(
         members["modelDescription.xml"], units, _content_guid(members, spec))
@@ -274,7 +280,7 @@ def ssp_members(plant_fmu: Path, controller_fmu: Path) -> dict[str, bytes]:
 def build(specs: Iterable[FmuSpec] | None = None, dest: Path = DIST) -> list[Path]:
     """Build every FMU in ``specs`` (default: the committed ones) into ``dest``.
 
-    With the default specs and both FMUs present, also writes ``ClosedLoop.ssp``.
+    When both default FMUs are built, also writes ``ClosedLoop.ssp`` from them.
     """
     paths = []
     chosen = default_specs() if specs is None else list(specs)
@@ -284,7 +290,7 @@ def build(specs: Iterable[FmuSpec] | None = None, dest: Path = DIST) -> list[Pat
         write_fmu(fmu_members(spec), path)
         paths.append(path)
     plant, ctrl = Path(dest) / "FlexibleDrive.fmu", Path(dest) / "SensorlessPID.fmu"
-    if specs is None and plant in paths and ctrl in paths:
+    if plant in paths and ctrl in paths:
         ssp = Path(dest) / "ClosedLoop.ssp"
         write_fmu(ssp_members(plant, ctrl), ssp)
         paths.append(ssp)

@@ -9,7 +9,6 @@ rewrites this script with ``from typing import Optional`` as its first line, and
 ``__future__`` import after it is a SyntaxError (``plant_spec(5)`` failed to build).
 """
 
-import ctypes
 from dataclasses import fields
 from typing import Any
 
@@ -20,21 +19,6 @@ from flexdrive_common.fmu_facade import FacadeBase
 from plant_models.flexible_drive_model import DEFAULT_J, DriveParameters, FlexibleDriveModel
 
 _P, _IN, _OUT = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
-
-
-def _survive_fatal(instance: Any) -> None:
-    """Balance PythonFMU 0.7's reference counts before an exception leaves a callback.
-
-    On an exception its C++ wrapper (``handle_py_exception``) releases the wrapper's
-    references to the slave class, the instance and its log queue, and
-    ``fmi2FreeInstance`` releases them a second time: after one refused instance is
-    freed, the next one crashes the host process (segmentation fault; seen with two
-    invalid-parameter instances in a row through FMPy).  One extra reference to each
-    makes the two releases balance; a host that never frees the instance leaks three
-    small objects.
-    """
-    for obj in (type(instance), instance, instance._get_log_queue()):
-        ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
 
 
 class FlexibleDrive(FacadeBase):
@@ -111,7 +95,6 @@ class FlexibleDrive(FacadeBase):
         try:
             self.model = FlexibleDriveModel(self.parameters())
         except FlexDriveError as err:
-            _survive_fatal(self)
             self.fail(err, "initialisation")
 
     def do_step(self, current_time: float, step_size: float) -> bool:
