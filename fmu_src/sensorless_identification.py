@@ -175,13 +175,18 @@ def _ramp(tau: float, T: float) -> tuple[float, float, float]:
 
 
 class _VelocityProfile:
-    """Piecewise motor velocity: raised-cosine ramps between levels, plateaus between.
+    """Piecewise motor velocity: smooth ramps between levels, plateaus between.
 
     ``segments`` = [(duration s, v_start, v_end)]; the position is the exact integral.
+    ``cycloidal``: ramps whose acceleration is a ``sin^2`` pulse (continuous jerk; its
+    spectrum falls as ``w^-3``, so the chain's modes ring about 3x less at 30 rad/s than
+    after a raised-cosine ramp, whose acceleration is a half-sine).
     """
 
-    def __init__(self, segments: Sequence[tuple[float, float, float]]) -> None:
+    def __init__(self, segments: Sequence[tuple[float, float, float]],
+                 cycloidal: bool = False) -> None:
         self.segments = [(float(T), float(u), float(w)) for T, u, w in segments]
+        self.cycloidal = bool(cycloidal)
         self.starts: list[float] = []
         self.pos0: list[float] = []
         t = p = 0.0
@@ -189,7 +194,7 @@ class _VelocityProfile:
             self.starts.append(t)
             self.pos0.append(p)
             t += T
-            p += 0.5 * (u + w) * T  # the raised cosine is odd about its middle
+            p += 0.5 * (u + w) * T  # both blends are odd about their middle
         self.duration = t
 
     def at(self, t: float) -> tuple[float, float, float]:
@@ -197,16 +202,23 @@ class _VelocityProfile:
         if t >= self.duration:
             T, u, w = self.segments[-1]
             return self.pos0[-1] + 0.5 * (u + w) * T + w * (t - self.duration), w, 0.0
-        i = max(0, np.searchsorted(self.starts, t, side="right") - 1)
+        i = max(0, int(np.searchsorted(self.starts, t, side="right")) - 1)
         T, u, w = self.segments[i]
         tau = t - self.starts[i]
         if u == w:
             return self.pos0[i] + u * tau, u, 0.0
-        # v = u + (w-u) r(tau); r = (1 - cos(pi tau/T))/2
-        a = math.pi / T
-        r, dr, ddr = _ramp(tau, T)
-        pos = self.pos0[i] + u * tau + (w - u) * 0.5 * (tau - math.sin(a * tau) / a)
-        return pos, u + (w - u) * r, (w - u) * dr
+        if self.cycloidal:
+            # r = tau/T - sin(2 pi tau/T)/(2 pi)
+            c = 2.0 * math.pi / T
+            r = tau / T - math.sin(c * tau) / (2.0 * math.pi)
+            dr = (1.0 - math.cos(c * tau)) / T
+            R = tau * tau / (2.0 * T) + (math.cos(c * tau) - 1.0) / (c * 2.0 * math.pi)
+        else:
+            # r = (1 - cos(pi tau/T))/2
+            a = math.pi / T
+            r, dr, _ = _ramp(tau, T)
+            R = 0.5 * (tau - math.sin(a * tau) / a)
+        return self.pos0[i] + u * tau + (w - u) * R, u + (w - u) * r, (w - u) * dr
 
 
 class _MotorLoop:
@@ -270,11 +282,13 @@ class ActuatorExperiment:
         speeds: the two plateau speeds (rad/s), each run in both directions.
         t_ramp, t_plateau, t_window: ramp and plateau durations and the averaging window
             at the end of each plateau (s).
+        t_rest, t_final: rest before the first ramp and after the last (s).
+        cycloidal: cycloidal ramps (less ringing) instead of raised-cosine ones.
     """
 
     def __init__(self, cfg: ControllerConfig, speeds: tuple[float, float] = (2.0, 6.0),
                  t_ramp: float = 0.8, t_plateau: float = 1.1, t_window: float = 0.75,
-                 t_rest: float = 0.3, t_final: float = 1.2) -> None:
+                 t_rest: float = 0.3, t_final: float = 1.2, cycloidal: bool = True) -> None:
         cfg.validate()
         if not t_window <= t_plateau:
             raise ParameterError("t_window", t_window, "must not exceed t_plateau")
@@ -294,7 +308,7 @@ class ActuatorExperiment:
             seg.append((t_ramp, v, nxt))
             t += t_ramp
         seg.append((t_final, 0.0, 0.0))
-        self.profile = _VelocityProfile(seg)
+        self.profile = _VelocityProfile(seg, cycloidal=cycloidal)
         self.n_steps = int(round(self.profile.duration / self.h))
         self.J_total = cfg.J_m_nom + float(sum(cfg.J))
         self.loop = _MotorLoop(self.J_total, cfg.k_t_nom, self.h, i_max=cfg.i_max)
@@ -394,6 +408,7 @@ class ChainExperiment:
             2 s kept k within 0.1 % on the test plants but widened the interval to
             0.6 % on the heavier J3 = 1.2e-3 chain; 3 s keeps it below 0.5 %).
         t_final: rest at the end (s).
+        cycloidal: cycloidal drift ramps (the envelope stays a raised cosine).
         theta_m0: the motor's count angle at the start (rad), e.g. where experiment 1
             ended; the reference is absolute, so the run ends at angle 0.
     """
@@ -402,7 +417,7 @@ class ChainExperiment:
                  excitation: str = "multisine", n_lines: int = 5, amplitude: float = 0.3,
                  sine_amplitude: float = 2.0,
                  drift: float = 1.25, t_ramp: float = 1.5, t_settle: float = 3.0,
-                 t_final: float = 1.0, theta_m0: float = 0.0) -> None:
+                 t_final: float = 1.0, theta_m0: float = 0.0, cycloidal: bool = False) -> None:
         cfg.validate()
         if excitation not in ("multisine", "sine"):
             raise ParameterError("excitation", excitation, "must be 'multisine' or 'sine'")
@@ -427,7 +442,7 @@ class ChainExperiment:
         T1 = t_settle + self.N0 * h
         seg = [(t_ramp, 0.0, v_d), (T1, v_d, v_d), (t_ramp, v_d, -v_d), (T1, -v_d, -v_d),
                (t_ramp, -v_d, 0.0), (t_final, 0.0, 0.0)]
-        self.drift_profile = _VelocityProfile(seg)
+        self.drift_profile = _VelocityProfile(seg, cycloidal=cycloidal)
         self.t_ramp = t_ramp
         self.t_env_off = t_ramp + 2 * T1 + t_ramp  # the envelope ramps down with the drift
         k_end1 = int(round((t_ramp + T1) / h))

@@ -94,13 +94,25 @@ def test_b_is_reported_with_an_interval() -> None:
     assert np.isfinite(ch.B_hat) and 0.0 < ch.B_ci < 1e-3
 
 
-def test_paper_regression_bias_and_gamma_correction_on_ideal_data() -> None:
-    """Eq. (15) as printed returns k/gamma (NOTES.md: -38 % on the rig); gamma fixes it."""
-    p, cfg, _, _, _, _, ch, _ = identified("ideal", "sine")
+@pytest.mark.parametrize("excitation", ["sine", "multisine"])
+def test_paper_regression_bias_and_gamma_correction_on_ideal_data(excitation: str) -> None:
+    """Eq. (15) as printed returns k/gamma (NOTES.md: -38 % on the rig); gamma fixes it.
+
+    Ideal data: ideal plant and exact actuator data (k_t true, no friction), so that
+    only the rigid-motion assumption is tested, not experiment 1 (the paper's method
+    moves k by ~60 % per 1 % of k_t error at 1 rad/s, NOTES.md)."""
+    p = DriveParameters()
+    cfg = ControllerConfig()
+    act = ActuatorEstimate(k_t=p.k_t, i_coulomb=0.0, i_visc=0.0, tau_coulomb=0.0, b_visc=0.0)
+    exp = ChainExperiment(cfg, act, excitation=excitation)
+    _run(exp, FlexibleDriveModel(p))
+    ch = exp.result()
     g = stiffness_gamma(cfg.J)
     assert g == pytest.approx(1.61, abs=0.01)
     assert ch.k_hat_paper_raw / p.k - 1 == pytest.approx(1 / g - 1, abs=0.04)
     assert abs(ch.k_hat_paper / p.k - 1) < 0.05
+    if excitation == "multisine":
+        assert abs(ch.k_hat / p.k - 1) < 0.001  # the impedance fit: no rigid assumption
 
 
 def test_durations_and_return_to_start() -> None:
