@@ -46,7 +46,7 @@ from scipy.signal import lfilter
 from scipy.stats import t as student_t
 
 from flexdrive_common.chain import chain_matrices
-from flexdrive_common.errors import ParameterError
+from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
 from fmu_src.sensorless_config import ControllerConfig
 from fmu_src.sensorless_dob import CountAngle, FirstOrderLag, ReflectedTorqueObserver
 from fmu_src.sensorless_model import IdentifiedModel
@@ -290,6 +290,10 @@ class ActuatorExperiment:
                  t_ramp: float = 0.8, t_plateau: float = 1.1, t_window: float = 0.75,
                  t_rest: float = 0.3, t_final: float = 1.2, cycloidal: bool = True) -> None:
         cfg.validate()
+        for name, val in (("t_ramp", t_ramp), ("t_plateau", t_plateau), ("t_window", t_window)):
+            require_positive(name, val)
+        if not (len(speeds) == 2 and 0.0 < speeds[0] < speeds[1]):
+            raise ParameterError("speeds", speeds, "two speeds, 0 < v1 < v2")
         if not t_window <= t_plateau:
             raise ParameterError("t_window", t_window, "must not exceed t_plateau")
         self.cfg = cfg
@@ -421,6 +425,15 @@ class ChainExperiment:
         cfg.validate()
         if excitation not in ("multisine", "sine"):
             raise ParameterError("excitation", excitation, "must be 'multisine' or 'sine'")
+        if int(n_lines) != n_lines or n_lines < 1:
+            raise ParameterError("n_lines", n_lines, "must be an integer >= 1")
+        for name, val in (("amplitude", amplitude), ("sine_amplitude", sine_amplitude),
+                          ("t_ramp", t_ramp)):
+            require_positive(name, val)
+        for name, val in (("t_settle", t_settle), ("t_final", t_final)):
+            require_non_negative(name, val)
+        if not drift > 1.0:
+            raise ParameterError("drift", drift, "must be > 1 (the motor must not reverse)")
         self.cfg, self.act, self.excitation = cfg, actuator, excitation
         h = self.h = cfg.sample_time
         self.N0 = int(round(2.0 * math.pi / (cfg.f_init * h)))  # samples per period

@@ -204,3 +204,18 @@ def test_online_rigid_motion_estimate_fig5(f_init: float) -> None:
         assert err < 0.03 * 2.0
     else:
         assert err > 0.1 * 2.0
+
+
+def test_bad_parameters_are_refused() -> None:
+    from flexdrive_common.errors import ParameterError
+
+    cfg = ControllerConfig()
+    act = ActuatorEstimate(k_t=0.0406, i_coulomb=0.0, i_visc=0.0, tau_coulomb=0.0, b_visc=0.0)
+    with pytest.raises(ParameterError):
+        ChainExperiment(cfg, act, excitation="chirp")
+    with pytest.raises(ParameterError):
+        ChainExperiment(cfg, act, drift=0.9)
+    with pytest.raises(ParameterError):
+        ActuatorExperiment(cfg, speeds=(6.0, 2.0))
+    with pytest.raises(ParameterError):
+        ActuatorExperiment(cfg).result()  # not done yet
