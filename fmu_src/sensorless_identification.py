@@ -666,13 +666,14 @@ class ChainExperiment:
 
     # ------------------------------------------------------------------ state
     def get_state(self) -> dict[str, Any]:
-        return {"k": self.k, "loop": self.loop.get_state(), "dob": self.dob.get_state(),
-                "w_hat": self.w_hat, "theta_hat_rigid": self.theta_hat_rigid,
+        return {"k": self.k, "theta_m0": self.theta_m0, "loop": self.loop.get_state(),
+                "dob": self.dob.get_state(), "w_hat": self.w_hat, "theta_hat_rigid": self.theta_hat_rigid,
                 "tau_ref_hat": self.tau_ref_hat, "i_a": list(self.i_a),
                 "omega_m": list(self.omega_m), "tau_hat": list(self.tau_hat)}
 
     def set_state(self, s: dict[str, Any]) -> None:
         self.k = int(s["k"])
+        self.theta_m0 = float(s.get("theta_m0", self.theta_m0))
         self.loop.set_state(s["loop"])
         self.dob.set_state(s["dob"])
         self.w_hat = float(s["w_hat"])

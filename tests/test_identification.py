@@ -147,9 +147,11 @@ def test_state_restore_is_bit_exact(cls: str) -> None:
     p = DriveParameters(**REAL)
     act = ActuatorEstimate(k_t=0.0406, i_coulomb=2e-4 / 0.0406, i_visc=0.0,
                            tau_coulomb=2e-4, b_visc=0.0)
-    make = (lambda: ActuatorExperiment(cfg)) if cls == "actuator" else (
-        lambda: ChainExperiment(cfg, act, t_settle=0.5))
-    exp, plant = make(), FlexibleDriveModel(p)
+    # The restored chain experiment is built as the supervisor rebuilds it (without
+    # theta_m0): the state must carry everything.
+    make = (lambda **kw: ActuatorExperiment(cfg)) if cls == "actuator" else (
+        lambda **kw: ChainExperiment(cfg, act, t_settle=0.5, **kw))
+    exp, plant = make(theta_m0=0.25) if cls == "chain" else make(), FlexibleDriveModel(p)
     u_prev, y = 0.0, plant.outputs
     for _ in range(2500):
         u = exp.step(y.i_a, y.omega_m)
@@ -169,6 +171,9 @@ def test_state_restore_is_bit_exact(cls: str) -> None:
             us.append(u)
             yy = plant.step(up, 0.0, H)
             up = u
+        if cls == "chain":
+            us.append(exp.theta_hat_rigid)
+            us += [exp.theta_m0, exp.tau_hat[-1], exp.i_a[-1]]
         runs.append(us)
     assert runs[0] == runs[1]
 
