@@ -205,12 +205,12 @@ class LqrWeights:
             command itself): rolls the compensator off against the count noise.
     """
 
-    w_energy: float = 2e5
-    w_pos: float = 2e4
+    w_energy: float = 2e4
+    w_pos: float = 2e3
     w_vel: float = 0.0
-    w_int: float = 1e5
+    w_int: float = 1e4
     w_motor_vel: float = 0.0
-    r_du: float = 0.0
+    r_du: float = 1000.0
 
 
 @dataclass(frozen=True)
@@ -233,12 +233,14 @@ class ControlOptions:
 
     weights: LqrWeights = LqrWeights()
     smoothness: int | None = None
-    friction_eps: float = 0.02
+    friction_eps: float = 0.1
     encoder_cpr: int = 8000
     band: float | None = None
     settle_time: float = 0.3
     dither: float | None = 0.0
-    friction_from_estimate: bool = False
+    friction_from_estimate: bool = True
+    cancel_motor_disturbance: float = 1.0
+    cancel_external: float = 1.0
 
 
 class EstimationController:
@@ -366,7 +368,9 @@ class EstimationController:
         dx = est.x_next - x_ref1
         xi_new = self.xi + h * e
         u_fb = -float(self.K @ dx) - self.Ki * xi_new - self.Ku * self.u_fb_last
-        u = (tau_ff + self.tau_fric - d_m - tau_ext) / mod.k_t + u_fb
+        o = self.opt
+        u = (tau_ff + self.tau_fric - o.cancel_motor_disturbance * d_m
+             - o.cancel_external * tau_ext) / mod.k_t + u_fb
         i_max = self.cfg.i_max
         u_sat = min(max(u, -i_max), i_max)
         # Anti-windup: integrate only when not saturated (or when it unwinds).

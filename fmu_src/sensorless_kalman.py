@@ -58,11 +58,19 @@ class KalmanTuning:
 
     encoder_cpr: int = 8000
     sigma_angle: float = 1e-6
-    w_motor: float = 1e-2
-    w_load: float = 1e-4
-    w_dm: float = 2e-2
+    w_motor: float = 1e-3
+    w_load: float = 1e-3
+    w_dm: float = 2e-3
     w_ext: float = 2e-2
     t_leak: float = 100.0
+
+    @classmethod
+    def for_estimation(cls, encoder_cpr: int = 8000) -> "KalmanTuning":
+        """Tuning for the best open-loop estimate of the loads under strong excitation
+        (identification, monitoring): the model's motor side is trusted less, the
+        loads more.  The defaults are the closed loop's tuning (less noise into the
+        command)."""
+        return cls(encoder_cpr=encoder_cpr, w_motor=2e-2, w_load=1e-4, w_dm=2e-2)
 
     def validate(self) -> None:
         """Raise :class:`ParameterError` naming the first invalid value."""

@@ -1,0 +1,119 @@
+"""The Kalman chain observer against the plant's ground truth.
+
+Forcing with energy at the resonances (a multi-sine with lines at the chain's modes,
+paper Fig. 7 style), realistic sensors (8000-count encoder, 2 mA current noise, 0.2 mN m
+Coulomb friction), an identified model with k +0.5 %, k_t +0.5 %, B unknown (0), friction
+10 % low.  Truth: the plant's true angles.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from flexdrive_common.chain import modal_frequencies
+from flexdrive_common.errors import ParameterError
+from fmu_src.sensorless_kalman import KalmanChainObserver, KalmanTuning
+from fmu_src.sensorless_model import IdentifiedModel
+from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
+
+H = 1e-3
+REALISTIC = DriveParameters(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=3)
+
+
+def identified(p: DriveParameters, k_err: float = 0.005, B: float = 0.0) -> IdentifiedModel:
+    """What identification would hand over: k and k_t slightly off, B unknown."""
+    return IdentifiedModel(J_m=2.09e-5, J=p.J, k=p.k * (1 + k_err), B=B,
+                           k_t=p.k_t * 1.005, tau_coulomb=0.9 * p.tau_coulomb)
+
+
+def forcing(p: DriveParameters, t: float) -> float:
+    """Multi-sine current (A): lines below, at and between the modes, plus a bias."""
+    w_modes = list(modal_frequencies(p.J_m, p.J, p.k))
+    ws = [2.0, 5.0, 10.0, *w_modes, 25.0, 50.0, 120.0]
+    rng = np.random.default_rng(1)
+    ph = rng.uniform(0, 2 * np.pi, len(ws))
+    return 0.1 + 0.005 * sum(math.sin(w * t + f) for w, f in zip(ws, ph))
+
+
+def run_open_loop(p: DriveParameters, model: IdentifiedModel, tuning: KalmanTuning,
+                  n_steps: int = 6000, tau_ext=lambda t: 0.0):
+    """Observer alongside the plant (one-step delay), returns (estimates, truths)."""
+    plant = FlexibleDriveModel(p)
+    obs = KalmanChainObserver(model, H, tuning)
+    y = plant.outputs
+    u_prev = 0.0
+    est, tru, ext = [], [], []
+    for k in range(n_steps):
+        t = k * H
+        u_next = forcing(p, t + H)
+        e = obs.step(u_prev, y.i_a, y.omega_m,
+                     -model.tau_coulomb * math.copysign(1.0, y.omega_m) if y.omega_m else 0.0)
+        est.append(e.theta)
+        tru.append(np.r_[y.theta_m, y.theta])
+        ext.append(e.tau_ext)
+        y = plant.step(u_prev, tau_ext(t), H)
+        u_prev = u_next
+    return np.array(est), np.array(tru), np.array(ext)
+
+
+def test_rms_error_per_load_under_resonant_forcing() -> None:
+    est, tru, _ = run_open_loop(REALISTIC, identified(REALISTIC), KalmanTuning.for_estimation(8000))
+    err = (est - tru)[1000:]
+    rms = np.degrees(np.sqrt((err ** 2).mean(axis=0)))
+    deflection = np.degrees((tru[1000:, 1:] - tru[1000:, :1]).std(axis=0))
+    # The forcing really flexes the chain (several degrees of deflection) ...
+    assert np.all(deflection > 2.0)
+    # ... and every load is estimated to within 0.1 deg RMS, 2.5 % of its deflection.
+    # (Measured: 0.044, 0.067, 0.085 deg for 4.0, 4.1, 4.7 deg; lines sit exactly on the
+    # modes, where the 0.5 % stiffness error shifts the model's resonances.)
+    assert np.all(rms[1:] < 0.1), rms
+    assert np.all(rms[1:] < 0.025 * deflection), (rms, deflection)
+    # The motor itself: the count angle's uniform quantisation, q/sqrt(12) = 0.013 deg.
+    assert rms[0] < 0.02
+
+
+def test_exact_model_ideal_sensors_is_exact() -> None:
+    p = DriveParameters()
+    model = IdentifiedModel(J_m=p.J_m, J=p.J, k=p.k, B=p.B, k_t=p.k_t)
+    est, tru, _ = run_open_loop(p, model, KalmanTuning(encoder_cpr=0), n_steps=3000)
+    assert np.abs(est - tru)[500:].max() < 1e-6  # rad
+
+
+def test_external_torque_step_open_loop() -> None:
+    """A torque step on the last load is seen in tau_ext_hat (ideal sensors, exact model)."""
+    p = DriveParameters()
+    model = IdentifiedModel(J_m=p.J_m, J=p.J, k=p.k, B=p.B, k_t=p.k_t)
+    est, tru, ext = run_open_loop(p, model, KalmanTuning(encoder_cpr=0), n_steps=4000,
+                                  tau_ext=lambda t: 0.01 if t >= 2.0 else 0.0)
+    assert abs(ext[1900]) < 1e-4
+    assert abs(ext[-1] - 0.01) < 0.1 * 0.01
+
+
+def test_state_round_trip_is_bit_exact() -> None:
+    p = REALISTIC
+    model = identified(p)
+    plant = FlexibleDriveModel(p)
+    obs = KalmanChainObserver(model, H)
+    ys = []
+    for k in range(400):
+        ys.append(plant.step(forcing(p, k * H), 0.0, H))
+    for y in ys[:200]:
+        obs.step(0.1, y.i_a, y.omega_m)
+    saved = json.loads(json.dumps(obs.get_state()))
+    first = [obs.step(0.1, y.i_a, y.omega_m).theta.tolist() for y in ys[200:]]
+    obs.set_state(saved)
+    second = [obs.step(0.1, y.i_a, y.omega_m).theta.tolist() for y in ys[200:]]
+    assert first == second
+
+
+def test_invalid_parameters_raise() -> None:
+    model = identified(REALISTIC)
+    with pytest.raises(ParameterError):
+        KalmanChainObserver(model, 0.0)
+    with pytest.raises(ParameterError):
+        KalmanChainObserver(model, H, KalmanTuning(encoder_cpr=-1))
+    with pytest.raises(ParameterError):
+        KalmanChainObserver(IdentifiedModel(J_m=2.09e-5, J=(1e-4,), k=-1.0, B=0.0, k_t=0.04), H)
