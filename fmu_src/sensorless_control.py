@@ -239,6 +239,7 @@ class ControlOptions:
     settle_time: float = 0.3
     dither: float | None = 0.0
     friction_from_estimate: bool = True
+    feedforward: bool = True
     cancel_motor_disturbance: float = 1.0
     cancel_external: float = 1.0
 
@@ -348,6 +349,8 @@ class EstimationController:
         x_ref0, _ = self.reference(t)
         x_ref1, _ = self.reference(t1)
         _, tau_ff = self.reference(t1 + 0.5 * h)  # torque held over [t1, t1 + h]
+        if not self.opt.feedforward:
+            tau_ff = 0.0
         omega_ref_m = float(self.reference(t1 + 0.5 * h)[0][self.m])
         if self.opt.friction_from_estimate and not self._moving(t):
             omega_ref_m = float(est.x_next[self.m])
@@ -356,7 +359,10 @@ class EstimationController:
         moving = self._moving(t)
         # Dead band once arrived: the count's centre within band of the set-point.
         if not moving and t >= self._t_end() + self.opt.settle_time:
-            e_count = est.theta_count + 0.5 * self.q - x_ref0[self.j]
+            # the count's centre plus the estimated static deflection (tau_ext) of the
+            # controlled load against the motor
+            e_count = (est.theta_count + 0.5 * self.q + float(est.theta[self.j] - est.theta[0])
+                       - x_ref0[self.j])
             if abs(e_count) <= self.band:
                 if not self.holding:
                     self.holding = True
