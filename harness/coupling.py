@@ -29,8 +29,11 @@ row is ``t_N`` (``N = duration/h``): ``N + 1`` rows, ``N`` steps.
 
 FMUs are extracted once per file content (sha256) into a cache folder; each
 :class:`FmuUnit` keeps one ``FMU2Slave`` instance and reuses it across runs with
-``fmi2Reset`` and new start values (an instance that failed is freed and instantiated
-afresh). Start values are set by variable name (Real, Integer, Boolean), an unknown
+``fmi2Reset`` and new start values (after fmi2Discard/fmi2Error it is reset too; after
+fmi2Fatal it is abandoned, never called again, and a new instance is made). Before a
+PythonFMU FMU is instantiated, a same-named script module of another FMU is dropped
+from ``sys.modules`` (PythonFMU FMUs share this interpreter; see
+:meth:`FmuUnit._evict_foreign_script`). Start values are set by variable name (Real, Integer, Boolean), an unknown
 name raises :class:`StartValueError` listing near names. The FMUs' log messages go to
 Python logging (``harness.fmu.plant`` / ``harness.fmu.controller``) and are kept, so
 that a failing call raises :class:`CoSimulationError` naming the FMU, the step, the
@@ -153,7 +156,7 @@ class FmuUnit:
         self._fmu: Any = None
         self._callbacks: Any = None
         self._initialised = False
-        self._broken = False
+        self._failed = 0  # FMI status of a failed call since the last start
         self.instance_name = role
 
     # -- variables -----------------------------------------------------------------
@@ -207,6 +210,7 @@ class FmuUnit:
             addLoggerProxy(byref(cb))
         except Exception:  # pragma: no cover - platform without fmpy's proxy library
             pass
+        self._evict_foreign_script()
         name, i = self.role, 1
         while _LIVE.get(name) not in (None, self):
             i += 1
@@ -220,26 +224,72 @@ class FmuUnit:
                             modelIdentifier=self.md.coSimulation.modelIdentifier,
                             instanceName=name, **kwargs)
             _LIVE[name] = self
-            fmu.instantiate(callbacks=cb, loggingOn=True)
+            try:
+                fmu.instantiate(callbacks=cb, loggingOn=True)
+            finally:
+                self._restore_path()
         except Exception as err:
             raise FmuLoadError(f"cannot instantiate the {self.role} FMU {self.path}: {err}"
                                f"{self._said()}") from err
         self._fmu, self._callbacks = fmu, cb
         _KEEPALIVE.append(cb)
 
+    def _evict_foreign_script(self) -> None:
+        """Make a PythonFMU FMU import its *own* script.
+
+        A PythonFMU FMU runs in this interpreter and imports its script by module name
+        (``resources/slavemodule.txt``); build options such as ``n_loads`` are baked
+        into that script. If another FMU with the same module name (the same model
+        built for another ``n``, or an older build) was loaded before, ``sys.modules``
+        already holds its script and this FMU would instantiate the wrong class. The
+        stale entry is dropped (instances made from it keep their class) and this
+        FMU's resources folder is put first on ``sys.path`` while it is instantiated."""
+        import sys
+
+        res = (self.unzipdir / "resources").resolve()
+        marker = res / "slavemodule.txt"
+        if not marker.is_file():
+            return  # not a PythonFMU FMU
+        module = marker.read_text(encoding="utf-8").strip()
+        loaded = sys.modules.get(module)
+        where = getattr(loaded, "__file__", None) if loaded is not None else None
+        if loaded is not None and (where is None or not Path(where).resolve().is_relative_to(res)):
+            log.info("%s: dropping the foreign module %s (%s) from sys.modules", self.role,
+                     module, where)
+            del sys.modules[module]
+        sys.path.insert(0, str(res))
+
+    def _restore_path(self) -> None:
+        """Undo :meth:`_evict_foreign_script`'s ``sys.path`` entry (PythonFMU keeps its own)."""
+        import sys
+
+        res = str((self.unzipdir / "resources").resolve())
+        if sys.path and sys.path[0] == res:
+            del sys.path[0]
+
     def _said(self) -> str:
         m = self.last_message()
         return f" (the FMU said: {m})" if m else ""
 
     def free(self) -> None:
-        """Terminate and free the instance (the next :meth:`start` instantiates again)."""
+        """Terminate and free the instance (the next :meth:`start` instantiates again).
+
+        After fmi2Fatal no FMI function may be called (FMI 2.0, 2.1.3): the instance is
+        abandoned, not freed (freeing a fatally failed PythonFMU instance can crash the
+        host). After fmi2Error/Discard it is freed without fmi2Terminate."""
         if self._fmu is None:
             return
         fmu, self._fmu = self._fmu, None
         if _LIVE.get(self.instance_name) is self:
             del _LIVE[self.instance_name]
+        failed, self._failed = self._failed, 0
+        initialised, self._initialised = self._initialised, False
+        if failed >= 4:
+            _KEEPALIVE.append(fmu)
+            log.info("%s: abandoning the instance after fmi2Fatal", self.role)
+            return
         try:
-            if self._initialised and not self._broken:
+            if initialised and not failed:
                 fmu.terminate()
         except Exception as err:  # a failed instance may refuse to terminate
             log.debug("%s: terminate failed: %s", self.role, err)
@@ -247,8 +297,6 @@ class FmuUnit:
             fmu.freeInstance()
         except Exception as err:
             log.debug("%s: freeInstance failed: %s", self.role, err)
-        self._initialised = False
-        self._broken = False
 
     def start(self, start_values: Mapping[str, float | int | bool] | None,
               start_time: float, stop_time: float) -> None:
@@ -261,16 +309,17 @@ class FmuUnit:
         settable = self.settable()
         for name in values:
             self.variable(name, "parameter or input", settable)
-        if self._fmu is not None and self._broken:
-            self.free()
+        if self._fmu is not None and self._failed >= 4:
+            self.free()  # abandoned: a new instance follows
         self.messages.clear()
         try:
             if self._fmu is None:
                 self._instantiate()
             else:
-                if self._initialised:
+                if self._initialised and not self._failed:
                     self._fmu.terminate()
-                self._fmu.reset()
+                self._failed = 0
+                self._fmu.reset()  # allowed after fmi2Error and fmi2Discard
             self._initialised = False
             for name, value in values.items():
                 self.set_value(name, value)
@@ -279,7 +328,7 @@ class FmuUnit:
             self._fmu.exitInitializationMode()
             self._initialised = True
         except FMICallException as err:
-            self._broken = True
+            self._failed = err.status
             raise CoSimulationError(self.role, err.function, err.status, None, None,
                                     self.last_message()) from err
 
@@ -311,9 +360,10 @@ class FmuUnit:
             bad = warn[-1:] or [m.text for m in self.messages][-1:]
         return " | ".join(" ".join(t.split()) for t in bad)
 
-    def mark_broken(self) -> None:
-        """After a failed call: the next :meth:`start` frees and re-instantiates."""
-        self._broken = True
+    def mark_failed(self, status: int) -> None:
+        """After a call returned ``status`` (2 discard, 3 error, 4 fatal): the next
+        :meth:`start` resets the instance, or after fatal replaces it."""
+        self._failed = max(self._failed, int(status))
 
     # -- fast access for the stepping loop ----------------------------------------------
     def reader(self, names: Sequence[str]) -> Callable[[], list[float | int]]:
@@ -608,7 +658,7 @@ class CoSimulation:
         except FMICallException as err:
             unit = self.plant if role == "plant" else self.controller
             assert unit is not None
-            unit.mark_broken()
+            unit.mark_failed(err.status)
             raise CoSimulationError(role, err.function, err.status, k, t,
                                     unit.last_message()) from err
         finally:

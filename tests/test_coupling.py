@@ -216,3 +216,26 @@ def test_failed_initialisation_is_reported_and_recovered(plant_only: CoSimulatio
     assert "invalid parameter k = -1.0" in err.fmu_message and "\n" not in str(err)
     assert csv_path.read_text() == '"time","plant.theta_m"\n'   # header only, no stale rows
     assert len(run(plant_only, 0.1, record=["plant.theta_m"])["time"]) == 101
+
+
+def test_same_script_name_of_another_build_does_not_leak(tmp_path: Path, fmu_cache: Path) -> None:
+    """PythonFMU FMUs share this interpreter's sys.modules and bake build options into
+    their script: a plant built for n = 1 loaded first must not turn the n = 3 plant
+    into an n = 1 one."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "harness.cli", "build", "--plant-n", "1",
+                           "--dest", str(tmp_path)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    with CoSimulation(tmp_path / "FlexibleDrive_n_loads1.fmu", cache_dir=fmu_cache) as one:
+        tr1 = run(one, 0.05, plant_start={"seed": 3}, inputs={"i_ref": lambda t: 0.1})
+        assert "plant.theta[1]" in tr1 and "plant.theta[2]" not in tr1
+        with CoSimulation(PLANT, cache_dir=fmu_cache) as three:
+            tr3 = run(three, 0.05, plant_start={"current_noise": 1e-3, "seed": 2},
+                      inputs={"i_ref": lambda t: 0.1})
+            tr1b = run(one, 0.05, plant_start={"seed": 3}, inputs={"i_ref": lambda t: 0.1})
+    m = FlexibleDriveModel(DriveParameters(current_noise=1e-3, seed=2))
+    th = [0.0] + [m.step(0.1, 0.0, H).theta[2] for _ in range(50)]
+    assert np.array_equal(tr3["plant.theta[3]"], th)
+    assert np.array_equal(tr1["plant.theta[1]"], tr1b["plant.theta[1]"])
