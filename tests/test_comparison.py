@@ -3,7 +3,6 @@ verdict, and that realistic tolerances pass a rerun but catch a 0.5 % offset and
 5 ms shift of a recorded plant trace."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest

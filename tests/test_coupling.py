@@ -239,3 +239,17 @@ def test_same_script_name_of_another_build_does_not_leak(tmp_path: Path, fmu_cac
     th = [0.0] + [m.step(0.1, 0.0, H).theta[2] for _ in range(50)]
     assert np.array_equal(tr3["plant.theta[3]"], th)
     assert np.array_equal(tr1["plant.theta[1]"], tr1b["plant.theta[1]"])
+
+
+@pytest.mark.skipif(not (ROOT / "dist" / "SensorlessPID.fmu").exists(), reason="controller not built")
+def test_runs_the_projects_controller(fmu_cache: Path) -> None:
+    with CoSimulation(PLANT, ROOT / "dist" / "SensorlessPID.fmu", cache_dir=fmu_cache) as sim:
+        names = sim.default_signals()
+        for n in ("controller.i_ref", "controller.theta_hat[3]", "controller.phase",
+                  "controller.k_hat", "controller.tau_ext_hat"):
+            assert n in names
+        tr = run(sim, 0.3, controller_start={"mode": 2, "k_hat_start": 0.1627,
+                                             "B_hat_start": 8.82e-6, "theta_ref": 0.5},
+                 record=["plant.theta[3]", "controller.theta_hat[3]", "controller.phase"])
+    assert len(tr["time"]) == 301 and np.all(np.isfinite(tr["controller.theta_hat[3]"]))
+    assert set(np.unique(tr["controller.phase"])) <= {0.0, 4.0}
