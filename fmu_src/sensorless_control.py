@@ -359,10 +359,9 @@ class EstimationController:
         moving = self._moving(t)
         # Dead band once arrived: the count's centre within band of the set-point.
         if not moving and t >= self._t_end() + self.opt.settle_time:
-            # the count's centre plus the estimated static deflection (tau_ext) of the
-            # controlled load against the motor
-            e_count = (est.theta_count + 0.5 * self.q + float(est.theta[self.j] - est.theta[0])
-                       - x_ref0[self.j])
+            # the count's centre: at rest without a load torque every angle equals the
+            # motor's (a static tau_ext deflects the chain: see the report's weaknesses)
+            e_count = est.theta_count + 0.5 * self.q - x_ref0[self.j]
             if abs(e_count) <= self.band:
                 if not self.holding:
                     self.holding = True
