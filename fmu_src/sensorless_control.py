@@ -18,16 +18,36 @@ has ``2n+2`` vanishing derivatives at both ends, so the feed-forward torque (whi
 the (2n+2)-th derivative) is continuous.
 
 Friction: the identified Coulomb (and viscous) friction is fed forward with the sign of
-the motor's reference velocity while the reference moves, and the observer is told the
-same torque, so its motor-disturbance state carries only the residual.
+the motor's reference velocity while the reference moves, and with the sign of the
+observer's predicted motor velocity (tanh over ``friction_eps``) once it has arrived;
+the observer is told the same torque, so its motor-disturbance state carries only the
+residual.
 
-Ending without hunting (NOTES.md: encoder + Coulomb friction made integral action hunt):
-the move damps the modes while the motor still moves (full-state tracking of the
-reference, feed-forward, friction compensation), and once the reference has arrived the
-integral action is stopped inside a dead band of the measured motor count: with the
-chain at rest every angle equals the motor angle, which the count gives to ``q/2``;
-any count whose centre is within ``band`` of the set-point is accepted.  Then the loop
-holds its command (``hold``): the motor is inside friction, the loads are still.
+Why this structure (NOTES.md "Control": encoder + Coulomb friction made integral action
+hunt).  Two measured mechanisms, and what is done about each:
+
+* Count noise through a high-gain compensator: a count step of the motor angle moved
+  the command by 0.26 A in one sample (the LQR's fast motor-velocity gain), far above
+  the 5 mA of friction.  The LQR therefore also weighs the change of its feedback
+  command per step (``r_du``, input-rate penalty, the state then carries the previous
+  feedback command), which rolls the compensator off: 15 mA per count.
+* Friction limit cycles: Coulomb friction is a relay on the motor velocity; by the
+  describing function, the loop can sustain a cycle wherever the closed loop's transfer
+  from a motor torque to the motor velocity has a negative real part.  The chosen
+  tuning (slow, model-trusting observer; input-rate penalty) keeps the loads still
+  within 0.05 deg at 0.2 mN m friction, but is not passive: the motor itself keeps
+  moving 0.3 deg p2p at the defaults, and at 1 mN m the loads do too (see the report).
+  Faster observers were more passive but let more count noise into the command.
+
+Ending: once the reference has arrived, integral action and feedback stop inside a
+dead band of the measured motor count: with the chain at rest and no load torque every
+angle equals the motor angle, which the count gives to ``q/2``; any count whose centre
+is within ``band`` (0.6 q) of the set-point is accepted, and the loop holds its command
+(the motor is then inside friction).  The band is left as soon as the count leaves it.
+
+Time: ``step(t, ...)`` takes ``t = k h`` from the caller's step counter.  State: only
+the default :class:`SmoothMove` is part of :meth:`get_state`; a custom trajectory given
+with :meth:`set_trajectory` must be given again after :meth:`set_state`.
 """
 from __future__ import annotations
 
