@@ -97,14 +97,21 @@ def default_specs() -> list[FmuSpec]:
 
 
 def _stage(spec: FmuSpec, stage: Path) -> Path:
-    """Copy the facade and its packages' sources (nothing else) into ``stage``."""
-    script = stage / Path(spec.script).name
+    """Copy the facade and its packages' sources (nothing else) into ``stage``.
+
+    The facade is staged as ``<file stem>.py`` (``FlexibleDrive_n_loads5.py`` for a
+    build option): FMUs share the host's ``sys.modules``, and PythonFMU imports the
+    script by its file name, so two builds of one model with the same script name
+    would run whichever was imported first.  The class (the model identifier) keeps
+    its name.
+    """
+    script = stage / (Path(spec.filename()).stem + ".py")
     shutil.copy2(ROOT / spec.script, script)
     for pkg in spec.packages:
         dst = stage / pkg
         dst.mkdir()
         for src in sorted((ROOT / pkg).iterdir()):
-            if src.suffix == ".py" and src.name != script.name or src.name == "README.md":
+            if src.suffix == ".py" and src.name != Path(spec.script).name or src.name == "README.md":
                 shutil.copy2(src, dst / src.name)
     return script
 
