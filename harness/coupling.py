@@ -533,7 +533,8 @@ class CoSimulation:
             record: Sequence[str] | None = None,
             sinks: Sequence[TraceSink] = (),
             progress: bool = True,
-            start_time: float = 0.0) -> RunResult:
+            start_time: float = 0.0,
+            record_every: int = 1) -> RunResult:
         """Run ``duration`` seconds on steps of ``step`` and write rows to ``sinks``.
 
         Args:
@@ -546,6 +547,8 @@ class CoSimulation:
             sinks: receive ``begin(["time", *record])`` then one row per ``t_k``.
             progress: show a tqdm bar if the run takes more than about 1.5 s.
             start_time: ``t0``.
+            record_every: write a row every this many steps (and at the last step):
+                decimated traces for long runs and compact reference files.
 
         Raises:
             CoSimulationError: an FMU failed (the sinks hold every row before it).
@@ -559,6 +562,9 @@ class CoSimulation:
         if n_steps < 1 or abs(n_steps * step - duration) > 1e-9 * max(1.0, abs(duration)):
             raise HarnessError(f"duration {duration!r} s is not a positive whole number of "
                                f"steps of {step!r} s")
+        if int(record_every) != record_every or record_every < 1:
+            raise HarnessError(f"record_every must be a whole number >= 1, got {record_every!r}")
+        record_every = int(record_every)
         names = list(record) if record is not None else self.default_signals()
         per_role: dict[str, list[tuple[int, str]]] = {"plant": [], "controller": []}
         for pos, name in enumerate(names):
@@ -633,18 +639,19 @@ class CoSimulation:
                     set_c(y)
                 elif set_p is not None:
                     set_p([f(t) for f in ext_funcs])
-                # 3: record the row of t_k
-                role = "plant"
-                vals = rec_p() if rec_p is not None else []
-                if rec_c is not None:
-                    role = "controller"
-                    vals = vals + rec_c()
-                if not identity:
-                    vals = [vals[i] for i in inverse]
-                row = [t] + vals
-                for s in sinks:
-                    s.write(row)
-                rows += 1
+                # 3: record the row of t_k (every record_every-th step, and the last)
+                if k % record_every == 0 or k == n_steps:
+                    role = "plant"
+                    vals = rec_p() if rec_p is not None else []
+                    if rec_c is not None:
+                        role = "controller"
+                        vals = vals + rec_c()
+                    if not identity:
+                        vals = [vals[i] for i in inverse]
+                    row = [t] + vals
+                    for s in sinks:
+                        s.write(row)
+                    rows += 1
                 if k == n_steps:
                     break
                 # 4: both step from t_k

@@ -10,6 +10,7 @@ A scenario file (every key but ``name`` and ``duration`` optional)::
                                     # unless its table sets `seed` itself
     closed_loop = true              # false: the plant alone (then [inputs.i_ref])
     record = ["plant.theta[3]", "controller.theta_hat[3]"]   # default: all outputs
+    record_every = 10               # write every 10th step (and the last); default 1
     reference = "plant_multisine.csv"   # in tests/reference/ (default "<name>.csv")
     tau_ext = [[0.0, 0.0], [2.0, 2e-3]] # steps [time s, value N.m], value held from
                                         # its time on (0 before the first); shorthand
@@ -62,7 +63,7 @@ DIST = ROOT / "dist"
 PLANT_FMU = DIST / "FlexibleDrive.fmu"
 CONTROLLER_FMU = DIST / "SensorlessPID.fmu"
 
-_TOP_KEYS = {"name", "description", "duration", "step", "seed", "closed_loop", "record",
+_TOP_KEYS = {"name", "description", "duration", "step", "seed", "closed_loop", "record", "record_every",
              "reference", "tau_ext", "plant", "controller", "inputs", "tolerances", "targets"}
 _INPUT_KEYS = {"offset", "steps", "sines"}
 _TOL_KEYS = {"abs", "rel", "time"}
@@ -105,6 +106,7 @@ class Scenario:
     controller: dict[str, Any] = field(default_factory=dict)
     inputs: dict[str, InputSignal] = field(default_factory=dict)
     record: tuple[str, ...] | None = None
+    record_every: int = 1
     reference: str = ""
     tolerances: dict[str, Tolerance] = field(default_factory=dict)
     default_tolerance: Tolerance = DEFAULT_TOLERANCE
@@ -260,6 +262,9 @@ def parse_scenario(data: Mapping[str, Any], where: str, source: Path | None = No
             raise ScenarioError(f"{where}: record entry {bad[0]!r} must start with "
                                 "'plant.' or 'controller.'")
         record = tuple(record)
+    record_every = _integer(data.get("record_every", 1), "record_every", where)
+    if record_every < 1:
+        raise ScenarioError(f"{where}: record_every must be >= 1, got {record_every}")
     ref = data.get("reference", f"{name}.csv")
     if not isinstance(ref, str) or not ref:
         raise ScenarioError(f"{where}: reference must be a file name")
@@ -271,7 +276,8 @@ def parse_scenario(data: Mapping[str, Any], where: str, source: Path | None = No
                     closed_loop=closed,
                     plant=_start_values(data.get("plant", {}), "plant", where),
                     controller=_start_values(data.get("controller", {}), "controller", where),
-                    inputs=inputs, record=record, reference=ref, tolerances=tols,
+                    inputs=inputs, record=record, record_every=record_every,
+                    reference=ref, tolerances=tols,
                     default_tolerance=default, targets=_targets(data.get("targets", {}), where),
                     source=source)
 
@@ -369,7 +375,7 @@ def run_scenario(scn: Scenario, csv_path: str | Path | None = None, *,
         result = sim.run(scn.duration, scn.step, plant_start=p_start,
                          controller_start=c_start,
                          inputs=dict(scn.inputs), record=list(scn.record) if scn.record else None,
-                         sinks=sinks, progress=progress)
+                         sinks=sinks, progress=progress, record_every=scn.record_every)
         return ScenarioRun(scn, result, out, mem.arrays())
     finally:
         if own:
