@@ -32,7 +32,11 @@ _REALS = (
     ("kd", None, "outer-loop derivative/damping gain (scales the designed gain)"),
     ("i_max", "A", "current limit of the command"),
     ("sample_time", "s", "sample time the observers are designed for; must equal the step"),
-    ("trajectory_time", "s", "duration of the smooth move to theta_ref; 0 = a step"),
+    ("trajectory_time", "s", "duration of the smooth move to theta_ref (0 = a step), or of "
+                             "the sine trajectory's fade-in"),
+    ("trajectory_freq", "rad/s", "angular frequency of the sine trajectory (trajectory = 2)"),
+    ("forcing_amplitude", "A", "> 0: replace control by the Fig. 7 estimation test, a multi-sine "
+                               "current through the resonances of this peak amplitude"),
 )
 _INTEGERS = (
     ("mode", "0: experiments, identification, then control; 1: experiments and "
@@ -41,6 +45,9 @@ _INTEGERS = (
     ("observer", "which estimate feeds the controller: 0 Kalman observer, 1 the paper's "
                  "recursive chain (Eq. 16-20)"),
     ("seed", "seed of the identification excitation's phases"),
+    ("encoder_cpr", "the drive's encoder resolution (counts/rev, data sheet); 0 = ideal"),
+    ("trajectory", "reference of the controlled load: 0 smooth move to theta_ref; 1 multi-"
+                   "segment trajectory (Fig. 10a); 2 sine of amplitude theta_ref (Fig. 10b)"),
     ("excitation", "experiment 2's input: 0 the paper's sine at f_init, 1 a multi-sine on "
                    "multiples of f_init below the first resonance"),
 )

@@ -44,6 +44,12 @@ class ControllerConfig:
         encoder_cpr: the drive's encoder resolution (counts/rev; data sheet), which
             sets the observer's measurement noise and the controller's dead band;
             0 = an ideal encoder.
+        trajectory: the controlled load's reference: 0 a smooth move to ``theta_ref``
+            over ``trajectory_time``; 1 a multi-segment trajectory (Fig. 10a: up by
+            ``theta_ref``, back by half of it, up by half again, ending at
+            ``theta_ref``); 2 a sine of amplitude ``theta_ref`` at ``trajectory_freq``
+            about the start angle (Fig. 10b), faded in over ``trajectory_time``.
+        trajectory_freq: angular frequency of the sine trajectory (rad/s).
         forcing_amplitude: when > 0 (A), the control phase is replaced by the
             estimation test of Fig. 7: a multi-sine current with energy at the
             resonances under a weak collocated motor loop, both observers running.
@@ -70,6 +76,8 @@ class ControllerConfig:
     seed: int = 1
     excitation: int = 1
     encoder_cpr: int = 8000
+    trajectory: int = 0
+    trajectory_freq: float = 2.0
     forcing_amplitude: float = 0.0
 
     @property
@@ -94,6 +102,11 @@ class ControllerConfig:
         require_non_negative("B_hat_start", self.B_hat_start)
         if not 1 <= self.controlled_mass <= self.n:
             raise ParameterError("controlled_mass", self.controlled_mass, f"must be in 1..{self.n}")
+        if self.trajectory not in (0, 1, 2):
+            raise ParameterError("trajectory", self.trajectory, "must be 0 (move), 1 (segments) or 2 (sine)")
+        if self.trajectory == 2:
+            require_positive("trajectory_freq", self.trajectory_freq)
+            require_positive("trajectory_time", self.trajectory_time)
         if self.encoder_cpr < 0:
             raise ParameterError("encoder_cpr", self.encoder_cpr, "must be >= 0")
         for name in ("kp", "ki", "kd", "trajectory_time", "forcing_amplitude"):

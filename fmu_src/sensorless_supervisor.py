@@ -31,7 +31,8 @@ from flexdrive_common.chain import chain_state_space, zoh
 from flexdrive_common.errors import InputError
 from fmu_src.sensorless_config import (MODE_CONTROL, MODE_IDENTIFY, OBSERVER_RECURSIVE,
                                        ControllerConfig)
-from fmu_src.sensorless_control import ControlOptions, EstimationController
+from fmu_src.sensorless_control import (ControlOptions, EstimationController, MultiMove,
+                                        SineTrajectory)
 from fmu_src.sensorless_dob import CountAngle, ReflectedTorqueObserver
 from fmu_src.sensorless_identification import (ActuatorEstimate, ActuatorExperiment,
                                                ChainEstimate, ChainExperiment, identify)
@@ -146,6 +147,20 @@ class SensorlessController:
         else:
             self.control = EstimationController(cfg, model, ControlOptions(encoder_cpr=cfg.encoder_cpr))
             self.phase = P_CONTROL
+            self._set_trajectory()
+
+    def _set_trajectory(self) -> None:
+        """The Fig. 10 trajectories (``cfg.trajectory`` 1, 2) from the control phase's
+        start time and angle; 0 leaves the controller's own smooth move."""
+        cfg, t0, th0 = self.cfg, self.t_phase, self.theta_hold
+        T, a = max(cfg.trajectory_time, 0.5), cfg.theta_ref
+        if cfg.trajectory == 1:
+            segments = [(t0, T, a), (t0 + T + 1.0, 0.75 * T, -0.5 * a),
+                        (t0 + 1.75 * T + 2.0, 0.75 * T, 0.5 * a)]
+            self.control.set_trajectory(MultiMove(th0, segments, self.control.r))
+        elif cfg.trajectory == 2:
+            self.control.set_trajectory(SineTrajectory(th0, a, cfg.trajectory_freq, t0,
+                                                       cfg.trajectory_time, self.control.r))
 
     def _finish_identification(self) -> None:
         assert self.exp2 is not None and self.actuator is not None
@@ -291,6 +306,11 @@ class SensorlessController:
         self.u_last = float(st["u_last"])
         self.t_phase = float(st["t_phase"])
         self.theta_hold = float(st["theta_hold"])
+        if self.control is not None and cfg.trajectory != 0:
+            # Custom trajectories are not in the controller's state: they follow from
+            # the configuration and the control phase's start.
+            self._set_trajectory()
+            self.control.set_state(st["control"])
         self._tau_known = float(st["tau_known"])
         o = dict(st["out"])
         self.out = ControllerOutputs(**o)
