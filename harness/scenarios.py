@@ -32,6 +32,11 @@ A scenario file (every key but ``name`` and ``duration`` optional)::
     default = { abs = 1e-9, rel = 1e-3, time = 1e-3 }
     "plant.encoder_count" = { abs = 1 }      # unset fields come from default
 
+    kind = "setpoint"               # what the report computes and plots: one of KINDS
+    [sweep]                         # run once per column (lists of equal length, zipped),
+    "controller.seed" = [1, 2, 3]   # e.g. five identifications (Table 2); a sweep runs
+    "plant.seed" = [1, 2, 3]        # on Dask (harness.sweep); keys as for --set
+
     [targets.final_load3]           # named metrics with limits, for the report module:
     metric = "final_value"          # loaded and checked for shape only (a string
     signal = "plant.theta[3]"       # `metric`, numeric `min` and/or `max`; other keys
@@ -63,7 +68,12 @@ DIST = ROOT / "dist"
 PLANT_FMU = DIST / "FlexibleDrive.fmu"
 CONTROLLER_FMU = DIST / "SensorlessPID.fmu"
 
+#: Kinds of experiment the report knows (harness.report): metrics and plots per kind.
+KINDS = ("plant", "rigid_motion", "identification", "flexible_estimation", "setpoint",
+         "tracking", "external_torque")
+
 _TOP_KEYS = {"name", "description", "duration", "step", "seed", "closed_loop", "record", "record_every",
+             "kind", "sweep",
              "reference", "tau_ext", "plant", "controller", "inputs", "tolerances", "targets"}
 _INPUT_KEYS = {"offset", "steps", "sines"}
 _TOL_KEYS = {"abs", "rel", "time"}
@@ -107,6 +117,8 @@ class Scenario:
     inputs: dict[str, InputSignal] = field(default_factory=dict)
     record: tuple[str, ...] | None = None
     record_every: int = 1
+    kind: str = "plant"
+    sweep: dict[str, tuple[Any, ...]] = field(default_factory=dict)
     reference: str = ""
     tolerances: dict[str, Tolerance] = field(default_factory=dict)
     default_tolerance: Tolerance = DEFAULT_TOLERANCE
@@ -135,6 +147,13 @@ class Scenario:
                 raise ScenarioError(f"--set {key}=...: use plant.NAME, controller.NAME, "
                                     "duration, step or seed")
         return replace(self, plant=plant, controller=ctrl, **top)
+
+    def sweep_points(self) -> list[dict[str, Any]]:
+        """The sweep's runs as ``--set`` dicts (one empty dict without a sweep)."""
+        if not self.sweep:
+            return [{}]
+        n = len(next(iter(self.sweep.values())))
+        return [{k: v[i] for k, v in self.sweep.items()} for i in range(n)]
 
     def _where(self) -> str:
         return str(self.source) if self.source else self.name
@@ -262,6 +281,16 @@ def parse_scenario(data: Mapping[str, Any], where: str, source: Path | None = No
             raise ScenarioError(f"{where}: record entry {bad[0]!r} must start with "
                                 "'plant.' or 'controller.'")
         record = tuple(record)
+    kind = data.get("kind", "plant")
+    if kind not in KINDS:
+        raise ScenarioError(f"{where}: kind {kind!r} is not one of {', '.join(KINDS)}")
+    sweep = {}
+    for key, values in _table(data.get("sweep", {}), "sweep", where).items():
+        if not isinstance(values, list) or not values:
+            raise ScenarioError(f"{where}: sweep.{key} must be a non-empty list")
+        sweep[key] = tuple(values)
+    if len({len(v) for v in sweep.values()}) > 1:
+        raise ScenarioError(f"{where}: the sweep's lists must have equal lengths")
     record_every = _integer(data.get("record_every", 1), "record_every", where)
     if record_every < 1:
         raise ScenarioError(f"{where}: record_every must be >= 1, got {record_every}")
@@ -276,7 +305,8 @@ def parse_scenario(data: Mapping[str, Any], where: str, source: Path | None = No
                     closed_loop=closed,
                     plant=_start_values(data.get("plant", {}), "plant", where),
                     controller=_start_values(data.get("controller", {}), "controller", where),
-                    inputs=inputs, record=record, record_every=record_every,
+                    inputs=inputs, record=record, record_every=record_every, kind=kind,
+                    sweep=sweep,
                     reference=ref, tolerances=tols,
                     default_tolerance=default, targets=_targets(data.get("targets", {}), where),
                     source=source)

@@ -1,0 +1,80 @@
+"""Parameter sweeps of a scenario, scaled out on Dask.
+
+A scenario's ``[sweep]`` table lists values per start value (zipped columns); each
+point is an independent co-simulation, run as one ``dask.delayed`` task.  The default
+scheduler is Dask's ``processes``: every worker is its own interpreter, which the
+PythonFMU FMUs need (they run inside the host's interpreter and share its modules, so
+two co-simulations must not share a process at the same time).  ``sync`` runs the
+points one after the other in this process (for tests and debugging); a
+``dask.distributed`` cluster is used when ``scheduler`` is its address
+(``tcp://host:8786``, with the ``distributed`` package installed).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from harness.errors import HarnessError
+from harness.scenarios import Scenario, run_scenario
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SweepRun:
+    """One point of a sweep: its overrides, its CSV (if written) and its traces."""
+
+    point: dict[str, Any]
+    csv_path: Path | None
+    traces: dict[str, np.ndarray]
+
+
+def _run_point(scn: Scenario, point: dict[str, Any], csv_path: Path | None) -> SweepRun:
+    run = run_scenario(scn.with_overrides(point), csv_path, progress=False)
+    return SweepRun(point, csv_path, run.traces)
+
+
+def point_label(point: dict[str, Any]) -> str:
+    """A file-name-safe label of a sweep point: ``controller.seed=3`` -> ``seed3``."""
+    parts = [f"{k.split('.')[-1]}{v}" for k, v in point.items()]
+    return "_".join(p.replace("[", "").replace("]", "") for p in parts) or "run"
+
+
+def run_sweep(scn: Scenario, out_dir: str | Path | None = None, *,
+              scheduler: str = "processes", workers: int | None = None) -> list[SweepRun]:
+    """Run every point of ``scn``'s sweep; CSVs go to ``out_dir/<name>_<label>.csv``.
+
+    Raises :class:`HarnessError` for an unknown scheduler; a failing point raises its
+    :class:`harness.errors.CoSimulationError` (the other points' CSVs are kept).
+    """
+    import dask
+
+    points = scn.sweep_points()
+    for point in points:  # bad keys fail here, before any process starts
+        scn.with_overrides(point)
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    tasks = [dask.delayed(_run_point)(
+        scn, point, out / f"{scn.name}_{point_label(point)}.csv" if out is not None else None)
+        for point in points]
+    log.info("sweep %s: %d points on %s", scn.name, len(points), scheduler)
+    if scheduler.startswith("tcp://"):
+        try:
+            from distributed import Client
+        except ImportError as err:
+            raise HarnessError("a cluster scheduler needs the `distributed` package") from err
+        with Client(scheduler) as client:
+            return list(client.gather(client.compute(tasks)))
+    if scheduler not in ("processes", "sync"):
+        # Not "threads": PythonFMU FMUs of several co-simulations would then run in one
+        # interpreter at once.
+        raise HarnessError(f"unknown scheduler {scheduler!r}: use processes, sync or tcp://...")
+    kwargs: dict[str, Any] = {"scheduler": scheduler}
+    if workers is not None and scheduler == "processes":
+        kwargs["num_workers"] = workers
+    return list(dask.compute(*tasks, **kwargs))
