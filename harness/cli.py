@@ -143,6 +143,13 @@ def _run_args(p: argparse.ArgumentParser) -> None:
                    help="also compare the trace with the scenario's reference (exit 1 if "
                         "a signal leaves its tube)")
     _fmu_args(p)
+    _workers_arg(p)
+
+
+def _workers_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="a sweep's points run on N Dask worker processes (default: one per "
+                        "core; 1 = one after the other in this process)")
 
 
 def _run(scn: "object", out: Path, args: argparse.Namespace) -> "object":
@@ -178,21 +185,61 @@ def cmd_run(args: argparse.Namespace) -> int:
     from harness.scenarios import check_reference, load_scenario, parse_set
 
     scn = load_scenario(args.scenario).with_overrides(parse_set(args.sets))
-    out = Path(args.out) / f"{scn.name}.csv"
-    run = _run(scn, out, args)
-    r = run.result
-    warn = sum(r.extra.get("fmu_warnings", {}).values())
-    _say(f"{scn.name}: {r.steps_done} steps of {r.step:g} s in {r.wall_time:.2f} s "
-         f"({r.us_per_step:.0f} us/step); wrote {out} ({len(r.names) - 1} signals, {r.rows} rows)"
-         + (f"; the FMUs logged {warn} warnings (-v shows them)" if warn else ""))
-    if args.check:
-        res = check_reference(scn, run.traces)
-        _say(res.summary())
-        if not res.passed:
-            print(f"flexdrive run: {len(res.failures)} signals leave their tubes "
-                  f"against {scn.reference_path()}", file=sys.stderr)
-            return 1
-    return 0
+    failed = 0
+    for point, out, traces, r in _run_points(scn, Path(args.out), args):
+        if r is not None:
+            warn = sum(r.extra.get("fmu_warnings", {}).values())
+            _say(f"{scn.name}: {r.steps_done} steps of {r.step:g} s in {r.wall_time:.2f} s "
+                 f"({r.us_per_step:.0f} us/step); wrote {out} ({len(r.names) - 1} signals, "
+                 f"{r.rows} rows)"
+                 + (f"; the FMUs logged {warn} warnings (-v shows them)" if warn else ""))
+        else:
+            _say(f"{scn.name} {point}: wrote {out}")
+        if args.check:
+            ref = _reference_file(scn, point)
+            res = check_reference(scn, traces, ref)
+            _say(res.summary())
+            if not res.passed:
+                print(f"flexdrive run: {len(res.failures)} signals leave their tubes "
+                      f"against {ref}", file=sys.stderr)
+                failed += 1
+    return 1 if failed else 0
+
+
+def _reference_file(scn: "object", point: dict) -> Path:
+    """The reference CSV of one sweep point (the scenario's own without a sweep)."""
+    from harness.sweep import point_label
+
+    path = scn.reference_path()
+    return path if not point else path.with_name(f"{path.stem}_{point_label(point)}.csv")
+
+
+def _run_points(scn: "object", out_dir: Path, args: argparse.Namespace,
+                as_reference: bool = False) -> list[tuple[dict, Path, dict, "object"]]:
+    """Run a scenario, or every point of its sweep (on Dask, ``--workers``), writing
+    ``out_dir/<name>[_<point>].csv`` (or the reference files); returns
+    ``(point, csv, traces, result or None)`` per point."""
+    from harness.sweep import point_label, run_sweep
+
+    if not scn.sweep:
+        out = _reference_file(scn, {}) if as_reference else out_dir / f"{scn.name}.csv"
+        run = _run(scn, out, args)
+        return [({}, out, run.traces, run.result)]
+    if args.plant or args.controller:
+        raise FlexDriveError("a sweep runs dist/'s FMUs (--plant/--controller apply to "
+                             "single runs)")
+    target = scn.reference_path().parent if as_reference else out_dir
+    workers = getattr(args, "workers", None)
+    runs = run_sweep(scn, target, scheduler="sync" if workers == 1 else "processes",
+                     workers=workers)
+    out = []
+    for r in runs:
+        path = _reference_file(scn, r.point) if as_reference else r.csv_path
+        if as_reference and r.csv_path != path:
+            r.csv_path.replace(path)
+        out.append((r.point, path, r.traces, None))
+    log.info("sweep %s: %s", scn.name, ", ".join(point_label(r.point) for r in runs))
+    return out
 
 
 # ------------------------------------------------------------------------- compare
@@ -262,17 +309,155 @@ def cmd_reference(args: argparse.Namespace) -> int:
     failed = []
     for scn in scns:
         try:
-            run = _run(scn, scn.reference_path(), args)
+            points = _run_points(scn, scn.reference_path().parent, args, as_reference=True)
         except FlexDriveError as err:
             if not args.all:
                 raise
             print(f"flexdrive reference: {scn.name}: {err}", file=sys.stderr)
             failed.append(scn.name)
             continue
-        _say(f"wrote {scn.reference_path()} ({run.result.rows} rows)")
+        for _, path, traces, _ in points:
+            _say(f"wrote {path} ({len(traces['time'])} rows)")
     if failed:
         print(f"flexdrive reference: failed: {', '.join(failed)}", file=sys.stderr)
         return 2
+    return 0
+
+
+# -------------------------------------------------------------------------- report
+def _report_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenarios", metavar="SCENARIO", nargs="*",
+                   help="scenarios to report (default: every closed-loop scenario)")
+    p.add_argument("--out", metavar="DIR", default="runs",
+                   help="folder for the traces, the plots and report.md (default runs/)")
+    p.add_argument("--from-csv", action="store_true",
+                   help="do not run: read the traces a previous run wrote to DIR")
+    p.add_argument("--no-plots", action="store_true", help="write no PNG files")
+    _fmu_args(p)
+    _workers_arg(p)
+
+
+def _report(names: Sequence[str], args: argparse.Namespace) -> int:
+    from harness.recording import read_trace
+    from harness.report import evaluate, to_markdown, to_text
+    from harness.scenarios import list_scenarios, load_scenario
+
+    scns = ([load_scenario(n) for n in names] if names
+            else [s for s in list_scenarios() if s.closed_loop])
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    reports, figures = [], {}
+    for scn in scns:
+        if args.from_csv:
+            from harness.sweep import point_label
+
+            runs = []
+            for point in scn.sweep_points():
+                stem = scn.name + (f"_{point_label(point)}" if point else "")
+                path = out_dir / f"{stem}.csv"
+                if not path.is_file():
+                    raise FlexDriveError(f"{path} does not exist: run without --from-csv")
+                runs.append((point, read_trace(path)))
+        else:
+            runs = [(p, tr) for p, _, tr, _ in _run_points(scn, out_dir, args)]
+        reports.append(evaluate(scn, runs))
+        if not args.no_plots:
+            from harness.plots import plot_scenario
+
+            figures[scn.name] = plot_scenario(scn, runs, out_dir / f"{scn.name}.png")
+    md = out_dir / "report.md"
+    md.write_text(to_markdown(reports, figures), encoding="utf-8")
+    _say(to_text(reports))
+    _say(f"wrote {md}" + (f" and {len(figures)} plots" if figures else ""))
+    bad = [r.scenario.name for r in reports if not r.passed]
+    if bad:
+        print(f"flexdrive report: targets failed in {', '.join(bad)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+@subcommand("report", help="run scenarios, compute their metrics, print the report",
+            description="Run each SCENARIO (default: every closed-loop scenario; a sweep on "
+                        "Dask), compute its metrics against the plant's ground truth "
+                        "(estimation errors per load and observer, k_hat and B_hat errors, "
+                        "final error, residual vibration, settling time, overshoot, tracking "
+                        "error), print them beside the paper's figures and the scenario's "
+                        "targets, and write DIR/report.md and one PNG per scenario. Exit 1 "
+                        "if a target fails.",
+            example="flexdrive report setpoint_load3\n  flexdrive report --out runs\n"
+                    "  flexdrive report fig7_flexible_estimation --from-csv --out runs",
+            configure=_report_args)
+def cmd_report(args: argparse.Namespace) -> int:
+    return _report(args.scenarios, args)
+
+
+# ---------------------------------------------------------------------------- demo
+def _demo_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="setpoint_load3",
+                   help="the closed-loop scenario to run (default setpoint_load3)")
+    p.add_argument("--out", metavar="DIR", default="runs", help="output folder (default runs/)")
+    p.add_argument("--no-plots", action="store_true", help="write no PNG files")
+
+
+@subcommand("demo", help="the main job: build the FMUs, run the closed loop, print the report",
+            description="Build dist/ (the FMUs and the SSP file), run the default closed-loop "
+                        "scenario (mode 0 on the paper's rig with realistic sensors: both "
+                        "off-line experiments, identification, then a sensorless 90 deg "
+                        "set-point of load 3) and print its report; DIR gets the trace, the "
+                        "plot and report.md. Exit 1 if a target fails.",
+            example="flexdrive demo\n  flexdrive demo --scenario fig8_setpoint_load1",
+            configure=_demo_args)
+def cmd_demo(args: argparse.Namespace) -> int:
+    from harness import build as b
+
+    for path in b.build():
+        _say(f"built {path}")
+    args.plant = args.controller = None
+    args.no_progress, args.from_csv, args.workers = False, False, None
+    return _report([args.scenario], args)
+
+
+# ------------------------------------------------------------------------ identify
+def _identify_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
+                   help="plant or controller start values (plant.k=0.12, plant.k_t=0.0426, "
+                        "controller.J_m_nom=2e-5 ...); repeatable")
+    p.add_argument("--out", metavar="DIR", default="runs", help="folder for the trace")
+    _fmu_args(p)
+
+
+@subcommand("identify", help="run the two off-line experiments and print what they identify",
+            description="Run the controller in mode 1 (experiment 1: friction and torque "
+                        "constant; experiment 2: stiffness and damping) on the plant given "
+                        "by --set (default: the paper's rig with realistic sensors), print "
+                        "k_hat and B_hat with their 95 % intervals, the torque constant, the "
+                        "friction, the paper's own regression, the true values, and the "
+                        "start values for a mode-2 run.",
+            example="flexdrive identify\n  flexdrive identify --set plant.k=0.2 --set plant.k_t=0.0426",
+            configure=_identify_args)
+def cmd_identify(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from harness.report import plant_parameter
+    from harness.scenarios import load_scenario, parse_set
+
+    scn = load_scenario("table2_identification")
+    scn = replace(scn, name="identify", sweep={}).with_overrides(parse_set(args.sets))
+    args.check = False
+    (_, out, tr, _), = _run_points(scn, Path(args.out), args)
+    v = {k.removeprefix("controller."): float(tr[k][-1]) for k in tr if k.startswith("controller.")}
+    k_true = plant_parameter(scn, "k")
+    _say(f"k_hat  = {v['k_hat']:.6g} +- {v['k_hat_ci']:.2g} N.m/rad   (plant: {k_true:.6g}, "
+         f"error {100 * (v['k_hat'] - k_true) / k_true:+.3f} %)")
+    _say(f"B_hat  = {v['B_hat']:.3g} N.m.s/rad   (plant: {plant_parameter(scn, 'B'):.3g}; "
+         "barely identifiable, NOTES.md)")
+    _say(f"k_t    = {v['k_t_hat']:.6g} N.m/A      (plant: {plant_parameter(scn, 'k_t'):.6g})")
+    _say(f"tau_c  = {v['tau_coulomb_hat']:.3g} N.m        (plant: "
+         f"{plant_parameter(scn, 'tau_coulomb'):.3g})")
+    _say(f"paper's Eq. 15, gamma-corrected: k = {v['k_hat_paper']:.6g} N.m/rad")
+    _say(f"trace: {out}")
+    _say(f"mode 2 with these: --set controller.mode=2 --set controller.k_hat_start={v['k_hat']!r} "
+         f"--set controller.B_hat_start={max(v['B_hat'], 0.0)!r}")
     return 0
 
 

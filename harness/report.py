@@ -97,6 +97,12 @@ def _k_error_pct(scn: Scenario, tr: Trace, point: Mapping[str, Any] | None = Non
                                     plant_parameter(scn, "k", point))
 
 
+def _k_rows(scn: Scenario, tr: Trace) -> list[Row]:
+    e = _k_error_pct(scn, tr)
+    return [Row("k_hat_error_pct", e, "%", "-3.7 (Table 2 mean vs Eq. 23)"),
+            Row("k_hat_abs_error_pct", abs(e), "%", "3.7")]
+
+
 def _setpoint(scn: Scenario, runs: Sequence[tuple[dict, Trace]]) -> list[Row]:
     _, tr = runs[0]
     load = int(controller_value(scn, "controlled_mass", 3))
@@ -107,7 +113,7 @@ def _setpoint(scn: Scenario, runs: Sequence[tuple[dict, Trace]]) -> list[Row]:
     est = M.estimation_errors(tr, n, "", t0)
     paper = PAPER["final_error_deg"].get(load)
     return [
-        Row("k_hat_error_pct", _k_error_pct(scn, tr), "%", "-3.7 (Table 2 mean)"),
+        *_k_rows(scn, tr),
         Row("final_error_deg", abs(sp.final_error_deg), "deg",
             f"{paper} (Fig. {7 + load})" if paper else ""),
         Row("residual_p2p_deg", max(sp.residual_p2p_deg), "deg", "not given"),
@@ -122,7 +128,7 @@ def _tracking(scn: Scenario, runs: Sequence[tuple[dict, Trace]]) -> list[Row]:
     load = int(controller_value(scn, "controlled_mass", 3))
     t0 = M.control_start(tr)
     rms, peak = M.tracking_errors(tr, load, t0)
-    return [Row("k_hat_error_pct", _k_error_pct(scn, tr), "%", "-3.7 (Table 2 mean)"),
+    return [*_k_rows(scn, tr),
             Row("tracking_rms_deg", rms, "deg", "shown, not quantified (Fig. 10)"),
             Row("tracking_peak_deg", peak, "deg", "shown, not quantified (Fig. 10)")]
 
@@ -144,6 +150,7 @@ def _identification(scn: Scenario, runs: Sequence[tuple[dict, Trace]]) -> list[R
         Row("k_hat_spread", k_sd, "N.m/rad", f"{pk_sd:.4f}"),
         Row("k_hat_error_pct", max(errs, key=abs), "%",
             f"{100 * (pk_mean - PAPER['k_theory']) / PAPER['k_theory']:.1f} (vs Eq. 23)"),
+        Row("k_hat_abs_error_pct", max(abs(e) for e in errs), "%", "3.7 (mean), 7.1 (worst run)"),
         Row("k_hat_paper_method_mean", kp_mean, "N.m/rad", "the paper's Eq. 15, gamma-corrected"),
         Row("B_hat_mean", B_mean, "N.m.s/rad", f"{pB_mean:.3g} (Eq. 25)"),
         Row("B_hat_spread", B_sd, "N.m.s/rad", f"{pB_sd:.2g}"),
@@ -208,6 +215,8 @@ def _external_torque(scn: Scenario, runs: Sequence[tuple[dict, Trace]]) -> list[
             Row("tau_ext_hat_after", float(np.mean(est[after])), "N.m"),
             Row("tau_ext_error_pct", 100.0 * (float(np.mean(est[after])) - value) / value, "%",
                 "'possible' (Sec. 5)"),
+            Row("tau_ext_abs_error_pct", 100.0 * abs(float(np.mean(est[after])) - value) / abs(value),
+                "%", ""),
             Row("final_error_deg", abs(err), "deg", "")]
 
 
