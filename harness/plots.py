@@ -61,6 +61,7 @@ ROW_HEIGHT = 2.8          # inches per excitation frequency (rigid_motion)
 RIGID_HEADER = 0.6        # inches of title above the rows (rigid_motion)
 BAND_DEG = 0.05           # the set-point goal of NOTES.md: every load within 0.05 deg
 ESTIMATION_WINDOW = 4.0   # s of the Fig. 7 error panels
+SMOOTH = 0.2             # s, moving mean of the noisy estimates in the magnified views
 PAPER_VALID_BELOW = 4.0   # rad/s, Sec. 4.1: Eq. 10 valid below this excitation frequency
 
 
@@ -125,6 +126,18 @@ class _Ctx:
 
 def _deg(x: np.ndarray) -> np.ndarray:
     return np.degrees(x)
+
+
+def _moving_mean(t: np.ndarray, x: np.ndarray, span: float) -> np.ndarray:
+    """Centred moving mean of ``x`` over ``span`` seconds (edges: the samples there are)."""
+    dt = float(np.median(np.diff(t))) if t.size > 1 else span
+    k = max(1, int(round(span / dt)))
+    if k <= 1 or x.size < k:
+        return x
+    c = np.cumsum(np.r_[0.0, x])
+    lo = np.clip(np.arange(x.size) - k // 2, 0, x.size)
+    hi = np.clip(lo + k, 0, x.size)
+    return (c[hi] - c[lo]) / (hi - lo)
 
 
 def _controller_value(scn: Scenario, name: str, default: float) -> float:
@@ -242,7 +255,8 @@ def _identification(ctx: _Ctx, runs: Runs, fig: Any) -> None:
         ax.set_xticks(np.arange(1, n_ticks + 1))
         ax.set_xticklabels([labels[i] if i < len(labels) else f"paper {i + 1}"
                             for i in range(n_ticks)], fontsize=8)
-        _style(ax, unit, xlabel="run (sweep point); paper: experiment number")
+        _style(ax, unit, xlabel="run (sweep point); paper: experiment number", legend=False)
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
 
 
 def _flexible_estimation(ctx: _Ctx, runs: Runs, fig: Any) -> str:
@@ -254,25 +268,28 @@ def _flexible_estimation(ctx: _Ctx, runs: Runs, fig: Any) -> str:
     axes = fig.subplots(n + 1, 1)
     a = axes[0]
     t = t_all[m]
-    for i in range(1, n + 1):
-        a.plot(t, _deg(ctx.sig(tr, f"plant.theta[{i}]")[m]), color=_color(i), lw=0.9,
-               label=f"load {i} (true)")
-    a.set_title("(a) the loads' true oscillation, forced through the resonances (phase 5)",
-                fontsize=9)
-    _style(a, "angle (deg)")
     # Past the first second's transient (as harness.report), a window of a few seconds.
     w0 = min(t5 + 1.0, float(t[-1]))
     w = (t_all >= w0 - 1e-12) & (t_all <= w0 + ESTIMATION_WINDOW + 1e-12) & m
     rest = (t_all >= w0 - 1e-12) & m
     for i in range(1, n + 1):
+        a.plot(t, _deg(ctx.sig(tr, f"plant.theta[{i}]")[m]), color=_color(i), lw=0.9,
+               label=f"load {i} (true)")
+    a.axvspan(float(t_all[w][0]), float(t_all[w][-1]), color="0.85", zorder=0,
+              label="window of (b)-(%s)" % chr(ord("a") + n))
+    a.set_title("(a) the loads' true oscillation, forced through the resonances (phase 5)",
+                fontsize=9)
+    _style(a, "angle (deg)")
+    for i in range(1, n + 1):
         ax = axes[i]
         th = ctx.sig(tr, f"plant.theta[{i}]")
         parts = []
-        for obs, style, label in (("kalman", "-", "Kalman observer"),
-                                  ("recursive", "--", "recursive observer (Eq. 20)")):
+        for obs, style, label, z in (("kalman", "-", "Kalman observer", 3),
+                                     ("recursive", "--", "recursive observer (Eq. 20)", 2)):
             est = ctx.sig(tr, f"controller.theta_hat_{obs}[{i}]")
             e = th - est
-            ax.plot(t_all[w], _deg(e[w]), style, lw=1.0, label=f"{label}: truth - estimate")
+            ax.plot(t_all[w], _deg(e[w]), style, lw=1.0, zorder=z,
+                    label=f"{label}: truth - estimate")
             parts.append(f"{obs} RMS {math.degrees(M.rms(e[rest])):.3g} deg")
         ax.axhline(0.0, color="k", lw=0.6)
         ax.set_title(f"({chr(ord('b') + i - 1)}) load {i}: estimation error "
@@ -320,25 +337,29 @@ def _setpoint(ctx: _Ctx, runs: Runs, fig: Any) -> str:
         ax.axhspan(-BAND_DEG, BAND_DEG, color="tab:green", alpha=0.15,
                    label=f"+-{BAND_DEG} deg band")
         ax.axhline(0.0, color="tab:red", ls=":", lw=1.0, label="set-point")
-        ys = [BAND_DEG]
+        ys, spreads = [BAND_DEG], []
         for i in loads:
             e_true = _deg(th[i] - ref)[z]
             e_est = _deg(ctx.sig(tr, f"controller.theta_hat[{i}]")[m] - ref)[z]
-            ax.plot(t[z], e_true, color=_color(i), lw=1.2, label=f"load {i} (true)")
-            ax.plot(t[z], e_est, "--", color=_color(i), lw=0.9, alpha=0.8,
-                    label=f"load {i} estimate")
-            tail = slice(e_true.size // 2, None)
-            ys.append(float(np.max(np.abs(e_true[tail]))))
-            ys.append(float(np.max(np.abs(e_est[tail]))))
-        lim = 1.3 * max(ys)
-        ax.set_ylim(-lim, lim)
+            ax.plot(t[z], _moving_mean(t[z], e_est, SMOOTH), "--", color=_color(i), lw=1.0,
+                    zorder=2, label=f"load {i} estimate ({SMOOTH:g} s mean)")
+            spreads.append(f"{i}: {np.std(e_est):.2g}")
+            ax.plot(t[z], e_true, color=_color(i), lw=1.4, zorder=3, label=f"load {i} (true)")
+            ys.append(float(np.max(np.abs(e_true[e_true.size // 2:]))))
+        # Scaled to the true angles; the noisier estimate may leave the view.
+        lim = 1.5 * max(ys)
+        ax.set_ylim(-lim, 1.6 * lim)  # room for the legend above the traces
         if tag == "b":
             ax.set_title(f"(b) load {load} magnified near the set-point: final error "
-                         f"{final:+.4f} deg (mean of the last 1 s)", fontsize=9)
+                         f"{final:+.4f} deg (mean of the last 1 s)\n"
+                         f"raw estimate's spread (deg) {', '.join(spreads)}", fontsize=9)
         else:
             ax.set_title(f"(c) the other loads ({', '.join(map(str, loads)) or 'none'}) "
-                         "near the set-point", fontsize=9)
-        _style(ax, "angle - set-point (deg)", "time since the control phase began (s)")
+                         "near the set-point\n"
+                         f"raw estimates' spread (deg) {', '.join(spreads)}", fontsize=9)
+        _style(ax, "angle - set-point (deg)", "time since the control phase began (s)",
+               legend=False)
+        ax.legend(fontsize=7, loc="upper center", ncol=2)
     return note
 
 
@@ -350,16 +371,21 @@ def _tracking(ctx: _Ctx, runs: Runs, fig: Any) -> str:
     th = ctx.sig(tr, f"plant.theta[{load}]")[m]
     est = ctx.sig(tr, f"controller.theta_hat[{load}]")[m]
     a, b = fig.subplots(2, 1, sharex=True, height_ratios=(3, 2))
-    a.plot(t, _deg(ref), ":", color="tab:red", lw=1.6, label="reference")
+    a.plot(t, _deg(ref), color="tab:red", lw=4.0, alpha=0.35, label="reference")
+    a.plot(t, _deg(est), "k--", lw=0.7, alpha=0.6, label=f"load {load} estimate (fed back)")
     a.plot(t, _deg(th), color=_color(load), lw=1.2, label=f"load {load} (true)")
-    a.plot(t, _deg(est), "k--", lw=0.9, label=f"load {load} estimate (fed back)")
     a.set_title(f"(a) load {load} tracks the reference on its estimate (control from "
                 f"t = {t0:.2f} s)", fontsize=9)
     _style(a, "angle (deg)", "")
     e = th - ref
-    b.plot(t, _deg(e), color=_color(load), lw=1.0, label="true - reference")
-    b.plot(t, _deg(est - ref), "k--", lw=0.8, label="estimate - reference (what the loop sees)")
+    e_est = _deg(est - ref)
+    b.plot(t, _moving_mean(t, e_est, SMOOTH), "k--", lw=0.9, zorder=2,
+           label=f"estimate - reference (what the loop sees), {SMOOTH:g} s mean "
+                 f"(raw spread {np.std(e_est):.2g} deg)")
+    b.plot(t, _deg(e), color=_color(load), lw=1.3, zorder=3, label="true - reference")
     b.axhline(0.0, color="k", lw=0.6)
+    lim = 1.5 * max(BAND_DEG, float(np.max(np.abs(_deg(e)))))
+    b.set_ylim(-lim, lim)  # scaled to the true error; the noisier estimate may leave the view
     b.set_title(f"(b) tracking error: RMS {math.degrees(M.rms(e)):.3g} deg, peak "
                 f"{math.degrees(float(np.max(np.abs(e)))):.3g} deg", fontsize=9)
     _style(b, "error (deg)", "time since the control phase began (s)")
