@@ -131,8 +131,11 @@ class SensorlessController:
         cfg = self.cfg
         self.model = model
         theta0 = self.angle.value
-        self.kalman = KalmanChainObserver(model, self.h, KalmanTuning(encoder_cpr=cfg.encoder_cpr),
-                                          initial_angle=theta0)
+        # The closed-loop tuning trades estimation accuracy for a quiet command; the
+        # estimation test has no loop to disturb and uses the estimation preset.
+        tuning = (KalmanTuning.for_estimation(cfg.encoder_cpr) if cfg.forcing_amplitude > 0.0
+                  else KalmanTuning(encoder_cpr=cfg.encoder_cpr))
+        self.kalman = KalmanChainObserver(model, self.h, tuning, initial_angle=theta0)
         self.recursive = RecursiveChainObserver(model, cfg.g_dist, cfg.g_lpf, self.h)
         self.dob = ReflectedTorqueObserver(model.J_m, model.k_t, cfg.g_dist, self.h)
         out = self.out
