@@ -24,7 +24,7 @@ Per kind (``runs`` are ``(sweep point, traces)`` pairs, as for :func:`harness.re
   tracking error below.
 - ``external_torque``: ``tau_ext_hat`` against the true ``tau_ext``; the controlled
   load's angle near its set-point.
-- ``plant``: the true angles (and the scenario's input current).
+- ``plant``: the true angles, each load relative to the motor, and the inputs.
 
 A needed signal that was not recorded raises :class:`PlotError` naming the scenario,
 the figure and the signal.
@@ -55,7 +55,7 @@ FIGSIZE: dict[str, tuple[float, float]] = {
     "setpoint": (11.0, 8.5),
     "tracking": (11.0, 7.5),
     "external_torque": (11.0, 7.5),
-    "plant": (11.0, 6.5),
+    "plant": (11.0, 8.5),
 }
 ROW_HEIGHT = 2.8          # inches per excitation frequency (rigid_motion)
 RIGID_HEADER = 0.6        # inches of title above the rows (rigid_motion)
@@ -275,7 +275,7 @@ def _flexible_estimation(ctx: _Ctx, runs: Runs, fig: Any) -> str:
     for i in range(1, n + 1):
         a.plot(t, _deg(ctx.sig(tr, f"plant.theta[{i}]")[m]), color=_color(i), lw=0.9,
                label=f"load {i} (true)")
-    a.axvspan(float(t_all[w][0]), float(t_all[w][-1]), color="0.85", zorder=0,
+    a.axvspan(float(t_all[w][0]), float(t_all[w][-1]), color="0.92", zorder=0,
               label="window of (b)-(%s)" % chr(ord("a") + n))
     a.set_title("(a) the loads' true oscillation, forced through the resonances (phase 5)",
                 fontsize=9)
@@ -428,26 +428,37 @@ def _plant(ctx: _Ctx, runs: Runs, fig: Any) -> str:
     _, tr, note = _first_run(ctx, runs)
     n = ctx.n_loads(tr)
     t = ctx.sig(tr, "time")
+    th_m = ctx.sig(tr, "plant.theta_m")
     i_ref = ctx.scn.inputs.get("i_ref")
-    axes = fig.subplots(2 if i_ref is not None else 1, 1, sharex=True, squeeze=False)[:, 0]
-    a = axes[0]
-    a.plot(t, _deg(ctx.sig(tr, "plant.theta_m")), "k", lw=1.0, label="motor (true)")
+    rows = 3 if i_ref is not None else 2
+    axes = fig.subplots(rows, 1, sharex=True)
+    a, d = axes[0], axes[1]
+    a.plot(t, _deg(th_m), "k", lw=1.0, label="motor (true)")
     for i in range(1, n + 1):
-        a.plot(t, _deg(ctx.sig(tr, f"plant.theta[{i}]")), color=_color(i), lw=1.0,
-               label=f"load {i} (true)")
+        th = ctx.sig(tr, f"plant.theta[{i}]")
+        a.plot(t, _deg(th), color=_color(i), lw=1.0, label=f"load {i} (true)")
+        d.plot(t, _deg(th - th_m), color=_color(i), lw=1.0, label=f"load {i} - motor")
     a.set_title("(a) the plant's true angles", fontsize=9)
-    _style(a, "angle (deg)", "" if i_ref is not None else "time (s)")
+    d.axhline(0.0, color="k", lw=0.6)
+    d.set_title("(b) the chain's flexing: each load's true angle relative to the motor",
+                fontsize=9)
+    _style(a, "angle (deg)", "")
+    _style(d, "angle (deg)", "" if i_ref is not None else "time (s)")
     if i_ref is not None:
-        b = axes[1]
+        b = axes[2]
         b.plot(t, [i_ref(float(x)) for x in t], color="tab:gray", lw=1.0, label="i_ref (input)")
+        handles, labels = b.get_legend_handles_labels()
         tau = ctx.scn.inputs.get("tau_ext")
         if tau is not None:
             b2 = b.twinx()
             b2.plot(t, [1e3 * tau(float(x)) for x in t], color="tab:red", lw=1.0,
-                    label="tau_ext (input)")
+                    label="tau_ext (input, right axis)")
             b2.set_ylabel("tau_ext (mN m)", color="tab:red")
-        b.set_title("(b) the inputs", fontsize=9)
-        _style(b, "current (A)")
+            h2, l2 = b2.get_legend_handles_labels()
+            handles, labels = handles + h2, labels + l2
+        b.set_title("(c) the inputs", fontsize=9)
+        _style(b, "current (A)", legend=False)
+        b.legend(handles, labels, fontsize=8, loc="best")
     return note
 
 
