@@ -321,8 +321,8 @@ def _setpoint(ctx: _Ctx, runs: Runs, fig: Any) -> str:
     for i in range(1, n + 1):
         a.plot(t, _deg(th[i]), color=_color(i), lw=1.3 if i == load else 0.9,
                label=f"load {i} (true)")
-    a.plot(t, _deg(est), "k--", lw=1.0, label=f"load {load} estimate (fed back)")
-    a.plot(t, _deg(traj), ":", color="tab:red", lw=1.2, label="reference")
+    a.plot(t, _deg(traj), color="tab:red", lw=4.0, alpha=0.35, zorder=1, label="reference")
+    a.plot(t, _deg(est), "k--", lw=0.8, label=f"load {load} estimate (fed back)")
     a.set_title(f"(a) set-point {math.degrees(ref):g} deg on load {load}, sensorless: "
                 f"the loads during control (from t = {t0:.2f} s)", fontsize=9)
     _style(a, "angle (deg)", "time since the control phase began (s)")
