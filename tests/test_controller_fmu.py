@@ -367,7 +367,8 @@ def test_non_finite_input_refused_state_kept(make_slave, ctrl_dir: Path, mode: i
 def _mode0_session(make_slave, ctrl_dir: Path) -> dict[str, Any]:  # noqa: ANN001
     cfg = ControllerConfig()
     K_id = experiments_steps(cfg)
-    at = (3000, 15000, K_id - 400)  # experiment 1, experiment 2, 0.4 s before control
+    # experiment 1, experiment 2, 0.4 s before control, in control
+    at = (3000, 15000, K_id - 400, K_id + 600)
     N = K_id + 1200
     ctrl = Controller(make_slave, ctrl_dir, name="mode0").init()
     loop = Loop(DriveParameters(**REALISTIC))
@@ -391,27 +392,31 @@ def test_fmu_state_restores_bit_for_bit_in_every_phase_of_mode_0(make_slave, ctr
     _MODE0.update(s)  # reused by the equality test below (same closed loop)
     ctrl, ref, saved, names = s["ctrl"], s["ref"], s["saved"], s["ctrl"].out_names
     phase = ref[:, -1]
-    k1, k2, k3 = s["at"]
+    k1, k2, k3, k4 = s["at"]
     assert phase[k1] == P_EXP1 and phase[k2] == P_EXP2 and phase[k3] == P_EXP2
+    assert phase[k4] == P_CONTROL
     # the step that ends experiment 2 (step K_id - 1, 0-based) identifies and controls
     assert phase[s["K_id"] - 2] == P_EXP2
     assert np.all(phase[s["K_id"] - 1:] == P_CONTROL)
     # the rerun crosses the transition (identification) and runs 0.8 s of control
-    for k, length in ((k1, 1000), (k2, 1000), (k3, s["N"] - k3)):
+    for k, length in ((k1, 1000), (k2, 1000), (k3, s["N"] - k3), (k4, s["N"] - k4)):
         state, loop_state = saved[k]
         ctrl.slave.setFMUstate(state)
         loop = Loop(DriveParameters(**REALISTIC))
         loop.set_state(loop_state)
         again = loop.run(ctrl.step, length, ctrl.i_ref_col)
         assert_same(again, ref[k:k + length], names, f"rerun from step {k} (phase {phase[k]:.0f})")
-    # serialised and deserialised into a second instance, across the transition
-    blob = ctrl.slave.serializeFMUstate(saved[k3][0])
-    other = Controller(make_slave, ctrl_dir, name="mode0b").init()
-    other.slave.setFMUstate(other.slave.deSerializeFMUstate(blob))
-    loop = Loop(DriveParameters(**REALISTIC))
-    loop.set_state(saved[k3][1])
-    assert_same(loop.run(other.step, s["N"] - k3, other.i_ref_col), ref[k3:], names,
-                "deserialised state across the transition")
+    # serialised and deserialised into a fresh instance (in experiment 1), across the
+    # transition and in control (the identified model is rebuilt from the state)
+    for k in (k3, k4):
+        blob = ctrl.slave.serializeFMUstate(saved[k][0])
+        other = Controller(make_slave, ctrl_dir, name=f"mode0_{k}").init()
+        other.slave.setFMUstate(other.slave.deSerializeFMUstate(blob))
+        loop = Loop(DriveParameters(**REALISTIC))
+        loop.set_state(saved[k][1])
+        assert_same(loop.run(other.step, s["N"] - k, other.i_ref_col), ref[k:], names,
+                    f"deserialised state of step {k} in a fresh instance")
+        make_slave.free(other.slave)
     for state, _ in saved.values():
         ctrl.slave.freeFMUstate(state)
 
@@ -447,7 +452,8 @@ def test_fmu_state_and_equality_in_mode_2(make_slave, ctrl_dir: Path) -> None:
     assert_same(loop.run(ctrl.step, N - k_save, ctrl.i_ref_col), ref[k_save:], names,
                 "mode 2 rerun")
     blob = ctrl.slave.serializeFMUstate(saved["s"])
-    other = Controller(make_slave, ctrl_dir, name="mode2b", params=params).init()
+    # into an instance with other parameters (defaults: mode 0): the state carries them
+    other = Controller(make_slave, ctrl_dir, name="mode2b").init()
     other.slave.setFMUstate(other.slave.deSerializeFMUstate(blob))
     loop.set_state(saved["loop"])
     assert_same(loop.run(other.step, N - k_save, other.i_ref_col), ref[k_save:], names,
@@ -458,6 +464,23 @@ def test_fmu_state_and_equality_in_mode_2(make_slave, ctrl_dir: Path) -> None:
                 plain_loop(ControllerConfig(mode=2, observer=1), names, 800,
                            DriveParameters(**REALISTIC)),
                 names, "mode 2, recursive observer: FMU vs plain controller")
+
+
+def test_reset_gives_a_fresh_instance(make_slave, ctrl_dir: Path) -> None:
+    """fmi2Reset (the harness reuses instances across runs) brings back the start
+    values and a fresh controller: the next run equals a new instance's."""
+    plant = DriveParameters(**REALISTIC)
+    fresh = fmu_loop(Controller(make_slave, ctrl_dir, name="fresh").init(), 400, plant)
+    ctrl = Controller(make_slave, ctrl_dir, name="reused", params={"mode": 2, "kp": 0.5}).init()
+    fmu_loop(ctrl, 300, plant)
+    ctrl.slave.terminate()
+    ctrl.slave.reset()
+    assert ctrl.slave.getInteger([ctrl.vars["mode"].valueReference]) == [0]
+    assert ctrl.slave.getReal([ctrl.vars["kp"].valueReference]) == [1.0]
+    ctrl.slave.setupExperiment(startTime=0.0)
+    ctrl.slave.enterInitializationMode()
+    ctrl.init()
+    assert_same(fmu_loop(ctrl, 400, plant), fresh, ctrl.out_names, "after fmi2Reset")
 
 
 def test_same_configuration_same_trace(make_slave, ctrl_dir: Path) -> None:

@@ -18,11 +18,16 @@ libcosim notes (measured with libcosimpy 0.0.6):
   alone comes back empty): read step 0 with ``sample_count=2``, the rest from step 1;
 - libcosim calls the FMUs from its own worker thread: the PythonFMU binary takes the
   GIL per call and ctypes releases it while ``cosim_execution_step`` runs, so the
-  Python FMUs run in this very process.
+  Python FMUs run in a Python host's process; here that process is a child (see
+  :func:`run_libcosim`).
 """
 from __future__ import annotations
 
 import io
+import json
+import subprocess
+import sys
+import tempfile
 import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
@@ -138,8 +143,27 @@ def libcosim_step_sizes(n: int, h_ns: int = 1_000_000) -> list[float]:
 def run_libcosim(plant_start: dict[str, float | int], n_steps: int) -> dict[str, np.ndarray]:
     """ClosedLoop.ssp run by libcosim for ``n_steps``, plant start values
     ``plant_start``, controller :data:`CONTROLLER`.  Returns the signals at
-    t_0 .. t_N (row k: the sample after step k)."""
+    t_0 .. t_N (row k: the sample after step k).
+
+    Runs in a child process (this file as a script): in the pytest process, after the
+    FMPy tests have loaded and freed many PythonFMU instances, libcosim's run aborted
+    (SIGABRT inside ``cosim_execution_step``) in 2 of 6 runs with pytest's fd capture;
+    alone, or without fd capture, it never did (0 of 32).  A child keeps the second
+    importer's run independent of what this process did before."""
     pytest.importorskip("libcosimpy", reason="pip install libcosimpy (test extra)")
+    with tempfile.TemporaryDirectory(prefix="flexdrive_libcosim_") as tmp:
+        out = Path(tmp) / "trace.json"
+        job = {"plant": plant_start, "n_steps": n_steps, "out": str(out)}
+        proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), json.dumps(job)],
+                              cwd=ROOT, capture_output=True, text=True, timeout=300)
+        if proc.returncode != 0 or not out.exists():
+            pytest.fail(f"libcosim child failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+        data = json.loads(out.read_text())
+    return {sig: np.array(v, dtype=float) for sig, v in data.items()}
+
+
+def _libcosim_child(plant_start: dict[str, float | int], n_steps: int) -> dict[str, list[float]]:
+    """The libcosim run itself (in the child process)."""
     from libcosimpy.CosimEnums import CosimVariableType
     from libcosimpy.CosimExecution import CosimExecution
     from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
@@ -177,7 +201,7 @@ def run_libcosim(plant_start: dict[str, float | int], n_steps: int) -> dict[str,
         _, steps0, v0 = read(s, r, from_step=0, sample_count=2)  # only step 0 survives
         _, steps, v = read(s, r, from_step=1, sample_count=n_steps)
         assert list(steps0) + list(steps) == list(range(n_steps + 1)), sig
-        out[sig] = np.array(list(v0) + list(v), dtype=float)
+        out[sig] = [float(x) for x in list(v0) + list(v)]
     return out
 
 
@@ -279,3 +303,8 @@ def test_libcosim_vs_harness_master_ideal_encoder() -> None:
     print(f"libcosim vs harness (ideal encoder, {N} steps), max |difference|:", worst)
     assert all(w < 1e-9 for w in worst.values()), worst
     assert any(w > 0.0 for w in worst.values())  # the jitter is real, the test not a no-op
+
+
+if __name__ == "__main__":  # the libcosim child of run_libcosim
+    _job = json.loads(sys.argv[1])
+    Path(_job["out"]).write_text(json.dumps(_libcosim_child(_job["plant"], _job["n_steps"])))
