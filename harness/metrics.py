@@ -137,3 +137,24 @@ def spread(values: Sequence[float]) -> tuple[float, float]:
     """Mean and sample standard deviation."""
     a = np.asarray(values, dtype=float)
     return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
+
+
+def rigid_motion_fitted(trace: Trace, phase: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """The rigid-motion estimate of Eq. (10) with its integration constants fitted.
+
+    The FMU's ``theta_hat_rigid`` runs on line with ``c1 = c2 = 0``; any constant bias
+    of ``tau_ref_hat`` (friction left over, N m) then grows as ``t^2``.  As in the
+    identification, ``c1 t + c2`` and a constant-torque term ``c0 t^2`` are fitted by
+    least squares to the motor angle over the experiment (the joint deflection the
+    motor angle adds averages out).  Returns the experiment's mask and the estimate
+    (rad).
+    """
+    m = signal(trace, "controller.phase") == phase
+    if not m.any():
+        raise MetricError(f"phase {phase} is not in the trace")
+    t = signal(trace, "time")[m]
+    raw = signal(trace, "controller.theta_hat_rigid")[m]
+    tt = t - t[0]
+    A = np.column_stack([np.ones_like(tt), tt, tt ** 2])
+    c, *_ = np.linalg.lstsq(A, signal(trace, "plant.theta_m")[m] - raw, rcond=None)
+    return m, raw + A @ c

@@ -187,10 +187,11 @@ def _rigid_motion(ctx: _Ctx, runs: Runs, fig: Any) -> None:
     axes = fig.subplots(len(runs), 2, squeeze=False)
     for row, (point, tr) in enumerate(runs):
         f = float(point.get("controller.f_init", _controller_value(ctx.scn, "f_init", 1.0)))
-        m = ctx.phase_mask(tr, 2, "experiment 2, the rigid-motion experiment")
+        ctx.phase_mask(tr, 2, "experiment 2, the rigid-motion experiment")
+        ctx.sig(tr, "controller.theta_hat_rigid")
+        m, est = M.rigid_motion_fitted(tr)  # Eq. 10 with c1, c2 fitted
         n = ctx.n_loads(tr)
         t = ctx.sig(tr, "time")[m]
-        est = ctx.sig(tr, "controller.theta_hat_rigid")[m]
         a, b = axes[row]
         worst = 0.0
         for i in range(1, n + 1):

@@ -162,11 +162,7 @@ def _rigid_motion(scn: Scenario, runs: Sequence[tuple[dict, Trace]]) -> list[Row
     rows = []
     for point, tr in runs:
         f = float(point.get("controller.f_init", controller_value(scn, "f_init", 1.0)))
-        phase = M.signal(tr, "controller.phase")
-        m = phase == 2
-        if not m.any():
-            raise M.MetricError(f"{scn.name}: experiment 2 not in the trace")
-        th = M.signal(tr, "controller.theta_hat_rigid")[m]
+        m, th = M.rigid_motion_fitted(tr)
         n = sum(1 for k in tr if k.startswith("plant.theta["))
         worst = max(M.rms(th - M.signal(tr, f"plant.theta[{i}]")[m]) for i in range(1, n + 1))
         flex = M.rms(M.signal(tr, "plant.theta_m")[m] - M.signal(tr, f"plant.theta[{n}]")[m])
