@@ -274,7 +274,25 @@ def _ols(A: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # ----------------------------------------------------------------------------- experiment 1
 
 
-class ActuatorExperiment:
+class _Experiment:
+    """What both experiments share: ``n_steps`` samples of ``h`` s, counted by ``k``."""
+
+    n_steps: int
+    h: float
+    k: int
+
+    @property
+    def duration(self) -> float:
+        """Simulated duration (s)."""
+        return self.n_steps * self.h
+
+    @property
+    def done(self) -> bool:
+        """All samples taken."""
+        return self.k >= self.n_steps
+
+
+class ActuatorExperiment(_Experiment):
     """Experiment 1: friction and torque constant from the motor's own measurements.
 
     Args:
@@ -320,14 +338,6 @@ class ActuatorExperiment:
         self.i_a: list[float] = []
         self.omega_m: list[float] = []
 
-    @property
-    def duration(self) -> float:
-        """Simulated duration (s)."""
-        return self.n_steps * self.h
-
-    @property
-    def done(self) -> bool:
-        return self.k >= self.n_steps
 
     def step(self, i_a: float, omega_m: float) -> float:
         """Record the sample (A, rad/s) and return the current command (A)."""
@@ -395,7 +405,7 @@ class ActuatorExperiment:
 # ----------------------------------------------------------------------------- experiment 2
 
 
-class ChainExperiment:
+class ChainExperiment(_Experiment):
     """Experiment 2: joint stiffness and damping (Eq. 10-15 and the impedance fit).
 
     Args:
@@ -475,14 +485,6 @@ class ChainExperiment:
         self.omega_m: list[float] = []
         self.tau_hat: list[float] = []
 
-    @property
-    def duration(self) -> float:
-        """Simulated duration (s)."""
-        return self.n_steps * self.h
-
-    @property
-    def done(self) -> bool:
-        return self.k >= self.n_steps
 
     def reference(self, k: int) -> tuple[float, float, float]:
         """Motor reference at step ``k``: drift plus enveloped excitation (rad, rad/s, rad/s^2)."""
