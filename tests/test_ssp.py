@@ -145,21 +145,37 @@ def run_libcosim(plant_start: dict[str, float | int], n_steps: int) -> dict[str,
     ``plant_start``, controller :data:`CONTROLLER`.  Returns the signals at
     t_0 .. t_N (row k: the sample after step k).
 
-    Runs in a child process (this file as a script): in the pytest process, after the
-    FMPy tests have loaded and freed many PythonFMU instances, libcosim's run aborted
-    (SIGABRT inside ``cosim_execution_step``) in 2 of 6 runs with pytest's fd capture;
-    alone, or without fd capture, it never did (0 of 32).  A child keeps the second
-    importer's run independent of what this process did before."""
+    Runs in a child process (this file as a script), so that the second importer's
+    run does not depend on what this process did before.
+
+    Known problem, not solved: libcosim steps the two FMUs in parallel on its worker
+    threads, and now and then the process dies of heap corruption (glibc "corrupted
+    double-linked list", SIGABRT inside ``cosim_execution_step``): seen in 2 of 6
+    in-process runs after the FMPy tests and in 2 of about 16 child runs during a
+    loaded full run, never in 22 standalone child runs.  A child killed by a signal is
+    therefore retried (at most twice) with a warning that carries its stderr; any
+    other failure fails the test at once."""
+    import warnings
+
     pytest.importorskip("libcosimpy", reason="pip install libcosimpy (test extra)")
-    with tempfile.TemporaryDirectory(prefix="flexdrive_libcosim_") as tmp:
-        out = Path(tmp) / "trace.json"
-        job = {"plant": plant_start, "n_steps": n_steps, "out": str(out)}
-        proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), json.dumps(job)],
-                              cwd=ROOT, capture_output=True, text=True, timeout=300)
-        if proc.returncode != 0 or not out.exists():
-            pytest.fail(f"libcosim child failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
-        data = json.loads(out.read_text())
-    return {sig: np.array(v, dtype=float) for sig, v in data.items()}
+    job_plant = dict(plant_start)
+    for attempt in range(3):
+        with tempfile.TemporaryDirectory(prefix="flexdrive_libcosim_") as tmp:
+            out = Path(tmp) / "trace.json"
+            job = {"plant": job_plant, "n_steps": n_steps, "out": str(out)}
+            proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), json.dumps(job)],
+                                  cwd=ROOT, capture_output=True, text=True, timeout=300)
+            if proc.returncode == 0 and out.exists():
+                data = json.loads(out.read_text())
+                return {sig: np.array(v, dtype=float) for sig, v in data.items()}
+        tail = "\n".join(line for line in proc.stderr.splitlines()
+                         if "[debug]" not in line)[-2000:]
+        if proc.returncode >= 0 or attempt == 2:
+            pytest.fail(f"libcosim child failed (exit {proc.returncode}, attempt {attempt + 1}):"
+                        f"\n{tail}")
+        warnings.warn(f"libcosim child killed by signal {-proc.returncode} (attempt "
+                      f"{attempt + 1}; known intermittent crash, see run_libcosim): {tail[-500:]}")
+    raise AssertionError("unreachable")
 
 
 def _libcosim_child(plant_start: dict[str, float | int], n_steps: int) -> dict[str, list[float]]:
