@@ -44,7 +44,6 @@ _INTEGERS = (
     ("controlled_mass", "which load's estimate is fed back: 1..n"),
     ("observer", "which estimate feeds the controller: 0 Kalman observer, 1 the paper's "
                  "recursive chain (Eq. 16-20)"),
-    ("seed", "seed of the identification excitation's phases"),
     ("encoder_cpr", "the drive's encoder resolution (counts/rev, data sheet); 0 = ideal"),
     ("trajectory", "reference of the controlled load: 0 smooth move to theta_ref; 1 multi-"
                    "segment trajectory (Fig. 10a); 2 sine of amplitude theta_ref (Fig. 10b)"),

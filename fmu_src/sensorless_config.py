@@ -37,7 +37,6 @@ class ControllerConfig:
         observer: 0 the Kalman observer feeds the controller, 1 the paper's recursive chain.
         sample_time: the communication step the observers are designed for (s).
         trajectory_time: duration of the smooth move to ``theta_ref`` (s); 0 = a step.
-        seed: seed of the identification excitation's phases.
         excitation: experiment 2's input: 0 the paper's single sine at ``f_init``,
             1 a Fourier-synthesised multi-sine on multiples of ``f_init`` below the
             first resonance.
@@ -73,7 +72,6 @@ class ControllerConfig:
     observer: int = OBSERVER_KALMAN
     sample_time: float = 1e-3
     trajectory_time: float = 2.0
-    seed: int = 1
     excitation: int = 1
     encoder_cpr: int = 8000
     trajectory: int = 0

@@ -485,11 +485,9 @@ def test_reset_gives_a_fresh_instance(make_slave, ctrl_dir: Path) -> None:
 
 def test_same_configuration_same_trace(make_slave, ctrl_dir: Path) -> None:
     """Two instances with the same parameters (and the same seeded plant) give the same
-    trace bit for bit.  (The controller's ``seed`` parameter is not used by
-    fmu_src at all: the excitation is Schroeder-phased and deterministic, so a test that
-    another seed changes the trace would fail; reported, not asserted.)"""
-    a = Controller(make_slave, ctrl_dir, name="a", params={"mode": 1, "seed": 5}).init()
-    b = Controller(make_slave, ctrl_dir, name="b", params={"mode": 1, "seed": 5}).init()
+    trace bit for bit (the controller draws no random numbers: it has no ``seed``)."""
+    a = Controller(make_slave, ctrl_dir, name="a", params={"mode": 1}).init()
+    b = Controller(make_slave, ctrl_dir, name="b", params={"mode": 1}).init()
     plant = DriveParameters(**REALISTIC)
     assert_same(fmu_loop(a, 1500, plant), fmu_loop(b, 1500, plant), a.out_names, "same seed")
 

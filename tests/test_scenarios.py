@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from harness.report import evaluate
@@ -73,3 +74,68 @@ def test_reference_catches_a_half_percent_offset(scenario_runs) -> None:
     res = check_reference(scn, bad, _reference(scn, point))
     assert not res.passed
     assert [f.name for f in res.failures] == ["plant.theta[3]"]
+
+
+def test_closed_loop_csv_is_byte_identical_on_rerun(tmp_path: Path) -> None:
+    """Two runs of a closed-loop scenario with the same seed write the same bytes."""
+    from dataclasses import replace
+
+    from harness.scenarios import run_scenario
+
+    base = SCENARIOS["setpoint_load3"]
+    base = replace(base, record=base.record + ("plant.i_a",))  # the noisy measurement too
+    scn = base.with_overrides({"duration": 3.0})
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    run_scenario(scn, a, progress=False)
+    run_scenario(scn, b, progress=False)
+    assert a.read_bytes() == b.read_bytes()
+    other = base.with_overrides({"duration": 3.0, "seed": 99})
+    c = tmp_path / "c.csv"
+    run_scenario(other, c, progress=False)
+    assert c.read_bytes() != a.read_bytes()  # the plant's noise follows the seed
+
+
+def test_sweep_runs_every_point_and_names_its_files(tmp_path: Path) -> None:
+    """harness.sweep on Dask processes: one CSV per point, each with its own seed."""
+    from harness.recording import read_trace
+    from harness.sweep import run_sweep
+
+    scn = SCENARIOS["table2_identification"].with_overrides({"duration": 0.5})
+    runs = run_sweep(scn, tmp_path, scheduler="processes", workers=2)
+    assert [r.point for r in runs] == [{"seed": s} for s in (1, 2, 3, 4, 5)]
+    names = sorted(p.name for p in tmp_path.glob("*.csv"))
+    assert names == [f"table2_identification_seed{s}.csv" for s in (1, 2, 3, 4, 5)]
+    for r in runs:
+        assert np.array_equal(read_trace(r.csv_path)["controller.i_ref"], r.traces["controller.i_ref"])
+
+
+def test_cli_run_check_and_report(tmp_path: Path, capsys) -> None:
+    """Through the CLI: a paper experiment runs, matches its reference (exit 0), and its
+    report from the CSV meets the targets (exit 0) and writes report.md and the plot."""
+    from harness.cli import main
+
+    assert main(["run", "fig8_setpoint_load1", "--out", str(tmp_path), "--check",
+                 "--no-progress"]) == 0
+    assert main(["report", "fig8_setpoint_load1", "--from-csv", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "final_error_deg" in out and "fig8_setpoint_load1: pass" in out
+    assert (tmp_path / "report.md").read_text().count("| final_error_deg |") == 1
+    assert (tmp_path / "fig8_setpoint_load1.png").stat().st_size > 10_000
+
+
+def test_cli_report_exits_1_when_a_target_fails(tmp_path: Path, capsys) -> None:
+    """A target the run misses makes `report` exit 1 and name the scenario."""
+    import tomllib
+
+    from harness.cli import main
+
+    src = SCENARIOS["fig8_setpoint_load1"].source
+    data = tomllib.loads(src.read_text())
+    text = src.read_text().replace('name = "fig8_setpoint_load1"', 'name = "strict"')
+    text = text.replace("max = 0.05", "max = 1e-9")  # unreachable: 1e-9 deg
+    (tmp_path / "strict.toml").write_text(text)
+    assert data["targets"]["final_error"]["max"] == 0.05
+    rc = main(["report", str(tmp_path / "strict.toml"), "--out", str(tmp_path), "--no-plots",
+               "--no-progress"])
+    assert rc == 1
+    assert "targets failed in strict" in capsys.readouterr().err
