@@ -31,8 +31,8 @@ class ControllerConfig:
         k_hat_start, B_hat_start: stiffness (N m/rad) and damping (N m s/rad) for mode 2.
         controlled_mass: which load's estimate is controlled, 1..n.
         theta_ref: set-point of the controlled load (rad), relative to the start.
-        kp, ki, kd: outer PID gains on the controlled load's estimate (A/rad, A/(rad s),
-            A s/rad).
+        kp, ki, kd: dimensionless factors on the designed LQR weights of the controlled
+            load's position, integral and velocity (1 = as designed; 0 = none).
         i_max: current limit (A).
         observer: 0 the Kalman observer feeds the controller, 1 the paper's recursive chain.
         sample_time: the communication step the observers are designed for (s).

@@ -264,8 +264,10 @@ def ssd_text(fmus: dict[str, bytes], step_size: float = 1e-3, stop_time: float =
     exp = ET.SubElement(root, q(_SSD, "DefaultExperiment"), {"startTime": "0.0", "stopTime": repr(stop_time)})
     ann = ET.SubElement(ET.SubElement(exp, q(_SSD, "Annotations")), q(_SSC, "Annotation"),
                         {"type": "com.opensimulationplatform"})
+    # One worker thread: PythonFMU FMUs run in the host's interpreter, and stepping two
+    # of them at once from libcosim's thread pool corrupted the heap now and then.
     ET.SubElement(ET.SubElement(ann, q(_OSP, "Algorithm")), q(_OSP, "FixedStepAlgorithm"),
-                  {"baseStepSize": repr(step_size)})
+                  {"baseStepSize": repr(step_size), "numWorkerThreads": "1"})
     text = minidom.parseString(ET.tostring(root, encoding="utf-8")).toprettyxml(indent="  ", encoding="UTF-8")
     return b"\n".join(line for line in text.splitlines() if line.strip()) + b"\n"
 

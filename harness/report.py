@@ -110,7 +110,6 @@ def _setpoint(scn: Scenario, runs: Sequence[tuple[dict, Trace]]) -> list[Row]:
     ref = controller_value(scn, "theta_ref", math.pi / 2)
     sp = M.setpoint_metrics(tr, load, n, ref)
     t0 = M.control_start(tr)
-    est = M.estimation_errors(tr, n, "", t0)
     paper = PAPER["final_error_deg"].get(load)
     return [
         *_k_rows(scn, tr),
@@ -119,7 +118,9 @@ def _setpoint(scn: Scenario, runs: Sequence[tuple[dict, Trace]]) -> list[Row]:
         Row("residual_p2p_deg", max(sp.residual_p2p_deg), "deg", "not given"),
         Row("settling_time", sp.settling_time, "s", "not given"),
         Row("overshoot_pct", sp.overshoot_pct, "%", "not given"),
-        Row(f"estimate_rms_deg[{load}]", math.degrees(est[load - 1]), "deg", ""),
+        *[Row(f"estimate_rms_deg[{obs}][{i}]", math.degrees(e), "deg", "")
+          for obs in ("kalman", "recursive") if f"controller.theta_hat_{obs}[1]" in tr
+          for i, e in enumerate(M.estimation_errors(tr, n, obs, t0), start=1)],
     ]
 
 
@@ -145,7 +146,14 @@ def _identification(scn: Scenario, runs: Sequence[tuple[dict, Trace]]) -> list[R
     pB_mean, pB_sd = M.spread(PAPER["B_table2"])
     rows = [Row(f"k_hat[run {i + 1}]", k, "N.m/rad", f"{PAPER['k_table2'][i]:.4f}")
             for i, k in enumerate(ks)]
+    B_true = [plant_parameter(scn, "B", p) for p, _ in runs]
+    if all("controller.B_hat_ci" in tr for _, tr in runs):
+        inside = sum(abs(M.final_value(tr, "controller.B_hat") - b) <= M.final_value(tr, "controller.B_hat_ci")
+                     for (_, tr), b in zip(runs, B_true))
+        rows.append(Row("B_true_inside_ci_runs", float(inside), f"of {len(runs)}", "no interval given"))
     rows += [
+        Row("B_hat_error_mean", B_mean - float(np.mean(B_true)), "N.m.s/rad",
+            "~0 (Table 2 mean is the theory's 0.0882 N s/m)"),
         Row("k_hat_mean", k_mean, "N.m/rad", f"{pk_mean:.4f} (Eq. 24)"),
         Row("k_hat_spread", k_sd, "N.m/rad", f"{pk_sd:.4f}"),
         Row("k_hat_error_pct", max(errs, key=abs), "%",

@@ -148,13 +148,15 @@ def run_libcosim(plant_start: dict[str, float | int], n_steps: int) -> dict[str,
     Runs in a child process (this file as a script), so that the second importer's
     run does not depend on what this process did before.
 
-    Known problem, not solved: libcosim steps the two FMUs in parallel on its worker
-    threads, and now and then the process dies of heap corruption (glibc "corrupted
+    Known problem: when libcosim stepped the two FMUs in parallel on its worker
+    threads, now and then the process died of heap corruption (glibc "corrupted
     double-linked list", SIGABRT inside ``cosim_execution_step``): seen in 2 of 6
     in-process runs after the FMPy tests and in 2 of about 16 child runs during a
-    loaded full run, never in 22 standalone child runs.  A child killed by a signal is
-    therefore retried (at most twice) with a warning that carries its stderr; any
-    other failure fails the test at once."""
+    loaded full run.  The SSP now asks for one worker thread (``numWorkerThreads="1"``
+    in its OSP annotation; no crash in 16 loaded child runs since), but the root cause
+    in the PythonFMU wrapper is not proven: a child killed by a signal is still retried
+    (at most twice) with a warning that carries its stderr; any other failure fails the
+    test at once."""
     import warnings
 
     pytest.importorskip("libcosimpy", reason="pip install libcosimpy (test extra)")
