@@ -27,6 +27,9 @@ class ParameterError(FlexDriveError, ValueError):
         self.reason = reason
         super().__init__(f"invalid parameter {name} = {value!r}: {reason}")
 
+    def __reduce__(self):  # picklable with its context (Dask returns it from workers)
+        return (type(self), (self.name, self.value, self.reason))
+
 
 class InputError(FlexDriveError, ValueError):
     """An input value cannot be used (not finite, out of range)."""
@@ -36,6 +39,9 @@ class InputError(FlexDriveError, ValueError):
         self.value = value
         self.reason = reason
         super().__init__(f"invalid input {name} = {value!r}: {reason}")
+
+    def __reduce__(self):
+        return (type(self), (self.name, self.value, self.reason))
 
 
 def require_positive(name: str, value: float) -> None:

@@ -26,6 +26,8 @@ _REALS = (
     ("f_init", "rad/s", "fundamental of the identification excitation (Table 1: 1 rad/s)"),
     ("k_hat_start", "N.m/rad", "joint stiffness to control with in mode 2"),
     ("B_hat_start", "N.m.s/rad", "joint damping to control with in mode 2"),
+    ("tau_coulomb_start", "N.m", "motor Coulomb friction to control with in mode 2"),
+    ("b_visc_start", "N.m.s/rad", "motor viscous friction to control with in mode 2"),
     ("theta_ref", "rad", "set-point of the controlled load, relative to the start"),
     ("kp", None, "outer-loop proportional gain (scales the designed gain; 1 = as designed)"),
     ("ki", None, "outer-loop integral gain (scales the designed gain; 0 = no integral action)"),

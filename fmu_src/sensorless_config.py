@@ -13,6 +13,11 @@ from flexdrive_common.errors import ParameterError, require_non_negative, requir
 NOMINAL_J = (5.15299e-4, 5.15299e-4, 6.192707e-4)
 
 MODE_FULL, MODE_IDENTIFY, MODE_CONTROL = 0, 1, 2
+#: Lines of experiment 2's multi-sine: f_init, 2 f_init, ... MULTISINE_LINES f_init.
+MULTISINE_LINES = 5
+#: Highest excitation line allowed, as a fraction of the first mode of the chain
+#: (J_m_nom, J, k_hat_start): the rigid-motion range of the paper's Fig. 5.
+MAX_LINE_OF_FIRST_MODE = 0.6
 OBSERVER_KALMAN, OBSERVER_RECURSIVE = 0, 1
 
 
@@ -29,6 +34,8 @@ class ControllerConfig:
         f_init: fundamental of the identification excitation (rad/s), Table 1: 1.
         mode: 0 identify then control, 1 identify only, 2 control with the start values.
         k_hat_start, B_hat_start: stiffness (N m/rad) and damping (N m s/rad) for mode 2.
+        tau_coulomb_start, b_visc_start: motor friction (N m, N m s/rad) for mode 2
+            (what experiment 1 identified; 0 = none known).
         controlled_mass: which load's estimate is controlled, 1..n.
         theta_ref: set-point of the controlled load (rad), relative to the start.
         kp, ki, kd: dimensionless factors on the designed LQR weights of the controlled
@@ -63,6 +70,8 @@ class ControllerConfig:
     mode: int = MODE_FULL
     k_hat_start: float = 0.1627
     B_hat_start: float = 8.82e-6
+    tau_coulomb_start: float = 0.0
+    b_visc_start: float = 0.0
     controlled_mass: int = 3
     theta_ref: float = math.pi / 2
     kp: float = 1.0
@@ -97,7 +106,8 @@ class ControllerConfig:
             raise ParameterError("mode", self.mode, "must be 0, 1 or 2")
         if self.mode == MODE_CONTROL:
             require_positive("k_hat_start", self.k_hat_start)
-        require_non_negative("B_hat_start", self.B_hat_start)
+        for name in ("B_hat_start", "tau_coulomb_start", "b_visc_start"):
+            require_non_negative(name, getattr(self, name))
         if not 1 <= self.controlled_mass <= self.n:
             raise ParameterError("controlled_mass", self.controlled_mass, f"must be in 1..{self.n}")
         if self.trajectory not in (0, 1, 2):
@@ -115,6 +125,16 @@ class ControllerConfig:
             raise ParameterError("observer", self.observer, "must be 0 (Kalman) or 1 (recursive)")
         if self.excitation not in (0, 1):
             raise ParameterError("excitation", self.excitation, "must be 0 (sine) or 1 (multi-sine)")
+        if self.mode != MODE_CONTROL:
+            from flexdrive_common.chain import modal_frequencies
+
+            top = self.f_init * (MULTISINE_LINES if self.excitation == 1 else 1)
+            w1 = float(modal_frequencies(self.J_m_nom, self.J, self.k_hat_start)[0])
+            if self.k_hat_start > 0 and top > MAX_LINE_OF_FIRST_MODE * w1:
+                raise ParameterError("f_init", self.f_init,
+                                     f"experiment 2's highest line {top:g} rad/s must stay below "
+                                     f"{MAX_LINE_OF_FIRST_MODE:g} x the first mode ({w1:.3g} rad/s "
+                                     "for J_m_nom, J and k_hat_start): no energy at the resonances")
         if self.g_dist * self.sample_time > 1.0:
             raise ParameterError("g_dist", self.g_dist,
                                  f"too high for the sample time {self.sample_time} s "

@@ -47,7 +47,7 @@ from scipy.stats import t as student_t
 
 from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
-from fmu_src.sensorless_config import ControllerConfig
+from fmu_src.sensorless_config import MULTISINE_LINES, ControllerConfig
 from fmu_src.sensorless_dob import CountAngle, FirstOrderLag, ReflectedTorqueObserver
 from fmu_src.sensorless_model import IdentifiedModel
 
@@ -428,7 +428,7 @@ class ChainExperiment(_Experiment):
     """
 
     def __init__(self, cfg: ControllerConfig, actuator: ActuatorEstimate,
-                 excitation: str = "multisine", n_lines: int = 5, amplitude: float = 0.3,
+                 excitation: str = "multisine", n_lines: int = MULTISINE_LINES, amplitude: float = 0.3,
                  sine_amplitude: float = 2.0,
                  drift: float = 1.25, t_ramp: float = 1.5, t_settle: float = 3.0,
                  t_final: float = 1.0, theta_m0: float = 0.0, cycloidal: bool = False) -> None:

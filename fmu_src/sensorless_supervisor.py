@@ -111,7 +111,7 @@ class SensorlessController:
         if cfg.mode == MODE_CONTROL:
             self._start_observers(IdentifiedModel(
                 J_m=cfg.J_m_nom, J=tuple(cfg.J), k=cfg.k_hat_start, B=cfg.B_hat_start,
-                k_t=cfg.k_t_nom))
+                k_t=cfg.k_t_nom, tau_coulomb=cfg.tau_coulomb_start, b_visc=cfg.b_visc_start))
         else:
             self.exp1 = ActuatorExperiment(cfg)
             self.phase = P_EXP1

@@ -59,6 +59,8 @@ class FmuSpec:
         packages: importable packages bundled as resources (``*.py`` and ``README.md``).
         newargs: build options passed to the facade's ``__init__`` (e.g. ``n_loads``).
         readme: documentation shipped in ``documentation/``.
+        variable_step: ``canHandleVariableCommunicationStepSize`` (the controller's
+            observers are designed for one sample time: False).
     """
 
     name: str
@@ -66,6 +68,7 @@ class FmuSpec:
     packages: tuple[str, ...]
     newargs: dict[str, int] = field(default_factory=dict)
     readme: str | None = None
+    variable_step: bool = True
 
     def filename(self) -> str:
         """The file name in ``dist/``: the model identifier, plus the build options."""
@@ -88,7 +91,8 @@ def controller_spec(n_loads: int = 3) -> FmuSpec:
         raise BuildError(f"the controller needs n_loads >= 1, got {n_loads}")
     return FmuSpec("SensorlessPID", "fmu_src/SensorlessPID.py",
                    ("flexdrive_common", "fmu_src"),
-                   {} if n_loads == 3 else {"n_loads": n_loads}, "fmu_src/README.md")
+                   {} if n_loads == 3 else {"n_loads": n_loads}, "fmu_src/README.md",
+                   variable_step=False)
 
 
 def default_specs() -> list[FmuSpec]:
@@ -181,7 +185,7 @@ def fmu_members(spec: FmuSpec) -> dict[str, bytes]:
                                  documentation_folder=doc,
                                  newargs=spec.newargs or None,
                                  canGetAndSetFMUstate=True, canSerializeFMUstate=True,
-                                 canHandleVariableCommunicationStepSize=True)
+                                 canHandleVariableCommunicationStepSize=spec.variable_step)
         except Exception as err:  # PythonFMU raises plain exceptions: give them context
             raise BuildError(f"PythonFMU could not build {spec.name}: {err}") from err
         finally:

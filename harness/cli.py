@@ -449,15 +449,20 @@ def cmd_identify(args: argparse.Namespace) -> int:
     k_true = plant_parameter(scn, "k")
     _say(f"k_hat  = {v['k_hat']:.6g} +- {v['k_hat_ci']:.2g} N.m/rad   (plant: {k_true:.6g}, "
          f"error {100 * (v['k_hat'] - k_true) / k_true:+.3f} %)")
-    _say(f"B_hat  = {v['B_hat']:.3g} N.m.s/rad   (plant: {plant_parameter(scn, 'B'):.3g}; "
-         "barely identifiable, NOTES.md)")
+    _say(f"B_hat  = {v['B_hat']:.3g} +- {v['B_hat_ci']:.2g} N.m.s/rad   (plant: "
+         f"{plant_parameter(scn, 'B'):.3g}; barely identifiable, NOTES.md)")
     _say(f"k_t    = {v['k_t_hat']:.6g} N.m/A      (plant: {plant_parameter(scn, 'k_t'):.6g})")
     _say(f"tau_c  = {v['tau_coulomb_hat']:.3g} N.m        (plant: "
          f"{plant_parameter(scn, 'tau_coulomb'):.3g})")
+    _say(f"b_visc = {v['b_visc_hat']:.3g} N.m.s/rad  (plant: {plant_parameter(scn, 'b_visc'):.3g})")
     _say(f"paper's Eq. 15, gamma-corrected: k = {v['k_hat_paper']:.6g} N.m/rad")
     _say(f"trace: {out}")
-    _say(f"mode 2 with these: --set controller.mode=2 --set controller.k_hat_start={v['k_hat']!r} "
-         f"--set controller.B_hat_start={max(v['B_hat'], 0.0)!r}")
+    _say("mode 2 with these: --set controller.mode=2 "
+         f"--set controller.k_hat_start={v['k_hat']!r} "
+         f"--set controller.B_hat_start={max(v['B_hat'], 0.0)!r} "
+         f"--set controller.k_t_nom={v['k_t_hat']!r} "
+         f"--set controller.tau_coulomb_start={max(v['tau_coulomb_hat'], 0.0)!r} "
+         f"--set controller.b_visc_start={max(v['b_visc_hat'], 0.0)!r}")
     return 0
 
 
@@ -496,7 +501,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # the one-line reason, warnings are counted in the run summary.
     fmu_log = logging.getLogger("harness.fmu")
     saved = fmu_log.level
-    fmu_log.setLevel(logging.DEBUG if args.verbose else logging.CRITICAL)
+    fmu_log.setLevel(logging.DEBUG if args.verbose else logging.CRITICAL + 1)
     try:
         return args.func(args)
     except FlexDriveError as err:

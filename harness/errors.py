@@ -39,6 +39,10 @@ class CoSimulationError(HarnessError):
         said = f": the FMU said: {fmu_message}" if fmu_message else " (the FMU logged nothing)"
         super().__init__(f"{role} FMU failed {where}: {function} returned {label}{said}")
 
+    def __reduce__(self):  # picklable with its context (Dask returns it from workers)
+        return (type(self), (self.role, self.function, self.status, self.step, self.time,
+                             self.fmu_message))
+
 
 class RecordingError(HarnessError):
     """A trace file cannot be written or read."""

@@ -97,22 +97,40 @@ def _k_error_pct(scn: Scenario, tr: Trace, point: Mapping[str, Any] | None = Non
                                     plant_parameter(scn, "k", point))
 
 
-def _k_rows(scn: Scenario, tr: Trace) -> list[Row]:
-    e = _k_error_pct(scn, tr)
+def _k_rows(scn: Scenario, tr: Trace, point: Mapping[str, Any] | None = None) -> list[Row]:
+    e = _k_error_pct(scn, tr, point)
     return [Row("k_hat_error_pct", e, "%", "-3.7 (Table 2 mean vs Eq. 23)"),
             Row("k_hat_abs_error_pct", abs(e), "%", "3.7")]
 
 
 def _setpoint(scn: Scenario, runs: Sequence[tuple[dict, Trace]]) -> list[Row]:
-    _, tr = runs[0]
-    load = int(controller_value(scn, "controlled_mass", 3))
+    """Per run: k_hat error, final error, residual vibration, settling, overshoot and
+    both observers' errors; with a sweep, each run's rows carry the point and the rows
+    without a suffix are the worst over the runs (what targets check)."""
+    per_run = [_setpoint_run(scn, p, tr) for p, tr in runs]
+    if len(per_run) == 1:
+        return per_run[0]
+    rows = []
+    for (point, _), run_rows in zip(runs, per_run):
+        label = ",".join(f"{k.split('.')[-1]}={v}" for k, v in point.items())
+        rows += [Row(f"{r.metric}[{label}]", r.value, r.unit, r.paper) for r in run_rows]
+    for r in per_run[0]:
+        if r.metric in ("k_hat_abs_error_pct", "final_error_deg", "residual_p2p_deg",
+                        "settling_time", "overshoot_pct"):
+            worst = max(rr.value for run_rows in per_run for rr in run_rows if rr.metric == r.metric)
+            rows.append(Row(r.metric, worst, r.unit, "worst of the runs"))
+    return rows
+
+
+def _setpoint_run(scn: Scenario, point: Mapping[str, Any], tr: Trace) -> list[Row]:
+    load = int(point.get("controller.controlled_mass", controller_value(scn, "controlled_mass", 3)))
     n = sum(1 for k in tr if k.startswith("plant.theta["))
-    ref = controller_value(scn, "theta_ref", math.pi / 2)
+    ref = float(point.get("controller.theta_ref", controller_value(scn, "theta_ref", math.pi / 2)))
     sp = M.setpoint_metrics(tr, load, n, ref)
     t0 = M.control_start(tr)
     paper = PAPER["final_error_deg"].get(load)
     return [
-        *_k_rows(scn, tr),
+        *_k_rows(scn, tr, point),
         Row("final_error_deg", abs(sp.final_error_deg), "deg",
             f"{paper} (Fig. {7 + load})" if paper else ""),
         Row("residual_p2p_deg", max(sp.residual_p2p_deg), "deg", "not given"),
@@ -166,17 +184,34 @@ def _identification(scn: Scenario, runs: Sequence[tuple[dict, Trace]]) -> list[R
     return rows
 
 
+#: Relative RMS error (of the sine's RMS) below which Eq. 10 counts as valid here.
+RIGID_VALID_PCT = 10.0
+
+
+def _sine_amplitude() -> float:
+    """Motor-angle amplitude (rad) of experiment 2's single sine (its default)."""
+    import inspect
+
+    from fmu_src.sensorless_identification import ChainExperiment
+
+    return float(inspect.signature(ChainExperiment).parameters["sine_amplitude"].default)
+
+
 def _rigid_motion(scn: Scenario, runs: Sequence[tuple[dict, Trace]]) -> list[Row]:
     rows = []
+    sine_rms = _sine_amplitude() / math.sqrt(2.0)
     for point, tr in runs:
         f = float(point.get("controller.f_init", controller_value(scn, "f_init", 1.0)))
         m, th = M.rigid_motion_fitted(tr)
         n = sum(1 for k in tr if k.startswith("plant.theta["))
         worst = max(M.rms(th - M.signal(tr, f"plant.theta[{i}]")[m]) for i in range(1, n + 1))
         flex = M.rms(M.signal(tr, "plant.theta_m")[m] - M.signal(tr, f"plant.theta[{n}]")[m])
-        valid = "valid" if f < PAPER["rigid_valid_below"] else "not valid"
-        rows.append(Row(f"rigid_rms_error_rad[f={f:g}]", worst, "rad",
-                        f"{valid} (Fig. 5: below 4 rad/s)"))
+        rel = 100.0 * worst / sine_rms
+        paper = "valid" if f < PAPER["rigid_valid_below"] else "not valid"
+        ours = "valid" if rel < RIGID_VALID_PCT else "not valid"
+        rows.append(Row(f"rigid_rms_error_rad[f={f:g}]", worst, "rad", f"{paper} (Fig. 5)"))
+        rows.append(Row(f"rigid_rel_error_pct[f={f:g}]", rel, "%",
+                        f"{paper}; here {ours} (threshold {RIGID_VALID_PCT:g} % of the sine's RMS)"))
         rows.append(Row(f"chain_flex_rms_rad[f={f:g}]", flex, "rad", ""))
     return rows
 

@@ -366,7 +366,7 @@ def start_values(sim: Any, scn: Scenario) -> tuple[dict[str, Any], dict[str, Any
 def run_scenario(scn: Scenario, csv_path: str | Path | None = None, *,
                  plant: str | Path | None = None, controller: str | Path | None = None,
                  sim: Any = None, progress: bool = True,
-                 cache_dir: str | Path | None = None, flush_every: int = 100) -> ScenarioRun:
+                 cache_dir: str | Path | None = None, flush_every: int = 1) -> ScenarioRun:
     """Run ``scn`` and record it (CSV to ``csv_path`` if given, and in memory).
 
     ``sim`` reuses an open :class:`harness.coupling.CoSimulation` (its instances are

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from flexdrive_common.errors import FlexDriveError
 from harness.errors import HarnessError
 from harness.scenarios import Scenario, run_scenario
 
@@ -26,15 +27,20 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class SweepRun:
-    """One point of a sweep: its overrides, its CSV (if written) and its traces."""
+    """One point of a sweep: its overrides, its CSV (if written) and its traces, or
+    the error that stopped it (the CSV then holds everything before)."""
 
     point: dict[str, Any]
     csv_path: Path | None
     traces: dict[str, np.ndarray]
+    error: str = ""
 
 
 def _run_point(scn: Scenario, point: dict[str, Any], csv_path: Path | None) -> SweepRun:
-    run = run_scenario(scn.with_overrides(point), csv_path, progress=False)
+    try:
+        run = run_scenario(scn.with_overrides(point), csv_path, progress=False)
+    except FlexDriveError as err:  # returned, not raised: the caller names the point
+        return SweepRun(point, csv_path, {}, str(err))
     return SweepRun(point, csv_path, run.traces)
 
 
@@ -48,8 +54,8 @@ def run_sweep(scn: Scenario, out_dir: str | Path | None = None, *,
               scheduler: str = "processes", workers: int | None = None) -> list[SweepRun]:
     """Run every point of ``scn``'s sweep; CSVs go to ``out_dir/<name>_<label>.csv``.
 
-    Raises :class:`HarnessError` for an unknown scheduler; a failing point raises its
-    :class:`harness.errors.CoSimulationError` (the other points' CSVs are kept).
+    Raises :class:`HarnessError` for an unknown scheduler, or naming the first point
+    that failed and why (every point's CSV is kept).
     """
     import dask
 
@@ -69,7 +75,7 @@ def run_sweep(scn: Scenario, out_dir: str | Path | None = None, *,
         except ImportError as err:
             raise HarnessError("a cluster scheduler needs the `distributed` package") from err
         with Client(scheduler) as client:
-            return list(client.gather(client.compute(tasks)))
+            return _checked(scn, list(client.gather(client.compute(tasks))))
     if scheduler not in ("processes", "sync"):
         # Not "threads": PythonFMU FMUs of several co-simulations would then run in one
         # interpreter at once.
@@ -77,4 +83,12 @@ def run_sweep(scn: Scenario, out_dir: str | Path | None = None, *,
     kwargs: dict[str, Any] = {"scheduler": scheduler}
     if workers is not None and scheduler == "processes":
         kwargs["num_workers"] = workers
-    return list(dask.compute(*tasks, **kwargs))
+    return _checked(scn, list(dask.compute(*tasks, **kwargs)))
+
+
+def _checked(scn: Scenario, runs: list[SweepRun]) -> list[SweepRun]:
+    failed = [r for r in runs if r.error]
+    if failed:
+        raise HarnessError(f"sweep {scn.name}: {len(failed)} of {len(runs)} points failed; "
+                           f"first {failed[0].point}: {failed[0].error}")
+    return runs

@@ -193,7 +193,7 @@ def test_online_rigid_motion_estimate_fig5(f_init: float) -> None:
     from fmu_src.sensorless_dob import FirstOrderLag
 
     p = DriveParameters()
-    cfg = ControllerConfig(f_init=f_init)
+    cfg = ControllerConfig(f_init=f_init, excitation=0)  # the single sine, as below
     act = ActuatorEstimate(k_t=p.k_t, i_coulomb=0.0, i_visc=0.0, tau_coulomb=0.0, b_visc=0.0)
     exp = ChainExperiment(cfg, act, excitation="sine", t_settle=0.0, sine_amplitude=2.0)
     plant = FlexibleDriveModel(p)
