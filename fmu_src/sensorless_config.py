@@ -18,6 +18,9 @@ MULTISINE_LINES = 5
 #: Highest excitation line allowed, as a fraction of the first mode of the chain
 #: (J_m_nom, J, k_hat_start): the rigid-motion range of the paper's Fig. 5.
 MAX_LINE_OF_FIRST_MODE = 0.6
+#: Share of ``i_max`` a trajectory's feed-forward may take (the rest is the feedback's):
+#: the LQR of a flexible chain is not stable under a saturated command.
+FF_SHARE = 0.5
 OBSERVER_KALMAN, OBSERVER_RECURSIVE = 0, 1
 
 
@@ -115,6 +118,13 @@ class ControllerConfig:
         if self.trajectory == 2:
             require_positive("trajectory_freq", self.trajectory_freq)
             require_positive("trajectory_time", self.trajectory_time)
+            need = ((self.J_m_nom + sum(self.J)) * abs(self.theta_ref) * self.trajectory_freq ** 2
+                    / self.k_t_nom)
+            if need > FF_SHARE * self.i_max:
+                raise ParameterError("trajectory_freq", self.trajectory_freq,
+                                     f"a sine of {self.theta_ref:g} rad at this frequency needs "
+                                     f"{need:.3g} A of feed-forward, more than {FF_SHARE:g} x "
+                                     f"i_max = {FF_SHARE * self.i_max:g} A")
         if self.encoder_cpr < 0:
             raise ParameterError("encoder_cpr", self.encoder_cpr, "must be >= 0")
         for name in ("kp", "ki", "kd", "trajectory_time", "forcing_amplitude"):

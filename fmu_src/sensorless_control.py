@@ -61,7 +61,7 @@ from scipy.linalg import solve_discrete_are
 
 from flexdrive_common.chain import chain_matrices, chain_state_space, zoh
 from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
-from fmu_src.sensorless_config import ControllerConfig
+from fmu_src.sensorless_config import FF_SHARE, ControllerConfig
 from fmu_src.sensorless_kalman import ChainEstimates
 from fmu_src.sensorless_model import IdentifiedModel
 
@@ -346,8 +346,23 @@ class EstimationController:
     def _start(self, t: float, est: ChainEstimates) -> None:
         masses = np.array([self.model.J_m, *self.model.J])
         theta0 = float(masses @ est.theta / masses.sum())  # rigid-body coordinate
-        self.traj = SmoothMove(theta0, self.cfg.theta_ref, t, self.cfg.trajectory_time, self.r)
+        T = max(self.cfg.trajectory_time, self.min_move_time(self.cfg.theta_ref - theta0))
+        self.traj = SmoothMove(theta0, self.cfg.theta_ref, t, T, self.r)
         self.started = True
+
+    def min_move_time(self, distance: float) -> float:
+        """Shortest duration (s) of a :func:`smoothstep` move of ``distance`` (rad) whose
+        rigid-body feed-forward current stays within ``FF_SHARE * i_max``: a move that
+        asks for more saturates the command, and the LQR of a flexible chain is not
+        stable under a saturated command (measured: with i_max = 0.1 A a 2 s move of
+        90 deg ran away).  ``trajectory_time`` is therefore a lower bound."""
+        if distance == 0.0:
+            return 0.0
+        s2 = smoothstep(self.r).deriv(2)
+        peak = float(np.max(np.abs(s2(np.linspace(0.0, 1.0, 2001)))))
+        J_tot = self.model.J_m + float(sum(self.model.J))
+        return math.sqrt(J_tot * abs(distance) * peak /
+                         (FF_SHARE * self.cfg.i_max * self.model.k_t))
 
     def reference(self, t: float) -> tuple[np.ndarray, float]:
         """Reference state [theta, omega] (rad, rad/s) and feed-forward torque (N m)."""

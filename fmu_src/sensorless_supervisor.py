@@ -156,7 +156,8 @@ class SensorlessController:
         """The Fig. 10 trajectories (``cfg.trajectory`` 1, 2) from the control phase's
         start time and angle; 0 leaves the controller's own smooth move."""
         cfg, t0, th0 = self.cfg, self.t_phase, self.theta_hold
-        T, a = max(cfg.trajectory_time, 0.5), cfg.theta_ref
+        a = cfg.theta_ref
+        T = max(cfg.trajectory_time, 0.5, self.control.min_move_time(a))
         if cfg.trajectory == 1:
             segments = [(t0, T, a), (t0 + T + 1.0, 0.75 * T, -0.5 * a),
                         (t0 + 1.75 * T + 2.0, 0.75 * T, 0.5 * a)]

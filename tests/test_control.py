@@ -266,3 +266,36 @@ def test_model_and_config_must_agree() -> None:
     model = IdentifiedModel(J_m=2.09e-5, J=(5e-4, 5e-4), k=0.16, B=0.0, k_t=0.04)
     with pytest.raises(ParameterError):
         EstimationController(ControllerConfig(), model)
+
+
+def test_current_limit_holds_and_the_move_is_stretched() -> None:
+    """With a current limit far below what a 2 s move of 90 deg needs without
+    stretching, the command stays within +-i_max (it touches it), the move is
+    stretched instead of running away, and load 3 still ends within 0.05 deg, still."""
+    from fmu_src.sensorless_supervisor import SensorlessController
+
+    plant = FlexibleDriveModel(DriveParameters(encoder_cpr=8000, current_noise=2e-3,
+                                               tau_coulomb=2e-4, seed=3))
+    i_max = 0.1
+    ctrl = SensorlessController(ControllerConfig(mode=2, i_max=i_max, trajectory_time=0.0))
+    u, y, cmds, th = 0.0, plant.outputs, [], []
+    for _ in range(15000):
+        u_next = ctrl.step(y.i_a, y.omega_m).i_ref
+        y = plant.step(u, 0.0, 1e-3)
+        u = u_next
+        cmds.append(u_next)
+        th.append(y.theta.copy())
+    cmds, th = np.array(cmds), np.degrees(np.array(th))
+    assert np.max(np.abs(cmds)) <= i_max + 1e-12
+    assert np.sum(np.abs(cmds) >= i_max - 1e-9) > 0          # the limit is reached
+    assert ctrl.control.traj.T > 2.0                          # the move was stretched
+    assert abs(th[-1000:, 2].mean() - 90.0) < 0.05
+    assert np.ptp(th[-1000:], axis=0).max() < 0.05
+    assert th[:, 2].max() - 90.0 < 1.0                        # no windup overshoot
+
+
+def test_sine_trajectory_beyond_the_current_limit_is_refused() -> None:
+    """A sine trajectory whose feed-forward alone needs more than half of i_max is
+    refused at initialisation, naming trajectory_freq and the current it needs."""
+    with pytest.raises(ParameterError, match="trajectory_freq = 20.*needs 8.23 A"):
+        ControllerConfig(trajectory=2, theta_ref=0.5, trajectory_freq=20.0).validate()
