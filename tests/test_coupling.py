@@ -196,16 +196,6 @@ def test_extraction_is_cached_by_content(fmu_cache: Path) -> None:
     assert a.unzipdir == b.unzipdir and (a.unzipdir / "modelDescription.xml").is_file()
 
 
-def test_overhead_figure(plant_only: CoSimulation, loop: CoSimulation) -> None:
-    """Prints the master's cost per step (not a timed assertion)."""
-    r1 = plant_only.run(1.0, inputs={"i_ref": lambda t: 0.01}, record=["plant.theta_m"],
-                        progress=False)
-    r2 = loop.run(1.0, record=["plant.theta_m"], progress=False)
-    r3 = loop.run(1.0, sinks=[MemoryTrace()], progress=False)
-    print(f"\nplant alone: {r1.us_per_step:.1f} us/step; plant+PD: {r2.us_per_step:.1f} us/step; "
-          f"plant+PD recording all {len(r3.names) - 1} outputs in memory: {r3.us_per_step:.1f} us/step")
-
-
 def test_failed_initialisation_is_reported_and_recovered(plant_only: CoSimulation, tmp_path: Path) -> None:
     csv_path = tmp_path / "init.csv"
     with pytest.raises(CoSimulationError) as info:
