@@ -28,6 +28,7 @@ from typing import Any, Callable
 import numpy as np
 import pytest
 from fmpy import read_model_description
+from fmu_instance import FmuInstance
 from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
@@ -63,14 +64,12 @@ def experiments_steps(cfg: ControllerConfig) -> int:
 
 
 # ---------------------------------------------------------------- instances and loops
-class Controller:
+class Controller(FmuInstance):
     """An FMU instance in initialisation mode with name lookup; ``init()`` leaves it."""
 
     def __init__(self, make_slave, unzipdir: Path, name: str = "ctrl",  # noqa: ANN001
                  params: dict[str, float | int] | None = None) -> None:
-        self.md = read_model_description(str(unzipdir))
-        self.vars = {v.name: v for v in self.md.modelVariables}
-        self.slave, self.log = make_slave(unzipdir, name)
+        super().__init__(make_slave, unzipdir, name, params)
         self.out_real = [v.name for v in self.md.modelVariables
                          if v.causality == "output" and v.type == "Real"]
         self.out_names = self.out_real + ["phase"]
@@ -78,17 +77,6 @@ class Controller:
         self._vr_phase = [self.vars["phase"].valueReference]
         self._vr_in = [self.vars["i_a"].valueReference, self.vars["omega_m"].valueReference]
         self.i_ref_col = self.out_names.index("i_ref")
-        self.slave.setupExperiment(startTime=0.0)
-        self.slave.enterInitializationMode()
-        for n, value in (params or {}).items():
-            self.set(n, value)
-
-    def set(self, name: str, value: float | int) -> None:
-        v = self.vars[name]
-        if v.type == "Integer":
-            self.slave.setInteger([v.valueReference], [int(value)])
-        else:
-            self.slave.setReal([v.valueReference], [float(value)])
 
     def init(self) -> "Controller":
         self.slave.exitInitializationMode()

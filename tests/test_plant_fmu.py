@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fmpy import read_model_description
+from fmu_instance import FmuInstance
 from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
@@ -32,33 +33,20 @@ def excitation(N: int) -> tuple[np.ndarray, np.ndarray]:
     return i_ref, tau
 
 
-class Plant:
+class Plant(FmuInstance):
     """An initialised FMU instance with name -> value-reference lookup."""
 
     OUTPUTS_REAL = ("i_a", "omega_m", "theta_m", "omega_m_true", "tau_ref", "i_motor")
 
     def __init__(self, make_slave, unzipdir: Path, name: str = "plant",  # noqa: ANN001
                  params: dict | None = None) -> None:
-        self.md = read_model_description(str(unzipdir))
-        self.vars = {v.name: v for v in self.md.modelVariables}
-        self.slave, self.log = make_slave(unzipdir, name)
+        super().__init__(make_slave, unzipdir, name, params)
         self.n = sum(1 for v in self.vars if v.startswith("theta["))
         self.real_out = (list(self.OUTPUTS_REAL) + [f"theta[{i}]" for i in range(1, self.n + 1)]
                          + [f"omega[{i}]" for i in range(1, self.n + 1)])
         self._vr_out = [self.vars[v].valueReference for v in self.real_out]
         self._vr_in = [self.vars["i_ref"].valueReference, self.vars["tau_ext"].valueReference]
         self._vr_count = [self.vars["encoder_count"].valueReference]
-        self.slave.setupExperiment(startTime=0.0)
-        self.slave.enterInitializationMode()
-        for name_, value in (params or {}).items():
-            self.set(name_, value)
-
-    def set(self, name: str, value: float | int) -> None:
-        v = self.vars[name]
-        if v.type == "Integer":
-            self.slave.setInteger([v.valueReference], [int(value)])
-        else:
-            self.slave.setReal([v.valueReference], [float(value)])
 
     def init(self) -> None:
         self.slave.exitInitializationMode()
