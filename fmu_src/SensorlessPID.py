@@ -158,7 +158,9 @@ class SensorlessPID(FacadeBase):
         self.par = dict(state["par"])
         self.J = list(state["J"])
         self.i_a, self.omega_m = state["i_a"], state["omega_m"]
-        if state["ctrl"] is not None:
+        if state["ctrl"] is None:  # taken before initialisation
+            self.ctrl = None
+        else:
             if self.ctrl is None or self.ctrl.cfg != self.config():
                 self.ctrl = SensorlessController(self.config())
             self.ctrl.set_state(state["ctrl"])

@@ -115,7 +115,9 @@ class FlexibleDrive(FacadeBase):
         self.par = dict(state["par"])
         self.J = list(state["J"])
         self.i_ref, self.tau_ext = state["i_ref"], state["tau_ext"]
-        if state["model"] is not None:
+        if state["model"] is None:  # taken before initialisation
+            self.model = None
+        else:
             if self.model is None or self.model.p != self.parameters():
                 self.model = FlexibleDriveModel(self.parameters())
             self.model.set_state(state["model"])

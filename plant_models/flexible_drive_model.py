@@ -163,6 +163,8 @@ class FlexibleDriveModel:
                 G_s[r, :] = 0.0
             stick_phi, stick_gamma = zoh(A_s, G_s, h)
             prop = _Propagator(slip_phi, slip_gamma, stick_phi, stick_gamma)
+            if len(self._cache) >= 8:  # variable steps: keep the cache bounded
+                self._cache.pop(next(iter(self._cache)))
             self._cache[h] = prop
         return prop
 
