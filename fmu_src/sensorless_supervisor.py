@@ -166,6 +166,12 @@ class SensorlessController:
             self.control.set_trajectory(SineTrajectory(th0, a, cfg.trajectory_freq, t0,
                                                        cfg.trajectory_time, self.control.r))
 
+    def _chain_experiment(self, theta_m0: float = 0.0) -> ChainExperiment:
+        """Experiment 2 with the configured excitation, from motor angle ``theta_m0``."""
+        return ChainExperiment(self.cfg, self.actuator,
+                               excitation="multisine" if self.cfg.excitation == 1 else "sine",
+                               theta_m0=theta_m0)
+
     def _finish_identification(self) -> None:
         assert self.exp2 is not None and self.actuator is not None
         self.chain = self.exp2.result()
@@ -197,10 +203,7 @@ class SensorlessController:
                 self.actuator = self.exp1.result()
                 out.k_t_hat = self.actuator.k_t
                 out.tau_coulomb_hat, out.b_visc_hat = self.actuator.tau_coulomb, self.actuator.b_visc
-                self.exp2 = ChainExperiment(
-                    self.cfg, self.actuator,
-                    excitation="multisine" if self.cfg.excitation == 1 else "sine",
-                    theta_m0=self.exp1.theta_m)
+                self.exp2 = self._chain_experiment(self.exp1.theta_m)
                 self.exp1 = None  # its data are in the result; keep the state small
                 self.phase = P_EXP2
         elif self.phase == P_EXP2:
@@ -292,29 +295,24 @@ class SensorlessController:
         self.k = int(st["k"])
         self.angle.set_state(st["angle"])
         self.exp1 = ActuatorExperiment(cfg) if st["exp1"] is not None else None
-        self.exp2 = (ChainExperiment(cfg, self.actuator,
-                                     excitation="multisine" if cfg.excitation == 1 else "sine")
-                     if st["exp2"] is not None else None)
+        self.exp2 = self._chain_experiment() if st["exp2"] is not None else None
         model = IdentifiedModel.from_dict(st["model"]) if st["model"] else None
         if model is not None and model != self.model and st["kalman"] is not None:
             self._start_observers(model)
         self.model = model
-        if st["kalman"] is None:
-            self.kalman = self.recursive = self.dob = self.control = None
-        for name in ("exp1", "exp2", "kalman", "recursive", "dob", "control"):
-            block = getattr(self, name)
-            if block is not None and st[name] is not None:
-                block.set_state(st[name])
-            elif st[name] is None:
-                setattr(self, name, None)
         self.u_last = float(st["u_last"])
         self.t_phase = float(st["t_phase"])
         self.theta_hold = float(st["theta_hold"])
-        if self.control is not None and cfg.trajectory != 0:
+        if self.control is not None and st["control"] is not None and cfg.trajectory != 0:
             # Custom trajectories are not in the controller's state: they follow from
-            # the configuration and the control phase's start.
+            # the configuration and the control phase's start (restored just above).
             self._set_trajectory()
-            self.control.set_state(st["control"])
+        for name in ("exp1", "exp2", "kalman", "recursive", "dob", "control"):
+            block = getattr(self, name)
+            if st[name] is None:
+                setattr(self, name, None)
+            elif block is not None:
+                block.set_state(st[name])
         self._tau_known = float(st["tau_known"])
         o = dict(st["out"])
         self.out = ControllerOutputs(**o)

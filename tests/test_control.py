@@ -299,3 +299,36 @@ def test_sine_trajectory_beyond_the_current_limit_is_refused() -> None:
     refused at initialisation, naming trajectory_freq and the current it needs."""
     with pytest.raises(ParameterError, match="trajectory_freq = 20.*needs 8.23 A"):
         ControllerConfig(trajectory=2, theta_ref=0.5, trajectory_freq=20.0).validate()
+
+
+@pytest.mark.parametrize("trajectory", [1, 2])
+def test_state_restore_with_custom_trajectory_is_bit_exact(trajectory: int) -> None:
+    """The Fig. 10 trajectories are rebuilt from the configuration and the control
+    phase's start on restore: in mode 0, save mid-move, run on, restore (through JSON)
+    into a fresh instance (which has not identified yet), rerun: the same commands bit
+    for bit."""
+    from fmu_src.sensorless_supervisor import SensorlessController
+
+    cfg = ControllerConfig(mode=0, trajectory=trajectory, theta_ref=0.5, trajectory_freq=4.0)
+    params = DriveParameters(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=5)
+    plant, ctrl = FlexibleDriveModel(params), SensorlessController(cfg)
+
+    def run(n: int, u: float) -> tuple[list[float], float]:
+        out = []
+        for _ in range(n):
+            y = plant.outputs
+            u_next = ctrl.step(y.i_a, y.omega_m).i_ref
+            plant.step(u, 0.0, 1e-3)
+            u = u_next
+            out.append(u_next)
+        return out, u
+
+    _, u = run(35500, 0.0)  # the experiments (about 34 s), then 1.5 s of the trajectory
+    assert ctrl.out.phase == 4
+    saved = json.loads(json.dumps((ctrl.get_state(), plant.get_state(), u)))
+    first, _ = run(1000, u)
+    ctrl = SensorlessController(cfg)  # a fresh instance, as an FMU restore may be
+    ctrl.set_state(saved[0])
+    plant.set_state(saved[1])
+    second, _ = run(1000, saved[2])
+    assert first == second
