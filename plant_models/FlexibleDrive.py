@@ -16,7 +16,8 @@ from pythonfmu import DefaultExperiment, Fmi2Causality
 
 from flexdrive_common.errors import FlexDriveError
 from flexdrive_common.fmu_facade import FacadeBase
-from plant_models.flexible_drive_model import DEFAULT_J, DriveParameters, FlexibleDriveModel
+from plant_models.flexible_drive_model import (DEFAULT_J, LOAD_PARAMETERS, DriveParameters,
+                                               FlexibleDriveModel)
 
 _P, _IN, _OUT = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
 
@@ -35,8 +36,10 @@ class FlexibleDrive(FacadeBase):
         self.n = n
         d = DriveParameters()
         self.par: dict[str, Any] = {f.name: getattr(d, f.name) for f in fields(d)
-                                    if f.name not in ("J", "friction_substeps")}
+                                    if f.name not in ("J", "friction_substeps", *LOAD_PARAMETERS)}
         self.J = [DEFAULT_J[i] if i < len(DEFAULT_J) else DEFAULT_J[-1] for i in range(n)]
+        #: per-load parameters, name -> one value per load
+        self.loads: dict[str, list[float]] = {name: [0.0] * n for name in LOAD_PARAMETERS}
         self.i_ref = 0.0
         self.tau_ext = 0.0
         self.model: FlexibleDriveModel | None = None
@@ -77,19 +80,30 @@ class FlexibleDrive(FacadeBase):
         out("omega_m_true", "rad/s", "true motor velocity (ground truth)", lambda o: o.omega_m_true)
         for i in range(n):
             out(f"theta[{i + 1}]", "rad", f"true angle of load {i + 1} (ground truth)",
-                lambda o, i=i: o.theta[i])
+                lambda o, i=i: o.thetas[i])
         for i in range(n):
             out(f"omega[{i + 1}]", "rad/s", f"true velocity of load {i + 1} (ground truth)",
-                lambda o, i=i: o.omega[i])
+                lambda o, i=i: o.omegas[i])
         out("tau_ref", "N.m", "true reflected torque k(theta_m-theta[1]) + B(omega_m_true-omega[1])",
             lambda o: o.tau_ref)
         out("i_motor", "A", "true motor current (after the current loop)", lambda o: o.i_motor)
         self.add_integer("encoder_count", _OUT, "encoder count (floor of theta_m / (2 pi/cpr))",
                          lambda: self.model.outputs.encoder_count if self.model else 0)
+        # per-load parameters last: the variables above keep their value references
+        for name, unit, text in (
+                ("tau_coulomb_load", "N.m", "Coulomb friction torque on load {i} (bearing)"),
+                ("b_visc_load", "N.m.s/rad", "viscous friction on load {i} (bearing)"),
+                ("tau_load", "N.m", "static torque on load {i} from t = 0 (gravity, preload), "
+                                    "positive in the +theta direction like tau_ext")):
+            for i in range(n):
+                self.add_real(f"{name}[{i + 1}]", _P, text.format(i=i + 1), unit,
+                              lambda name=name, i=i: self.loads[name][i],
+                              lambda v, name=name, i=i: self.loads[name].__setitem__(i, float(v)))
 
     def parameters(self) -> DriveParameters:
         """The current parameter values as the model's dataclass."""
-        return DriveParameters(J=tuple(self.J), **self.par)
+        return DriveParameters(J=tuple(self.J), **{k: tuple(v) for k, v in self.loads.items()},
+                               **self.par)
 
     def exit_initialization_mode(self) -> None:
         try:
@@ -107,13 +121,15 @@ class FlexibleDrive(FacadeBase):
         return True
 
     def _get_fmu_state(self) -> dict[str, Any]:
-        return {"par": dict(self.par), "J": list(self.J), "i_ref": self.i_ref,
+        return {"par": dict(self.par), "J": list(self.J),
+                "loads": {k: list(v) for k, v in self.loads.items()}, "i_ref": self.i_ref,
                 "tau_ext": self.tau_ext,
                 "model": self.model.get_state() if self.model else None}
 
     def _set_fmu_state(self, state: dict[str, Any]) -> None:
         self.par = dict(state["par"])
         self.J = list(state["J"])
+        self.loads = {k: list(v) for k, v in state["loads"].items()}
         self.i_ref, self.tau_ext = state["i_ref"], state["tau_ext"]
         if state["model"] is None:  # taken before initialisation
             self.model = None

@@ -2,15 +2,21 @@
 
 A DC motor (rotor inertia ``J_m``, torque constant ``k_t``) drives ``n`` load inertias
 through identical spring/damper joints, with the actuator's imperfections: a first-order
-current loop, current-sensor noise, Coulomb and viscous motor friction, an incremental
-encoder and an external torque on the last load.  See ``README.md`` beside this file for
-the equations and the numerical choices.
+current loop, current-sensor noise, Coulomb and viscous friction on the motor and on each
+load, a static torque on each load, an incremental encoder and an external torque on the
+last load.  See ``README.md`` beside this file for the equations and the numerical
+choices.
 
 The linear part is advanced exactly over each step (zero-order hold of the inputs, one
-matrix exponential per step size, cached).  Coulomb friction is the only nonlinearity;
-it is a constant torque while the motor slips in one direction, and a constraint while
-it sticks, so the step is split into sub-steps only when the motor is at or reaches zero
-speed within the step.
+matrix exponential per step length and friction regime, cached).  Coulomb friction is
+the only nonlinearity: a constant torque while a body slips in one direction, a
+constraint while it sticks.  A step is taken whole when no body stops or breaks away
+within it, and is otherwise bisected on a grid of ``friction_substeps`` sub-steps down
+to the sub-step where it happens.
+
+Determinism: every number on the per-step path is a Python float, and the one-off
+discretisations use :mod:`plant_models.fixed_order_linalg` (no BLAS or LAPACK), so a
+trace has the same bits whatever kernel OpenBLAS picks for the CPU.
 """
 from __future__ import annotations
 
@@ -20,12 +26,19 @@ from typing import Any
 
 import numpy as np
 
-from flexdrive_common.chain import chain_state_space, zoh
+from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import (ParameterError, require_finite_input,
                                      require_non_negative, require_positive)
+from plant_models.fixed_order_linalg import AffineMap, compile_affine, zoh_fixed
 
 #: Table 1 of the paper in SI units (NOTES.md: 10 mm lever arm for k and B).
 DEFAULT_J = (5.15299e-4, 5.15299e-4, 6.192707e-4)
+#: Per-load parameters (one value per load, FMI names ``name[i]``, 1-based).
+LOAD_PARAMETERS = ("tau_coulomb_load", "b_visc_load", "tau_load")
+#: Normal draws taken from the generator at a time (the same sequence as one at a time).
+_NOISE_BLOCK = 256
+#: Step lengths whose propagators are kept (variable steps: the cache stays bounded).
+_CACHE_STEPS = 8
 
 
 @dataclass(frozen=True)
@@ -44,7 +57,12 @@ class DriveParameters:
         current_noise: standard deviation of the current sensor's noise (A).
         encoder_cpr: encoder counts per revolution; 0 means an ideal encoder.
         seed: seed of the current-sensor noise.
-        friction_substeps: sub-steps per communication step used near zero speed.
+        tau_coulomb_load: Coulomb friction on each load (N m); () means none.
+        b_visc_load: viscous friction on each load (N m s/rad); () means none.
+        tau_load: static torque on each load (N m), acting from t = 0, positive in the
+            +theta direction like ``tau_ext`` (gravity on an arm, belt preload); () none.
+        friction_substeps: grid of sub-steps per step on which a stop or a break-away
+            is located.
     """
 
     J_m: float = 2.09e-5
@@ -58,12 +76,20 @@ class DriveParameters:
     current_noise: float = 0.0
     encoder_cpr: int = 0
     seed: int = 0
+    tau_coulomb_load: tuple[float, ...] = ()
+    b_visc_load: tuple[float, ...] = ()
+    tau_load: tuple[float, ...] = ()
     friction_substeps: int = 50
 
     @property
     def n(self) -> int:
         """Number of load inertias."""
         return len(self.J)
+
+    def per_load(self, name: str) -> tuple[float, ...]:
+        """One of :data:`LOAD_PARAMETERS` with one float per load (zeros if empty)."""
+        values = getattr(self, name)
+        return tuple(float(v) for v in values) if len(values) else (0.0,) * self.n
 
     def validate(self) -> None:
         """Raise :class:`ParameterError` naming the first invalid parameter."""
@@ -76,6 +102,16 @@ class DriveParameters:
         require_positive("k_t", self.k_t)
         for name in ("B", "tau_coulomb", "b_visc", "current_bandwidth", "current_noise"):
             require_non_negative(name, getattr(self, name))
+        for name in LOAD_PARAMETERS:
+            values = getattr(self, name)
+            if len(values) not in (0, self.n):
+                raise ParameterError(name, values, f"needs one value per load ({self.n}) or none")
+            for i, v in enumerate(values, start=1):
+                if name == "tau_load":
+                    if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                        raise ParameterError(f"{name}[{i}]", v, "must be finite")
+                else:
+                    require_non_negative(f"{name}[{i}]", v)
         if int(self.encoder_cpr) != self.encoder_cpr or self.encoder_cpr < 0:
             raise ParameterError("encoder_cpr", self.encoder_cpr, "must be an integer >= 0")
         if int(self.friction_substeps) != self.friction_substeps or self.friction_substeps < 1:
@@ -83,181 +119,278 @@ class DriveParameters:
                                  "must be an integer >= 1")
 
 
-@dataclass
-class _Propagator:
-    """Cached exact discretisation for one (sub-)step length."""
-
-    slip_phi: np.ndarray
-    slip_gamma: np.ndarray
-    stick_phi: np.ndarray
-    stick_gamma: np.ndarray
-
-
-@dataclass
+@dataclass(slots=True)
 class PlantOutputs:
-    """Everything the plant reports at the end of a step (SI units)."""
+    """Everything the plant reports at the end of a step (SI units).
+
+    ``thetas``/``omegas`` are the loads' angles and velocities as a tuple (what the
+    FMU reads); ``theta``/``omega`` give them as a new numpy array.
+    """
 
     i_a: float
     omega_m: float
     theta_m: float
     omega_m_true: float
-    theta: np.ndarray
-    omega: np.ndarray
+    thetas: tuple[float, ...]
+    omegas: tuple[float, ...]
     tau_ref: float
     i_motor: float
     encoder_count: int
+
+    @property
+    def theta(self) -> np.ndarray:
+        """True load angles (rad), loads 1..n."""
+        return np.array(self.thetas)
+
+    @property
+    def omega(self) -> np.ndarray:
+        """True load velocities (rad/s), loads 1..n."""
+        return np.array(self.omegas)
 
 
 class FlexibleDriveModel:
     """The drive, stepped by :meth:`step` with the inputs held over each step.
 
     State ``x = [theta_m, theta_1..n, omega_m, omega_1..n, i_motor]`` (the current is a
-    state only with a finite current-loop bandwidth).  All angles are 0 at the start.
+    state only with a finite current-loop bandwidth), a list of floats.  Bodies are
+    numbered 0 (motor) to n; all angles are 0 at the start.  The propagators' input is
+    ``u = [i_ref, tau_ext, T_j ...]`` with ``T_j`` the constant torque (Coulomb
+    friction plus static load torque) on each body ``j`` that can have one.
     """
 
     def __init__(self, params: DriveParameters) -> None:
         params.validate()
         self.p = params
         n = params.n
-        self._m = n + 1
-        self._iw = self._m  # index of omega_m in x
+        self._nb = nb = n + 1
         self._has_current_state = params.current_bandwidth > 0.0
-        A, G = self._continuous()
-        self._A, self._G = A, G
-        self._cache: dict[float, _Propagator] = {}
+        #: per body: Coulomb friction (N m) and static torque (N m)
+        self._tc = (float(params.tau_coulomb), *params.per_load("tau_coulomb_load"))
+        self._static = (0.0, *params.per_load("tau_load"))
+        #: bodies with Coulomb friction, and bodies with a constant-torque input
+        self._fb = tuple(j for j in range(nb) if self._tc[j] > 0.0)
+        self._tb = tuple(j for j in range(nb) if self._tc[j] > 0.0 or self._static[j] != 0.0)
+        self._static_u = tuple(self._static[j] for j in self._tb)
+        #: (input column among the torques, body) of every friction body
+        self._fric_cols = tuple((c, j) for c, j in enumerate(self._tb) if self._tc[j] > 0.0)
+        self._A, self._G = self._continuous()
+        self._cache: dict[float, dict[tuple[int, int], AffineMap]] = {}
         self.reset()
 
     # ------------------------------------------------------------------ set-up
     def _continuous(self) -> tuple[np.ndarray, np.ndarray]:
-        """Continuous model with inputs ``u = [i_ref, tau_ext, tau_friction]``."""
+        """Continuous model ``x' = A x + G u`` (elementwise numpy only, no BLAS)."""
         p = self.p
-        A0, G0 = chain_state_space(p.J_m, p.J, p.k, p.B, p.b_visc)
-        nx0 = A0.shape[0]
+        nb = self._nb
+        M, D, K = chain_matrices(p.J_m, p.J, p.k, p.B, p.b_visc)
+        for i, b in enumerate(p.per_load("b_visc_load"), start=1):
+            D[i, i] += b
+        minv = 1.0 / np.diag(M)
+        nx0 = 2 * nb
+        nx = nx0 + (1 if self._has_current_state else 0)
+        A = np.zeros((nx, nx))
+        A[:nb, nb:nx0] = np.eye(nb)
+        A[nb:nx0, :nb] = -(minv[:, None] * K)
+        A[nb:nx0, nb:nx0] = -(minv[:, None] * D)
+        G = np.zeros((nx, 2 + len(self._tb)))
         if self._has_current_state:
-            nx = nx0 + 1
-            A = np.zeros((nx, nx))
-            A[:nx0, :nx0] = A0
-            A[:nx0, nx0] = G0[:, 0] * p.k_t  # motor torque k_t i_motor
+            A[nb, nx0] = minv[0] * p.k_t  # motor torque k_t i_motor
             A[nx0, nx0] = -p.current_bandwidth  # first-order current loop
-            G = np.zeros((nx, 3))
             G[nx0, 0] = p.current_bandwidth
         else:
-            nx = nx0
-            A = A0
-            G = np.zeros((nx, 3))
-            G[:, 0] = G0[:, 0] * p.k_t  # ideal current loop: i_motor = i_ref
-        G[:nx0, 1] = G0[:, 1]
-        G[:nx0, 2] = G0[:, 0]  # friction torque acts on the motor like the motor torque
+            G[nb, 0] = minv[0] * p.k_t  # ideal current loop: i_motor = i_ref
+        G[nx0 - 1, 1] = minv[-1]  # tau_ext on the last load
+        for c, j in enumerate(self._tb, start=2):
+            G[nb + j, c] = minv[j]
         return A, G
 
-    def _propagator(self, h: float) -> _Propagator:
-        """Exact ZOH propagators for slip (free motor) and stick (motor held)."""
-        prop = self._cache.get(h)
-        if prop is None:
-            slip_phi, slip_gamma = zoh(self._A, self._G, h)
-            # While the motor sticks, friction holds theta_m and omega_m = 0: freeze
-            # their rows; the loads then swing against a fixed base.
-            A_s, G_s = self._A.copy(), self._G.copy()
-            for r in (0, self._iw):
-                A_s[r, :] = 0.0
-                G_s[r, :] = 0.0
-            stick_phi, stick_gamma = zoh(A_s, G_s, h)
-            prop = _Propagator(slip_phi, slip_gamma, stick_phi, stick_gamma)
-            if len(self._cache) >= 8:  # variable steps: keep the cache bounded
+    def discretisation(self, length: float, mask: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Exact ZOH ``(Phi, Gamma)`` over ``length`` s with the bodies whose bit is set
+        in ``mask`` stuck: their angle and velocity rows are frozen (friction supplies
+        their holding torque).  Inputs as in the class docstring."""
+        A, G = self._A.copy(), self._G.copy()
+        for j in range(self._nb):
+            if mask >> j & 1:
+                for r in (j, self._nb + j):
+                    A[r, :] = 0.0
+                    G[r, :] = 0.0
+        return zoh_fixed(A, G, length)
+
+    def _discretise(self, length: float, mask: int) -> AffineMap:
+        return compile_affine(*self.discretisation(length, mask))
+
+    def _propagator(self, h: float, blocks: int, mask: int) -> AffineMap:
+        """Map over ``blocks`` sub-steps of ``h / friction_substeps`` (all of ``h`` if
+        ``blocks`` is ``friction_substeps``), cached per step length."""
+        per_h = self._cache.get(h)
+        if per_h is None:
+            if len(self._cache) >= _CACHE_STEPS:  # variable steps: keep the cache bounded
                 self._cache.pop(next(iter(self._cache)))
-            self._cache[h] = prop
-        return prop
+            per_h = self._cache[h] = {}
+        f = per_h.get((blocks, mask))
+        if f is None:
+            N = self.p.friction_substeps
+            f = per_h[(blocks, mask)] = self._discretise(
+                h if blocks == N else h / N * blocks, mask)
+        return f
 
     def reset(self) -> None:
         """Return to rest at zero angles and reseed the noise."""
-        self.x = np.zeros(self._A.shape[0])
+        self.x = [0.0] * self._A.shape[0]
+        self._h = math.nan  # step length of the cached propagator below
+        self._free: AffineMap | None = None
         self.i_ref_held = 0.0  # with an ideal current loop the current is the input
         self.count = 0
         self.steps = 0
         self.rng = np.random.Generator(np.random.PCG64(int(self.p.seed)))
+        self._fill_noise()
         self.outputs = self._measure(omega_meas=0.0, i_meas=0.0)
+
+    def _fill_noise(self) -> None:
+        """Draw the next block of normal numbers (none without noise); the generator's
+        state before the block is what :meth:`get_state` saves."""
+        self._noise_state = self.rng.bit_generator.state
+        self._noise: list[float] = (self.rng.standard_normal(_NOISE_BLOCK).tolist()
+                                    if self.p.current_noise > 0.0 else [])
+        self._noise_k = 0
 
     # ------------------------------------------------------------------ physics
     def _i_motor(self) -> float:
-        return float(self.x[-1]) if self._has_current_state else self.i_ref_held
+        return self.x[-1] if self._has_current_state else self.i_ref_held
 
-    def _holding_torque(self) -> float:
-        """Torque on the motor other than Coulomb friction, with the motor at rest (N m)."""
+    def _holding_torque(self, x: list[float], j: int, tau_ext: float) -> float:
+        """Torque on body ``j`` other than its Coulomb friction, with ``j`` at rest (N m)."""
         p = self.p
-        x = self.x
-        spring = p.k * (x[0] - x[1]) + p.B * (x[self._iw] - x[self._iw + 1])
-        return p.k_t * self._i_motor() - spring - p.b_visc * x[self._iw]
+        nb = self._nb
+        tau = self._static[j]
+        th, w = x[j], x[nb + j]
+        if j == 0:
+            tau += p.k_t * (x[-1] if self._has_current_state else self.i_ref_held)
+        else:
+            tau -= p.k * (th - x[j - 1]) + p.B * (w - x[nb + j - 1])
+        if j < nb - 1:
+            tau -= p.k * (th - x[j + 1]) + p.B * (w - x[nb + j + 1])
+        else:
+            tau += tau_ext
+        return tau
 
-    def _advance(self, prop_phi: np.ndarray, prop_gamma: np.ndarray,
-                 u: np.ndarray) -> None:
-        self.x = prop_phi @ self.x + prop_gamma @ u
-
-    def _step_friction(self, i_ref: float, tau_ext: float, h: float) -> None:
-        """Advance one step with Coulomb friction (stick/slip, see README)."""
-        tc = self.p.tau_coulomb
-        iw = self._iw
-        w0 = self.x[iw]
-        if w0 != 0.0:
-            # Slipping: try the whole step with a constant friction torque.
-            s = math.copysign(1.0, w0)
-            full = self._propagator(h)
-            x_new = full.slip_phi @ self.x + full.slip_gamma @ np.array([i_ref, tau_ext, -tc * s])
-            if x_new[iw] * s > 0.0:
-                self.x = x_new
-                return
-        sub = self._propagator(h / self.p.friction_substeps)
-        for _ in range(self.p.friction_substeps):
-            w = self.x[iw]
+    def _decide(self, x: list[float], i_ref: float, tau_ext: float
+                ) -> tuple[int, tuple[float, ...], list[tuple[int, float]]]:
+        """Friction regime at the start of a piece: the stuck bodies (bit mask), the
+        propagators' input and the slipping bodies with their direction."""
+        nb = self._nb
+        tc = self._tc
+        mask = 0
+        torques = list(self._static_u)
+        slipping = []
+        for c, j in self._fric_cols:
+            w = x[nb + j]
             if w == 0.0:
-                held = self._holding_torque()
-                if abs(held) <= tc:
-                    # Stick: friction supplies exactly the holding torque.
-                    self._advance(sub.stick_phi, sub.stick_gamma,
-                                  np.array([i_ref, tau_ext, 0.0]))
-                    self.x[iw] = 0.0
+                held = self._holding_torque(x, j, tau_ext)
+                if abs(held) <= tc[j]:
+                    mask |= 1 << j
                     continue
-                s = math.copysign(1.0, held)  # breaks away in the direction it is pushed
+                s = 1.0 if held > 0.0 else -1.0  # breaks away the way it is pushed
             else:
-                s = math.copysign(1.0, w)
-            self._advance(sub.slip_phi, sub.slip_gamma, np.array([i_ref, tau_ext, -tc * s]))
-            if self.x[iw] * s <= 0.0:
-                # Friction would have reversed the motor: it stopped inside the
-                # sub-step.  Setting the speed to zero only removes kinetic energy.
-                self.x[iw] = 0.0
+                s = 1.0 if w > 0.0 else -1.0
+            torques[c] -= tc[j] * s
+            slipping.append((j, s))
+        return mask, (i_ref, tau_ext, *torques), slipping
+
+    def _event(self, x: list[float], mask: int, slipping: list[tuple[int, float]],
+               tau_ext: float) -> bool:
+        """Whether a slipping body stopped (or reversed) or a stuck body's holding
+        torque left its friction cone by the end of a piece ending in ``x``."""
+        nb = self._nb
+        for j, s in slipping:
+            if x[nb + j] * s <= 0.0:
+                return True
+        if mask:
+            for j in self._fb:
+                if mask >> j & 1 and abs(self._holding_torque(x, j, tau_ext)) > self._tc[j]:
+                    return True
+        return False
+
+    def _step_friction(self, i_ref: float, tau_ext: float, h: float) -> list[float]:
+        """Advance one step with Coulomb friction (stick/slip, see README).
+
+        At the start of each piece every friction body is decided (:meth:`_decide`):
+        slipping (constant friction against its speed), stuck (its holding torque
+        within the friction cone) or breaking away (in the direction it is pushed).
+        A piece is kept if no event happens by its end (:meth:`_event`); otherwise it
+        is halved, down to one sub-step, where a body that would reverse is stopped
+        (its speed set to 0: that only removes energy).  Far from zero speed, or held
+        throughout, a step is one propagation.
+        """
+        N = self.p.friction_substeps
+        x = self.x
+        mask, u, slipping = self._decide(x, i_ref, tau_ext)
+        x_new = self._propagator(h, N, mask)(x, u)
+        if not self._event(x_new, mask, slipping, tau_ext):
+            return x_new
+        nb = self._nb
+        done, blocks = 0, N
+        while True:
+            if blocks == 1:
+                for j, s in slipping:  # it stopped inside the sub-step
+                    if x_new[nb + j] * s <= 0.0:
+                        x_new[nb + j] = 0.0
+            elif self._event(x_new, mask, slipping, tau_ext):
+                blocks = 1 << ((blocks - 1).bit_length() - 1)  # largest power of 2 below
+                x_new = self._propagator(h, blocks, mask)(x, u)
+                continue
+            x = x_new
+            done += blocks
+            if done == N:
+                return x
+            mask, u, slipping = self._decide(x, i_ref, tau_ext)
+            left = N - done
+            blocks = 1 << (left.bit_length() - 1)
+            x_new = self._propagator(h, blocks, mask)(x, u)
 
     def step(self, i_ref: float, tau_ext: float, h: float) -> PlantOutputs:
         """Advance ``h`` seconds with ``i_ref`` (A) and ``tau_ext`` (N m) held.
 
         Returns the measurements and ground truth at the end of the step.
         """
-        require_finite_input("i_ref", i_ref)
-        require_finite_input("tau_ext", tau_ext)
-        if not (h > 0.0 and math.isfinite(h)):
-            raise ParameterError("step_size", h, "must be finite and > 0")
-        theta_m0 = self.x[0]
+        # Python floats from here on (numpy scalars would be slower, same bits)
+        i_ref, tau_ext = float(i_ref), float(tau_ext)
+        if not (math.isfinite(i_ref) and math.isfinite(tau_ext)):
+            require_finite_input("i_ref", i_ref)
+            require_finite_input("tau_ext", tau_ext)
+        if h != self._h:
+            if not (h > 0.0 and math.isfinite(h)):
+                raise ParameterError("step_size", h, "must be finite and > 0")
+            self._h = h = float(h)
+            self._free = None if self._fb else self._propagator(h, self.p.friction_substeps, 0)
+        x = self.x
+        theta_m0 = x[0]
         if not self._has_current_state:
-            self.i_ref_held = float(i_ref)
-        if self.p.tau_coulomb > 0.0:
-            self._step_friction(i_ref, tau_ext, h)
+            self.i_ref_held = i_ref
+        if self._free is None:
+            self.x = x = self._step_friction(i_ref, tau_ext, h)
         else:
-            prop = self._propagator(h)
-            self._advance(prop.slip_phi, prop.slip_gamma, np.array([i_ref, tau_ext, 0.0]))
+            self.x = x = self._free(x, (i_ref, tau_ext, *self._static_u))
         self.steps += 1
-        omega_meas = self._encoder_velocity(theta_m0, h)
-        i_meas = self._i_motor()
-        if self.p.current_noise > 0.0:
-            i_meas += self.p.current_noise * self.rng.standard_normal()
+        p = self.p
+        if p.encoder_cpr == 0:
+            # Ideal encoder: the exact mean velocity over the step, so that summing
+            # omega_m * h reproduces the motor angle (NOTES.md).
+            omega_meas = (x[0] - theta_m0) / h
+        else:
+            omega_meas = self._encoder_velocity(h)
+        i_meas = x[-1] if self._has_current_state else i_ref
+        if p.current_noise > 0.0:
+            if self._noise_k == _NOISE_BLOCK:
+                self._fill_noise()
+            i_meas += p.current_noise * self._noise[self._noise_k]
+            self._noise_k += 1
         self.outputs = self._measure(omega_meas, i_meas)
         return self.outputs
 
-    def _encoder_velocity(self, theta_m0: float, h: float) -> float:
+    def _encoder_velocity(self, h: float) -> float:
         """Velocity as a drive computes it: count difference over the step (rad/s)."""
-        cpr = self.p.encoder_cpr
-        if cpr == 0:
-            # Ideal encoder: the exact mean velocity over the step, so that summing
-            # omega_m * h reproduces the motor angle (NOTES.md).
-            return float((self.x[0] - theta_m0) / h)
-        q = 2.0 * math.pi / cpr
+        q = 2.0 * math.pi / self.p.encoder_cpr
         new_count = math.floor(self.x[0] / q)
         delta = new_count - self.count
         self.count = new_count
@@ -266,38 +399,39 @@ class FlexibleDriveModel:
     def _measure(self, omega_meas: float, i_meas: float) -> PlantOutputs:
         p = self.p
         x = self.x
-        m = self._m
-        tau_ref = p.k * (x[0] - x[1]) + p.B * (x[m] - x[m + 1])
-        return PlantOutputs(
-            i_a=float(i_meas), omega_m=float(omega_meas), theta_m=float(x[0]),
-            omega_m_true=float(x[m]), theta=x[1:m].copy(), omega=x[m + 1:2 * m].copy(),
-            tau_ref=float(tau_ref), i_motor=self._i_motor(), encoder_count=int(self.count))
+        nb = self._nb
+        tau_ref = p.k * (x[0] - x[1]) + p.B * (x[nb] - x[nb + 1])
+        return PlantOutputs(float(i_meas), float(omega_meas), x[0], x[nb], tuple(x[1:nb]),
+                            tuple(x[nb + 1:2 * nb]), tau_ref, self._i_motor(), self.count)
 
     # ------------------------------------------------------------------ state
     def get_state(self) -> dict[str, Any]:
         """Everything needed to continue bit for bit, as JSON-able values."""
         return {
-            "x": self.x.tolist(), "i_ref_held": self.i_ref_held, "count": self.count,
-            "steps": self.steps, "rng": self.rng.bit_generator.state,
+            "x": list(self.x), "i_ref_held": self.i_ref_held, "count": self.count,
+            "steps": self.steps, "rng": self._noise_state, "noise_k": self._noise_k,
             "outputs": [self.outputs.i_a, self.outputs.omega_m],
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore a state taken by :meth:`get_state`."""
-        self.x = np.array(state["x"], dtype=float)
+        self.x = [float(v) for v in state["x"]]
         self.i_ref_held = float(state["i_ref_held"])
         self.count = int(state["count"])
         self.steps = int(state["steps"])
+        # redraw the block of normals the saved instance was using, from its start
         self.rng.bit_generator.state = state["rng"]
+        self._fill_noise()
+        self._noise_k = int(state["noise_k"])
         i_a, omega_m = state["outputs"]
         self.outputs = self._measure(omega_m, i_a)
 
     def energy(self) -> float:
         """Kinetic plus spring energy (J), for checks of conservation."""
         p = self.p
-        m = self._m
-        q, w = self.x[:m], self.x[m:2 * m]
-        kin = 0.5 * (p.J_m * w[0] ** 2 + sum(Ji * wi ** 2 for Ji, wi in zip(p.J, w[1:])))
-        pot = 0.5 * p.k * float(np.sum(np.diff(q) ** 2))
-        return float(kin + pot)
-
+        nb = self._nb
+        q, w = self.x[:nb], self.x[nb:2 * nb]
+        J = (p.J_m, *p.J)
+        kin = 0.5 * math.fsum(Ji * wi * wi for Ji, wi in zip(J, w))
+        pot = 0.5 * p.k * math.fsum((a - b) ** 2 for a, b in zip(q, q[1:]))
+        return kin + pot

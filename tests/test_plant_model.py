@@ -153,7 +153,7 @@ def test_modes_match_eigenanalysis_and_paper() -> None:
     # the model's discrete propagator: eigenvalues exp(s h) of its exact ZOH
     p = DriveParameters(B=0.0)
     model = FlexibleDriveModel(p)
-    lam = np.linalg.eigvals(model._propagator(H).slip_phi)
+    lam = np.linalg.eigvals(model.discretisation(H)[0])
     s = np.log(lam.astype(complex)) / H
     osc = np.sort(np.abs(s.imag[s.imag > 1e-6]))
     np.testing.assert_allclose(osc, modes, rtol=1e-9)
