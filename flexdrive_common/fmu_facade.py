@@ -27,6 +27,9 @@ UNIT_DEFINITIONS: dict[str, dict[str, int]] = {
     "N.m/rad": {"kg": 1, "m": 2, "s": -2, "rad": -1},
     "N.m.s/rad": {"kg": 1, "m": 2, "s": -1, "rad": -1},
     "N.m/A": {"kg": 1, "m": 2, "s": -2, "A": -1},
+    "A/rad": {"A": 1, "rad": -1},
+    "A/(rad.s)": {"A": 1, "rad": -1, "s": -1},
+    "A.s/rad": {"A": 1, "s": 1, "rad": -1},
 }
 
 
