@@ -311,6 +311,21 @@ class FlexibleDriveModel:
                     return True
         return False
 
+    def _reversal_factor(self, x: list[float], j: int, s: float, tau_ext: float) -> float:
+        """Body ``j`` slipped in direction ``s`` and passed zero speed inside the last
+        sub-step, which applied its friction as ``-tau_c s`` throughout; ``x`` is the
+        state there with ``omega_j = 0``.  Returns the factor that turns its end speed
+        into the physical one, to first order in the sub-step: 0 if the holding torque
+        ``tau_h`` is within the cone (it stops and sticks), else the ratio of the net
+        accelerations after and before the reversal, ``(tau_h + tau_c s)/(tau_h -
+        tau_c s)``, in (0, 1): friction opposes the new motion.  The kinetic energy
+        kept is less than the plant's own, so no energy is created (README)."""
+        tc = self._tc[j]
+        held = self._holding_torque(x, j, tau_ext)
+        if abs(held) <= tc or held * s >= 0.0:
+            return 0.0
+        return (held + tc * s) / (held - tc * s)
+
     def _step_friction(self, i_ref: float, tau_ext: float, h: float) -> list[float]:
         """Advance one step with Coulomb friction (stick/slip, see README).
 
@@ -333,8 +348,10 @@ class FlexibleDriveModel:
         while True:
             if blocks == 1:
                 for j, s in slipping:  # it stopped inside the sub-step
-                    if x_new[nb + j] * s <= 0.0:
+                    w1 = x_new[nb + j]
+                    if w1 * s <= 0.0:
                         x_new[nb + j] = 0.0
+                        x_new[nb + j] = w1 * self._reversal_factor(x_new, j, s, tau_ext)
             elif self._event(x_new, mask, slipping, tau_ext):
                 blocks = 1 << ((blocks - 1).bit_length() - 1)  # largest power of 2 below
                 x_new = self._propagator(h, blocks, mask)(x, u)

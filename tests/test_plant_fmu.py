@@ -21,11 +21,16 @@ FMI_OK, FMI_DISCARD, FMI_ERROR = 0, 2, 3
 REALISTIC = dict(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, b_visc=1e-6,
                  current_bandwidth=2000.0, seed=42)
 PAPER_J = (5.15299e-4, 5.15299e-4, 6.192707e-4)
+#: bearing friction on loads 1 and 3 and a static torque on load 3 (FMI names, 1-based)
+LOAD_FRICTION = {"tau_coulomb_load[1]": 1e-4, "tau_coulomb_load[3]": 3e-4,
+                 "b_visc_load[1]": 1e-6, "b_visc_load[3]": 2e-6, "tau_load[3]": 2e-4}
+LOAD_FRICTION_PARAMS = dict(tau_coulomb_load=(1e-4, 0.0, 3e-4), b_visc_load=(1e-6, 0.0, 2e-6),
+                            tau_load=(0.0, 0.0, 2e-4))
 
 
 def excitation(N: int) -> tuple[np.ndarray, np.ndarray]:
-    """Multi-sine current that reverses the motor, then none after 1.2 s (friction
-    sticks); a torque pulse on the last load."""
+    """Multi-sine current that reverses the motor, then none after 1.2 s; a torque
+    pulse on the last load."""
     t = np.arange(N) * H
     i_ref = 0.2 * np.sin(6.0 * t) + 0.05 * np.sin(17.0 * t + 0.3) + 0.03 * np.sin(95.0 * t)
     i_ref[t > 1.2] = 0.0
@@ -83,9 +88,26 @@ def test_fmu_equals_plain_model_bit_for_bit(make_slave, plant_fmu_dir: Path) -> 
     fmu = plant.run(0, u, d)
     ref = run_model(DriveParameters(**REALISTIC), u, d)
     np.testing.assert_array_equal(fmu, ref)
-    # the scenario exercises what it claims: noise, quantisation, sticking
-    assert np.any(fmu[:, 0] != fmu[:, 5]) and np.any(fmu[:, 3] == 0.0)
+    # the scenario exercises what it claims: noise, quantisation, motor reversals
+    # through zero speed (the chain's ringing swings it back, so it does not stick)
+    assert np.any(fmu[:, 0] != fmu[:, 5]) and len(np.unique(fmu[:, 1])) > 5
+    assert np.sum(np.diff(np.sign(fmu[:, 3])) != 0) > 10
     assert not plant.log.messages(FMI_ERROR)
+
+
+def test_fmu_with_load_friction_equals_plain_model_bit_for_bit(make_slave,
+                                                               plant_fmu_dir: Path) -> None:
+    N = 2000
+    u, d = excitation(N)
+    plant = Plant(make_slave, plant_fmu_dir, name="loads", params={**REALISTIC, **LOAD_FRICTION})
+    plant.init()
+    fmu = plant.run(0, u, d)
+    np.testing.assert_array_equal(fmu, run_model(DriveParameters(**REALISTIC,
+                                                                 **LOAD_FRICTION_PARAMS), u, d))
+    # the parameters arrived: load 3 sticks (its speed exactly 0) for a while; load 2,
+    # without friction, only at the start, while load 1's friction holds it back
+    omega = fmu[:, 6 + 3:6 + 6]
+    assert np.sum(omega[:, 2] == 0.0) > 50 and np.sum(omega[:, 1] == 0.0) < 10
 
 
 def test_validate_fmu_finds_nothing() -> None:
@@ -105,6 +127,10 @@ CONTRACT = {  # INTERFACE.md: name -> (causality, unit); None = Integer
     **{f"theta[{i}]": ("output", "rad") for i in (1, 2, 3)},
     **{f"omega[{i}]": ("output", "rad/s") for i in (1, 2, 3)},
     **{f"J[{i}]": ("parameter", "kg.m2") for i in (1, 2, 3)},
+    # beyond the contract: bearing friction and static torque per load (plant readme)
+    **{f"tau_coulomb_load[{i}]": ("parameter", "N.m") for i in (1, 2, 3)},
+    **{f"b_visc_load[{i}]": ("parameter", "N.m.s/rad") for i in (1, 2, 3)},
+    **{f"tau_load[{i}]": ("parameter", "N.m") for i in (1, 2, 3)},
 }
 
 
@@ -131,13 +157,17 @@ def test_units_descriptions_and_contract(plant_fmu_dir: Path) -> None:
     start = {n: float(v.start) for n, v in variables.items() if v.causality == "parameter"}
     assert (start["J_m"], start["k"], start["B"], start["k_t"]) == (2.09e-5, 0.1627, 8.82e-6, 0.0406)
     assert tuple(start[f"J[{i}]"] for i in (1, 2, 3)) == PAPER_J
+    assert all(start[f"{name}[{i}]"] == 0.0 for i in (1, 2, 3)
+               for name in ("tau_coulomb_load", "b_visc_load", "tau_load"))
 
 
 # ---------------------------------------------------------------- refusals
 INVALID = [("J_m", 0.0), ("J_m", -2.09e-5), ("J[1]", 0.0), ("J[2]", -1e-4), ("J[3]", 0.0),
            ("k", 0.0), ("k", -0.1), ("k_t", 0.0), ("k_t", -0.04), ("B", -1e-6),
            ("tau_coulomb", -1e-4), ("b_visc", -1e-6), ("current_bandwidth", -10.0),
-           ("current_noise", -1e-3), ("encoder_cpr", -1), ("J_m", math.inf), ("k", math.nan)]
+           ("current_noise", -1e-3), ("encoder_cpr", -1), ("J_m", math.inf), ("k", math.nan),
+           ("tau_coulomb_load[2]", -1e-4), ("b_visc_load[3]", -1e-6), ("tau_load[1]", math.nan),
+           ("tau_load[3]", -math.inf)]
 
 
 @pytest.mark.parametrize("name, value", INVALID, ids=[f"{n}={v}" for n, v in INVALID])
@@ -194,7 +224,8 @@ def test_bad_input_is_discarded_and_state_kept(make_slave, plant_fmu_dir: Path,
 def test_get_set_fmu_state_bit_for_bit(make_slave, plant_fmu_dir: Path) -> None:
     N, k_save = 1000, 400
     u, d = excitation(N)
-    plant = Plant(make_slave, plant_fmu_dir, name="state", params=REALISTIC)
+    params = {**REALISTIC, **LOAD_FRICTION}  # every body's stick/slip state restored too
+    plant = Plant(make_slave, plant_fmu_dir, name="state", params=params)
     plant.init()
     plant.run(0, u[:k_save], d[:k_save])
     state = plant.slave.getFMUstate()
@@ -204,10 +235,15 @@ def test_get_set_fmu_state_bit_for_bit(make_slave, plant_fmu_dir: Path) -> None:
     again = plant.run(k_save, u[k_save:], d[k_save:])
     np.testing.assert_array_equal(first, again)
     # the serialised copy too, in a second instance
-    other = Plant(make_slave, plant_fmu_dir, name="state2", params=REALISTIC)
+    other = Plant(make_slave, plant_fmu_dir, name="state2", params=params)
     other.init()
     other.slave.setFMUstate(other.slave.deSerializeFMUstate(blob))
     np.testing.assert_array_equal(other.run(k_save, u[k_save:], d[k_save:]), first)
+    # and into an instance with the default parameters: the state brings its own
+    fresh = Plant(make_slave, plant_fmu_dir, name="state3")
+    fresh.init()
+    fresh.slave.setFMUstate(fresh.slave.deSerializeFMUstate(blob))
+    np.testing.assert_array_equal(fresh.run(k_save, u[k_save:], d[k_save:]), first)
     plant.slave.freeFMUstate(state)
     assert np.any(first[:, 0] != first[:, 5]), "noise should be on (the generator is restored)"
 

@@ -22,8 +22,10 @@ PAPER = dict(J_m=2.09e-5, k=0.1627, B=8.82e-6, k_t=0.0406)
 
 # ---------------------------------------------------------------- independent reference
 def reference_matrices(J_m: float, J: tuple[float, ...], k: float, B: float,
-                       b_visc: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """M, D, K of motor - J_1 - ... - J_n joined by identical (k, B) joints, by hand."""
+                       b_visc: float = 0.0, b_visc_load: tuple[float, ...] = ()
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """M, D, K of motor - J_1 - ... - J_n joined by identical (k, B) joints, by hand;
+    viscous friction b_visc on the motor and b_visc_load[i] on load i+1."""
     m = len(J) + 1
     M = np.diag([J_m, *J])
     K = np.zeros((m, m))
@@ -31,20 +33,28 @@ def reference_matrices(J_m: float, J: tuple[float, ...], k: float, B: float,
         K[np.ix_([a, a + 1], [a, a + 1])] += np.array([[1.0, -1.0], [-1.0, 1.0]])
     D = B * K
     D[0, 0] += b_visc
+    for i, b in enumerate(b_visc_load, start=1):
+        D[i, i] += b
     return M, D, k * K
 
 
+def matrices_of(p: DriveParameters) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return reference_matrices(p.J_m, p.J, p.k, p.B, p.b_visc, p.b_visc_load)
+
+
 def reference_rhs(p: DriveParameters):
-    """x' = f(x, i_ref, tau_ext) with x = [q, q', (i)]; the current loop is first order."""
-    M, D, K = reference_matrices(p.J_m, p.J, p.k, p.B, p.b_visc)
+    """x' = f(x, i_ref, tau_ext) with x = [q, q', (i)]; the current loop is first order;
+    the static load torques act on the loads (no Coulomb friction here)."""
+    M, D, K = matrices_of(p)
     m = M.shape[0]
     Minv = np.linalg.inv(M)
     wc = p.current_bandwidth
+    static = np.r_[0.0, p.tau_load] if p.tau_load else np.zeros(m)
 
     def f(_t: float, x: np.ndarray, i_ref: float, tau_ext: float) -> np.ndarray:
         q, w = x[:m], x[m:2 * m]
         i_mot = x[2 * m] if wc > 0 else i_ref
-        T = np.zeros(m)
+        T = static.copy()
         T[0] = p.k_t * i_mot
         T[-1] += tau_ext
         acc = Minv @ (T - D @ w - K @ q)
@@ -109,15 +119,23 @@ def max_rel_err(a: np.ndarray, b: np.ndarray) -> float:
 
 
 # ---------------------------------------------------------------- ideal chain = ODE truth
-@pytest.mark.parametrize("J, wc", [
-    (PAPER_J, 0.0),
-    (PAPER_J, 2000.0),
-    ((7.0e-4,), 0.0),
-    ((5.15299e-4, 3.0e-4, 5.15299e-4, 4.0e-4, 6.192707e-4), 500.0),
-], ids=["n3", "n3-current-loop", "n1", "n5-current-loop"])
-def test_ideal_plant_equals_ode_solution(J: tuple[float, ...], wc: float) -> None:
+LOADED = dict(b_visc_load=(2e-5, 0.0, 5e-5), tau_load=(1e-3, 0.0, -2e-3))
+
+
+@pytest.mark.parametrize("J, wc, extra", [
+    (PAPER_J, 0.0, {}),
+    (PAPER_J, 2000.0, {}),
+    ((7.0e-4,), 0.0, {}),
+    ((5.15299e-4, 3.0e-4, 5.15299e-4, 4.0e-4, 6.192707e-4), 500.0, {}),
+    (PAPER_J, 0.0, LOADED),
+    (PAPER_J, 2000.0, dict(b_visc=1e-5, **LOADED)),
+], ids=["n3", "n3-current-loop", "n1", "n5-current-loop", "n3-load-viscous-static",
+        "n3-current-loop-load-viscous-static"])
+def test_ideal_plant_equals_ode_solution(J: tuple[float, ...], wc: float, extra: dict) -> None:
+    """Linear cases (no Coulomb friction): the plant is the exact ZOH solution; load
+    viscous friction and static load torques included."""
     N = 800
-    p = DriveParameters(J=J, current_bandwidth=wc, **PAPER)
+    p = DriveParameters(J=J, current_bandwidth=wc, **PAPER, **extra)
     i_ref, tau = excitation(N)
     sim = simulate(FlexibleDriveModel(p), i_ref, tau)
     ref = reference_run(p, i_ref, tau)
@@ -392,28 +410,47 @@ def test_get_set_state_reproduces_bit_for_bit() -> None:
 
 # ---------------------------------------------------------------- friction vs hybrid ODE
 def hybrid_reference(p: DriveParameters, i_ref: np.ndarray, tau_ext: np.ndarray) -> np.ndarray:
-    """Stick/slip written here as a hybrid ODE: solve_ivp with events at the motor's
-    zero crossing (slip -> stop) and where the holding torque reaches tau_c
-    (stick -> slip).  Ideal current loop.  Returns the states after each step."""
-    M, D, K = reference_matrices(p.J_m, p.J, p.k, p.B, p.b_visc)
+    """Stick/slip of every body with Coulomb friction (motor and loads), written here as
+    a hybrid ODE: solve_ivp with events where a slipping body's speed crosses zero
+    (slip -> stop) and where a stuck body's holding torque reaches its friction
+    (stick -> slip).  Static load torques and viscous friction included; ideal current
+    loop.  Returns the states after each step."""
+    M, D, K = matrices_of(p)
     m = M.shape[0]
-    Minv = np.linalg.inv(M)
-    tc = p.tau_coulomb
+    Minv = 1.0 / np.diag(M)
+    tc = np.r_[p.tau_coulomb, p.tau_coulomb_load or [0.0] * p.n]
+    static = np.r_[0.0, p.tau_load or [0.0] * p.n]
+    F = [j for j in range(m) if tc[j] > 0]
 
-    def holding(x: np.ndarray, u: float) -> float:
-        return p.k_t * u - float(K[0] @ x[:m] + D[0] @ x[m:])
+    def torques(x: np.ndarray, u: float, d: float) -> np.ndarray:
+        """Every torque on each body but Coulomb friction."""
+        T = static.copy()
+        T[0] += p.k_t * u
+        T[-1] += d
+        return T - D @ x[m:] - K @ x[:m]
 
-    def rhs(mode: int, u: float, d: float):  # mode: +1/-1 slipping, 0 stuck
+    def rhs(modes: dict[int, int], u: float, d: float):  # +1/-1 slipping, 0 stuck
         def f(_t: float, x: np.ndarray) -> np.ndarray:
-            T = np.zeros(m)
-            T[0] = p.k_t * u - tc * mode if mode else 0.0
-            T[-1] += d
-            acc = Minv @ (T - D @ x[m:] - K @ x[:m])
-            dx = np.r_[x[m:], acc]
-            if mode == 0:  # the motor is held: friction supplies the holding torque
-                dx[0] = dx[m] = 0.0
+            T = torques(x, u, d)
+            for j in F:
+                T[j] -= tc[j] * modes[j]
+            dx = np.r_[x[m:], Minv * T]
+            for j in F:
+                if modes[j] == 0:  # held: friction supplies the holding torque
+                    dx[j] = dx[m + j] = 0.0
             return dx
         return f
+
+    def speed_event(j: int, mode: int):
+        ev = lambda _t, y: y[m + j]  # noqa: E731
+        ev.direction, ev.terminal = -mode, True
+        return ev
+
+    def loose_event(j: int, u: float, d: float):
+        # just past tau_c, so that the break-away is decided without ambiguity
+        ev = lambda _t, y: abs(torques(y, u, d)[j]) - tc[j] * (1 + 1e-9)  # noqa: E731
+        ev.direction, ev.terminal = 1, True
+        return ev
 
     x = np.zeros(2 * m)
     out = np.empty((len(i_ref), 2 * m))
@@ -422,31 +459,50 @@ def hybrid_reference(p: DriveParameters, i_ref: np.ndarray, tau_ext: np.ndarray)
         for _ in range(100):  # switches per step; more would be a Zeno loop
             if t >= t_end:
                 break
-            if x[m] != 0.0:
-                mode = 1 if x[m] > 0 else -1
-            else:
-                th = holding(x, u)
-                mode = 0 if abs(th) <= tc else (1 if th > 0 else -1)
-                if mode:  # break away: nudge the speed off zero in the pushing direction
-                    x[m] = mode * 1e-12
-            if mode:
-                ev = lambda _t, y: y[m]  # noqa: E731
-                ev.direction = -mode
-            else:
-                # just past tau_c, so that the break-away is decided without ambiguity
-                ev = lambda _t, y: abs(holding(y, u)) - tc * (1 + 1e-9)  # noqa: E731
-                ev.direction = 1
-            ev.terminal = True
-            sol = solve_ivp(rhs(mode, u, d), (t, t_end), x, method="DOP853", rtol=1e-10,
-                            atol=1e-13, events=ev)
+            modes, events = {}, []
+            held = torques(x, u, d)
+            for j in F:
+                if x[m + j] != 0.0:
+                    modes[j] = 1 if x[m + j] > 0 else -1
+                elif abs(held[j]) <= tc[j]:
+                    modes[j] = 0
+                else:  # break away: nudge the speed off zero in the pushing direction
+                    modes[j] = 1 if held[j] > 0 else -1
+                    x[m + j] = modes[j] * 1e-12
+                events.append(loose_event(j, u, d) if modes[j] == 0
+                              else speed_event(j, modes[j]))
+            sol = solve_ivp(rhs(modes, u, d), (t, t_end), x, method="DOP853", rtol=1e-10,
+                            atol=1e-13, events=events)
             x = sol.y[:, -1].copy()
             t = sol.t[-1]
-            if sol.status == 1 and mode:  # stopped (the next pass decides stick or slip)
-                x[m] = 0.0
+            if sol.status == 1:  # a body stopped (the next pass decides stick or slip)
+                for j, te in zip(F, sol.t_events):
+                    if len(te) and modes[j]:
+                        x[m + j] = 0.0
         else:
             raise RuntimeError(f"hybrid reference: no progress in step {k}")
         out[k] = x
     return out
+
+
+def compare_with_hybrid(p: DriveParameters, i_ref: np.ndarray, tau: np.ndarray
+                        ) -> tuple[dict[str, float], dict[int, tuple[int, int]]]:
+    """Relative errors of every signal against :func:`hybrid_reference`, and per
+    friction body (steps stuck in the reference, steps decided differently)."""
+    sim = simulate(FlexibleDriveModel(p), i_ref, tau)
+    ref = hybrid_reference(p, i_ref, tau)
+    m = p.n + 1
+    errs = {"theta_m": max_rel_err(sim["theta_m"], ref[:, 0]),
+            "omega_m_true": max_rel_err(sim["omega_m_true"], ref[:, m])}
+    for i in range(p.n):
+        errs[f"theta[{i + 1}]"] = max_rel_err(sim["theta"][:, i], ref[:, 1 + i])
+        errs[f"omega[{i + 1}]"] = max_rel_err(sim["omega"][:, i], ref[:, m + 1 + i])
+    speeds = np.column_stack([sim["omega_m_true"], sim["omega"]])
+    tc = (p.tau_coulomb, *(p.tau_coulomb_load or [0.0] * p.n))
+    stuck = {j: (int(np.sum(ref[:, m + j] == 0.0)),
+                 int(np.sum((ref[:, m + j] == 0.0) != (speeds[:, j] == 0.0))))
+             for j in range(m) if tc[j] > 0}
+    return errs, stuck
 
 
 def test_stick_slip_matches_hybrid_ode() -> None:
@@ -459,19 +515,251 @@ def test_stick_slip_matches_hybrid_ode() -> None:
     N = 1500
     t = np.arange(N) * H
     i_ref = 0.25 * np.sin(2 * np.pi * 1.5 * t) * (t < 1.0)
-    tau = np.zeros(N)
-    model = FlexibleDriveModel(p)
-    sim = simulate(model, i_ref, tau)
-    ref = hybrid_reference(p, i_ref, tau)
-    m = p.n + 1
-    stuck_ref = ref[:, m] == 0.0
-    stuck = sim["omega_m_true"] == 0.0
-    assert stuck_ref.sum() > 100, "the scenario should stick"
-    assert np.sum(stuck != stuck_ref) <= 2, "stick/slip decided differently"
-    errs = {"theta_m": max_rel_err(sim["theta_m"], ref[:, 0]),
-            "omega_m_true": max_rel_err(sim["omega_m_true"], ref[:, m])}
-    for i in range(p.n):
-        errs[f"theta[{i + 1}]"] = max_rel_err(sim["theta"][:, i], ref[:, 1 + i])
-        errs[f"omega[{i + 1}]"] = max_rel_err(sim["omega"][:, i], ref[:, m + 1 + i])
+    errs, stuck = compare_with_hybrid(p, i_ref, np.zeros(N))
+    assert stuck[0][0] > 100, "the scenario should stick"
+    assert stuck[0][1] <= 2, "stick/slip decided differently"
     worst = max(errs, key=errs.get)
     assert errs[worst] <= 1e-6, f"{worst}: {errs[worst]:.3g} ({errs})"
+
+
+def test_load_friction_stick_slip_matches_hybrid_ode() -> None:
+    """Bearing friction on loads 1 and 3 (Coulomb and viscous), a static torque on
+    load 3 held by its friction at rest, motor friction too; a reversing drive, then
+    ringing that friction stops body by body.  Every body's stick/slip against the
+    event-located hybrid solution, same tolerance as the motor's.  Loads ring through
+    zero speed and go on the other way (the motor mostly stops and sticks): the speed
+    kept after a reversal inside a sub-step is what makes this second order."""
+    p = DriveParameters(tau_coulomb=2e-3, B=2e-4, tau_coulomb_load=(1e-3, 0.0, 3e-3),
+                        b_visc_load=(1e-5, 0.0, 2e-5), tau_load=(0.0, 0.0, 1e-3))
+    N = 1500
+    t = np.arange(N) * H
+    i_ref = 0.25 * np.sin(2 * np.pi * 1.5 * t) * (t < 1.0)
+    errs, stuck = compare_with_hybrid(p, i_ref, np.zeros(N))
+    # measured: 3.9e-7 at 50 sub-steps, 3.2e-9 at 500 (second order, as the motor's)
+    for j, (n_stuck, n_differ) in stuck.items():
+        assert n_stuck > 50, f"body {j} should stick in this scenario ({stuck})"
+        assert n_differ <= 2, f"body {j}: stick/slip decided differently ({stuck})"
+    worst = max(errs, key=errs.get)
+    assert errs[worst] <= 1e-6, f"{worst}: {errs[worst]:.3g} ({errs})"
+
+
+# ---------------------------------------------------------------- load friction, static load
+def test_load_held_by_its_friction_below_breakaway_stays_exactly_at_rest() -> None:
+    """A static torque on load 3 below its Coulomb friction: nothing moves, exactly;
+    the motor pushes the chain gently (the spring torque on load 3 stays inside the
+    cone) and load 3 still does not move."""
+    p = DriveParameters(tau_coulomb_load=(0.0, 0.0, 2e-3), tau_load=(0.0, 0.0, 1.9e-3))
+    model = FlexibleDriveModel(p)
+    for _ in range(500):
+        o = model.step(0.0, 0.0, H)
+        assert o.theta_m == 0.0 and o.omega_m_true == 0.0
+        assert np.all(o.theta == 0.0) and np.all(o.omega == 0.0)
+    p = DriveParameters(B=1e-2, tau_coulomb_load=(0.0, 0.0, 2e-3), tau_load=(0.0, 0.0, 1e-3))
+    model = FlexibleDriveModel(p)
+    i = -0.5e-3 / p.k_t  # pulls the chain back: load 3 sees at most 1 + 0.5 (x2 overshoot)
+    moved = 0.0
+    for _ in range(2000):
+        o = model.step(i, 0.0, H)
+        assert o.thetas[2] == 0.0 and o.omegas[2] == 0.0
+        moved = max(moved, abs(o.theta_m))
+    assert moved > 1e-3, "the motor should move the rest of the chain"
+
+
+def test_load_breakaway_accelerates_the_chain_at_net_torque_over_total_inertia() -> None:
+    """A static torque on load 3 above its friction: it breaks away, and while it slips
+    forward the momentum of the chain grows at exactly tau_load - tau_c (the only
+    external torques: the joints are internal)."""
+    tl, tc = 2.5e-3, 2e-3
+    p = DriveParameters(B=1e-2, tau_coulomb_load=(0.0, 0.0, tc), tau_load=(0.0, 0.0, tl))
+    model = FlexibleDriveModel(p)
+    J = np.r_[p.J_m, p.J]
+    for k in range(1, 601):
+        o = model.step(0.0, 0.0, H)
+        assert o.omegas[2] > 0.0
+        momentum = float(J @ np.r_[o.omega_m_true, o.omega])
+        assert momentum == pytest.approx((tl - tc) * k * H, rel=1e-9)
+    # at the very start only load 3's own inertia resists
+    a0 = FlexibleDriveModel(p).step(0.0, 0.0, 1e-6).omegas[2] / 1e-6
+    assert a0 == pytest.approx((tl - tc) / p.J[2], rel=1e-2)
+
+
+def static_deflections(tau: tuple[float, ...], k: float) -> np.ndarray:
+    """theta_j - theta_(j-1) at rest: joint j carries the sum of the torques beyond it."""
+    beyond = np.cumsum(np.asarray(tau)[::-1])[::-1]
+    return beyond / k
+
+
+def test_static_load_torque_deflects_each_joint_by_the_torque_beyond_it() -> None:
+    """Static torques on the loads with the motor held by its friction: the damped
+    chain settles to theta_j - theta_(j-1) = sum_(i>=j) tau_i / k (a torque tau on the
+    last load alone: load j at j tau / k), the motor exactly at 0.  Then without motor
+    friction, the current balancing the loads' torques: the same deflections, and the
+    chain's momentum stays 0 (no net external torque)."""
+    tau = (1e-3, -2e-3, 3e-3)
+    p = DriveParameters(B=3e-2, tau_coulomb=0.1, tau_load=tau)  # the motor never slips
+    model = FlexibleDriveModel(p)
+    for _ in range(8000):
+        o = model.step(0.0, 0.0, H)
+        assert o.theta_m == 0.0 and o.omega_m_true == 0.0
+    expected = static_deflections(tau, p.k)
+    np.testing.assert_allclose(np.diff(np.r_[o.theta_m, o.theta]), expected, rtol=1e-9)
+    np.testing.assert_allclose(o.omega, 0.0, atol=1e-12)
+    p = DriveParameters(B=3e-2, tau_load=tau)
+    model = FlexibleDriveModel(p)
+    J = np.r_[p.J_m, p.J]
+    i_bal = -sum(tau) / p.k_t
+    for _ in range(8000):
+        o = model.step(i_bal, 0.0, H)
+        assert abs(float(J @ np.r_[o.omega_m_true, o.omega])) <= 1e-15
+    np.testing.assert_allclose(np.diff(np.r_[o.theta_m, o.theta]), expected, rtol=1e-9)
+    # tau_ext on the last load (the input) alone: load j rests at j tau / k
+    model = FlexibleDriveModel(DriveParameters(B=3e-2, tau_coulomb=0.1))
+    for _ in range(8000):
+        o = model.step(0.0, 2e-3, H)
+    np.testing.assert_allclose(o.theta, np.arange(1, 4) * 2e-3 / p.k, rtol=1e-9)
+
+
+def test_load_friction_and_static_torque_never_create_energy() -> None:
+    """E(t) - E(0) <= work of the inputs and the static load torques, at every step,
+    with Coulomb and viscous friction on the motor and every load."""
+    tl = (5e-4, 0.0, -1e-3)
+    p = DriveParameters(tau_coulomb=TC, b_visc=1e-5, tau_coulomb_load=(1e-3, 2e-3, 1.5e-3),
+                        b_visc_load=(1e-5, 0.0, 3e-5), tau_load=tl)
+    model = FlexibleDriveModel(p)
+    N = 4000
+    t = np.arange(N) * H
+    i_ref = 0.15 * np.sin(2 * np.pi * 0.7 * t) + 0.05 * np.sin(23 * t)
+    tau = 5e-3 * np.sin(5 * t)
+    q_prev, _ = state_of(model.outputs)
+    work, worst, sticks = 0.0, -np.inf, np.zeros(4)
+    for u, d in zip(i_ref, tau):
+        o = model.step(float(u), float(d), H)
+        q, w = state_of(o)
+        dq = q - q_prev
+        work += p.k_t * u * dq[0] + d * dq[-1] + float(np.dot(tl, dq[1:]))
+        q_prev = q
+        worst = max(worst, chain_energy(p, q, w) - work)
+        sticks += w == 0.0
+    assert np.all(sticks > 10), f"every body should stick at times ({sticks})"
+    assert worst <= 1e-15, f"energy exceeded the work by {worst:.3g} J"
+
+
+@pytest.mark.parametrize("kw, name", [
+    (dict(tau_coulomb_load=(0.0, -1e-4, 0.0)), "tau_coulomb_load[2]"),
+    (dict(b_visc_load=(0.0, 0.0, -1e-6)), "b_visc_load[3]"),
+    (dict(tau_load=(math.nan, 0.0, 0.0)), "tau_load[1]"),
+    (dict(tau_load=(0.0, math.inf, 0.0)), "tau_load[2]"),
+    (dict(tau_coulomb_load=(1e-3, 1e-3)), "tau_coulomb_load"),
+], ids=["coulomb-negative", "viscous-negative", "static-nan", "static-inf", "wrong-length"])
+def test_invalid_load_parameters_are_refused_by_name(kw: dict, name: str) -> None:
+    from flexdrive_common.errors import ParameterError
+
+    with pytest.raises(ParameterError) as err:
+        FlexibleDriveModel(DriveParameters(**kw))
+    assert err.value.name == name
+    assert f"invalid parameter {name} = " in str(err.value)
+
+
+# ---------------------------------------------------------------- the per-step path
+def test_a_step_far_from_zero_speed_is_one_propagation() -> None:
+    """A motor slipping one way all along, or held all along, uses only the whole-step
+    map of its regime: no sub-step map is ever built."""
+    p = DriveParameters(tau_coulomb=TC, B=1e-2)
+    model = FlexibleDriveModel(p)
+    for _ in range(1000):
+        model.step(3.0 * TC / p.k_t, 0.0, H)
+    assert set(model._cache[H]) == {(p.friction_substeps, 0)}
+    model = FlexibleDriveModel(p)
+    for _ in range(1000):
+        model.step(0.5 * TC / p.k_t, 0.0, H)
+    assert set(model._cache[H]) == {(p.friction_substeps, 1)}  # the motor (bit 0) stuck
+    assert model.outputs.theta_m == 0.0
+
+
+def test_fixed_order_expm_matches_scipy() -> None:
+    """The BLAS-free discretisation against scipy's Pade-13 (LAPACK) on the plant's own
+    augmented matrices, slip and stick, at a sub-step, a step and 50 ms; and the bare
+    exponential on a random matrix of norm 30.  Against a 40-digit mpmath.expm (not a
+    test dependency) the BLAS-free one was off by 6e-16 of the largest entry at 1 ms
+    and 2.5e-14 at 50 ms, scipy's by 1.5e-16 and 9e-15."""
+    from scipy.linalg import expm
+
+    from plant_models.fixed_order_linalg import expm_fixed, matmul_fixed
+
+    rng = np.random.default_rng(5)
+    X = rng.standard_normal((9, 9))
+    np.testing.assert_allclose(matmul_fixed(X, X.T), X @ X.T, rtol=0, atol=1e-13)
+    p = DriveParameters(current_bandwidth=2000.0, tau_coulomb=TC, tau_coulomb_load=(0, 0, TC))
+    model = FlexibleDriveModel(p)
+    nx, nu = model._G.shape
+    for mask in (0, 1, 9):
+        A, G = model._A.copy(), model._G.copy()
+        for j in range(p.n + 1):
+            if mask >> j & 1:
+                A[[j, p.n + 1 + j], :] = 0.0
+                G[[j, p.n + 1 + j], :] = 0.0
+        for h, tol in ((2e-5, 2e-15), (1e-3, 2e-15), (0.05, 1e-13)):
+            Phi, Gam = model.discretisation(h, mask)
+            aug = np.zeros((nx + nu, nx + nu))
+            aug[:nx, :nx], aug[:nx, nx:] = A * h, G * h
+            E = expm(aug)
+            for mine, ref in ((Phi, E[:nx, :nx]), (Gam, E[:nx, nx:])):
+                np.testing.assert_allclose(mine, ref, rtol=0, atol=tol * np.abs(ref).max())
+            # stuck bodies: their rows are exactly rows of the identity / zero
+            for j in range(p.n + 1):
+                if mask >> j & 1:
+                    for r in (j, p.n + 1 + j):
+                        assert np.array_equal(Phi[r], np.eye(nx)[r]) and not Gam[r].any()
+    Y = rng.standard_normal((7, 7))
+    Y *= 30.0 / np.abs(Y).sum(axis=0).max()
+    np.testing.assert_allclose(expm_fixed(Y), expm(Y), rtol=0, atol=1e-12 * np.abs(expm(Y)).max())
+
+
+DETERMINISM_SCRIPT = """
+import hashlib, sys
+import numpy as np
+from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
+H = 1e-3
+p = DriveParameters(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, b_visc=1e-6,
+                    current_bandwidth=2000.0, seed=1, tau_coulomb_load=(1e-4, 0.0, 3e-4),
+                    b_visc_load=(1e-6, 0.0, 2e-6), tau_load=(0.0, 0.0, 1e-4))
+m = FlexibleDriveModel(p)
+out = []
+for k in range(6000):
+    t = k * H
+    u = 0.2 * np.sin(6.0 * t) + 0.05 * np.sin(17.0 * t) + 0.03 * np.sin(95.0 * t)
+    o = m.step(float(u) * (t < 4.0), 2e-3 * (2.0 < t < 2.5), H)
+    out.append((o.i_a, o.omega_m, o.theta_m, o.omega_m_true, *o.thetas, *o.omegas, o.tau_ref))
+# a control: a BLAS product, whose bits do depend on the kernel
+r = np.random.default_rng(0)
+a, v = r.standard_normal((9, 9)), r.standard_normal(9)
+for _ in range(200):
+    v = a @ v / 3
+print(hashlib.sha256(np.array(out).tobytes()).hexdigest(), hashlib.sha256(v.tobytes()).hexdigest())
+"""
+
+
+def test_trace_bit_identical_under_every_openblas_kernel() -> None:
+    """The plant (friction on every body, noise, encoder) run in subprocesses under the
+    OpenBLAS kernels this CPU can run: the trace's bytes are the same.  The control (a
+    BLAS product computed alongside) shows that the kernels do differ."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    traces, controls, cores = {}, set(), set()
+    for core in ("Prescott", "Nehalem", "Sandybridge", "Haswell", "SkylakeX"):
+        env = dict(os.environ, OPENBLAS_CORETYPE=core, OPENBLAS_VERBOSE="2",
+                   PYTHONPATH=str(root))
+        res = subprocess.run([sys.executable, "-c", DETERMINISM_SCRIPT], env=env, cwd=root,
+                             capture_output=True, text=True, timeout=300, check=True)
+        chosen = [ln for ln in (res.stdout + res.stderr).splitlines() if ln.startswith("Core")]
+        cores.add(chosen[0] if chosen else core)
+        trace, control = res.stdout.split()[-2:]
+        traces[core] = trace
+        controls.add(control)
+    assert len(cores) >= 3, f"OpenBLAS did not switch kernels: {cores}"
+    assert len(controls) >= 2, "the kernels gave the same BLAS bits: the test shows nothing"
+    assert len(set(traces.values())) == 1, f"traces differ between kernels: {traces}"
