@@ -90,7 +90,7 @@ def controller_spec(n_loads: int = 3) -> FmuSpec:
     if n_loads < 1:
         raise BuildError(f"the controller needs n_loads >= 1, got {n_loads}")
     return FmuSpec("SensorlessPID", "fmu_src/SensorlessPID.py",
-                   ("flexdrive_common", "fmu_src"),
+                   ("flexdrive_common", "sensorless"),
                    {} if n_loads == 3 else {"n_loads": n_loads}, "fmu_src/README.md",
                    variable_step=False)
 

@@ -18,11 +18,15 @@ import numpy as np
 import pytest
 
 from flexdrive_common.errors import ParameterError
-from fmu_src.sensorless_config import ControllerConfig
-from fmu_src.sensorless_control import (ChainFeedForward, ControlOptions, EstimationController,
-                                        MultiMove, SmoothMove, smoothstep)
-from fmu_src.sensorless_kalman import KalmanChainObserver, KalmanTuning
-from fmu_src.sensorless_model import IdentifiedModel
+from sensorless.config import ControllerConfig
+from sensorless.damped_pid import DampedPid
+from sensorless.feedforward import ChainFeedForward
+from sensorless.kalman import KalmanChainObserver, KalmanTuning
+from sensorless.laws import ControlStart
+from sensorless.measurement import Measurement
+from sensorless.model import DiscreteModel, IdentifiedModel
+from sensorless.supervisor import SensorlessController
+from sensorless.trajectories import MultiMove, SmoothMove, smoothstep
 from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
 
 H = 1e-3
@@ -36,37 +40,49 @@ def identified(p: DriveParameters) -> IdentifiedModel:
                            tau_coulomb=0.8 * p.tau_coulomb, b_visc=1.2 * p.b_visc)
 
 
+def config(**par) -> ControllerConfig:
+    """The controller's configuration from flat FMU parameter names."""
+    return ControllerConfig.from_parameters(par)
+
+
 @dataclass
 class Run:
     theta: np.ndarray  # true angles per step, motor first (rad)
     u: np.ndarray
     tau_ext_hat: np.ndarray
-    ctrl: EstimationController
+    ctrl: DampedPid
 
 
 def closed_loop(p: DriveParameters, model: IdentifiedModel, cfg: ControllerConfig,
                 T: float, tau_ext=lambda t: 0.0, t_start: float = 0.0,
                 pre_current=lambda t: 0.0, trajectory=None) -> Run:
-    """Plant + Kalman observer + controller; before ``t_start`` an open-loop current
-    ``pre_current`` drives the plant (e.g. an identification experiment) while the
-    observer already runs."""
+    """Plant + measurement + Kalman observer + law 0 (the blocks the supervisor runs in
+    control); before ``t_start`` an open-loop current ``pre_current`` drives the plant
+    (e.g. an identification experiment) while the observer already runs."""
     plant = FlexibleDriveModel(p)
-    obs = KalmanChainObserver(model, H, KalmanTuning(encoder_cpr=p.encoder_cpr))
-    ctrl = EstimationController(cfg, model, ControlOptions(encoder_cpr=p.encoder_cpr))
-    if trajectory is not None:
-        ctrl.set_trajectory(trajectory)
+    tuning = KalmanTuning(encoder_cpr=p.encoder_cpr)
+    dm = DiscreteModel(model, H, tuning.t_leak)
+    obs = KalmanChainObserver(dm, tuning)
+    meas = Measurement(cfg.measurement.g_dist, H)
+    ctrl = None
     y = plant.outputs
     u_prev, fr_prev = 0.0, 0.0
     k0 = int(round(t_start / H))
     th, us, te = [], [], []
     for k in range(int(round(T / H))):
-        t = k * H
-        est = obs.step(u_prev, y.i_a, y.omega_m, fr_prev)
+        s = meas.step(y.i_a, y.omega_m)
+        t = s.t
+        est = obs.step(s, u_prev, fr_prev)
         if k < k0:
             u, fr = pre_current(t + H), 0.0
         else:
-            u = ctrl.step(t, est)
-            fr = ctrl.observer_known_torque()
+            if ctrl is None:
+                rigid = float(model.masses @ est.theta / model.masses.sum())
+                ctrl = DampedPid(cfg, dm, ControlStart(t, t, s.theta_m, rigid))
+                if trajectory is not None:
+                    ctrl.traj = trajectory
+            u = ctrl.step(t, est, s)
+            fr = ctrl.known_torque()
         y = plant.step(u_prev, tau_ext(t), H)
         u_prev, fr_prev = u, fr
         th.append(np.r_[y.theta_m, y.theta])
@@ -92,13 +108,13 @@ def setpoint_metrics(run: Run, j: int, ref: float) -> tuple[float, float, float,
 @pytest.mark.parametrize("j", [1, 2, 3])
 def test_setpoint_realistic(j: int, bandwidth: float) -> None:
     p = replace(REALISTIC, current_bandwidth=bandwidth)
-    cfg = ControllerConfig(controlled_mass=j, theta_ref=math.pi / 2, trajectory_time=2.0)
+    cfg = config(controlled_mass=j, theta_ref=math.pi / 2, trajectory_time=2.0)
     run = closed_loop(p, identified(p), cfg, T=8.0)
     err, p2p, settle, overshoot = setpoint_metrics(run, j, math.pi / 2)
     assert abs(err) <= TARGET, math.degrees(err)
     assert p2p <= TARGET, math.degrees(p2p)
     assert settle < 8.0 - 1.0
-    assert np.abs(run.u).max() <= cfg.i_max
+    assert np.abs(run.u).max() <= cfg.drive.i_max
 
 
 NON_DEFAULT = {
@@ -110,28 +126,29 @@ NON_DEFAULT = {
 }
 
 
-@pytest.mark.parametrize("name", list(NON_DEFAULT))
-def test_setpoint_non_default_plants(name: str) -> None:
-    p = replace(REALISTIC, seed=5, **NON_DEFAULT[name])
+SOFT_MISS = pytest.mark.xfail(strict=True, reason="known weakness: on the soft chain the "
+                              "motor's stick-slip cycle rings load 1 by 0.05-0.06 deg p2p, "
+                              "above the 0.05 deg target")
+
+
+@pytest.mark.parametrize("name,plant", [pytest.param(k, v, marks=SOFT_MISS if k == "k=0.12" else ())
+                                        for k, v in NON_DEFAULT.items()])
+def test_setpoint_non_default_plants(name: str, plant: dict) -> None:
+    p = replace(REALISTIC, seed=5, **plant)
     j = 1 + list(NON_DEFAULT).index(name) % 3
-    cfg = ControllerConfig(controlled_mass=j, theta_ref=math.pi / 2, trajectory_time=2.0)
+    cfg = config(controlled_mass=j, theta_ref=math.pi / 2, trajectory_time=2.0)
     run = closed_loop(p, identified(p), cfg, T=8.0)
     err, p2p, _, _ = setpoint_metrics(run, j, math.pi / 2)
     assert abs(err) <= TARGET, math.degrees(err)
-    if name == "k=0.12":
-        # Measured 0.049-0.062 deg: softer chain, the residual stick-slip ringing of
-        # the loads is just at the limit (see report); asserted at the measured level.
-        assert p2p <= 1.3 * TARGET, math.degrees(p2p)
-    else:
-        assert p2p <= TARGET, math.degrees(p2p)
+    assert p2p <= TARGET, math.degrees(p2p)
 
 
 @pytest.mark.xfail(reason="known weakness: with 1 mN m Coulomb friction the loop keeps a "
                           "stick-slip limit cycle of 0.2-0.4 deg p2p (closed loop not "
-                          "passive from motor torque to motor velocity)", strict=False)
+                          "passive from motor torque to motor velocity)", strict=True)
 def test_setpoint_heavy_friction() -> None:
     p = replace(REALISTIC, seed=5, tau_coulomb=1e-3, b_visc=1e-5)
-    cfg = ControllerConfig(controlled_mass=2, theta_ref=math.pi / 2, trajectory_time=2.0)
+    cfg = config(controlled_mass=2, theta_ref=math.pi / 2, trajectory_time=2.0)
     run = closed_loop(p, identified(p), cfg, T=8.0)
     err, p2p, _, _ = setpoint_metrics(run, 2, math.pi / 2)
     assert abs(err) <= TARGET and p2p <= TARGET
@@ -141,7 +158,7 @@ def test_start_later_from_ringing_state() -> None:
     """Control starts at 2 s after an open-loop excitation left the chain moving and
     ringing; the move starts from the estimate and ends on target."""
     p = REALISTIC
-    cfg = ControllerConfig(controlled_mass=3, theta_ref=math.pi / 2, trajectory_time=2.0)
+    cfg = config(controlled_mass=3, theta_ref=math.pi / 2, trajectory_time=2.0)
     pre = lambda t: 0.03 * math.sin(2 * math.pi * 3.0 * t) + 0.01 * math.sin(17.0 * t)
     run = closed_loop(p, identified(p), cfg, T=9.0, t_start=2.0, pre_current=pre)
     th = run.theta
@@ -155,7 +172,7 @@ def test_tracking_with_feedforward() -> None:
     p = REALISTIC
     model = identified(p)
     traj = MultiMove(0.0, [(0.5, 1.5, 1.0), (2.5, 1.0, -0.5), (4.0, 1.5, 0.8)], r=8)
-    cfg = ControllerConfig(controlled_mass=3)
+    cfg = config(controlled_mass=3)
     run = closed_loop(p, model, cfg, T=6.0, trajectory=traj)
     ff = ChainFeedForward(model)
     ref = np.array([ff(traj.derivatives((k + 1) * H, ff.n_derivs - 1))[0][3]
@@ -201,7 +218,7 @@ def test_smoothstep_derivatives_vanish() -> None:
 # ------------------------------------------------------------------ external torque
 def _external_run() -> tuple[Run, float]:
     p = REALISTIC
-    cfg = ControllerConfig(controlled_mass=3, theta_ref=math.pi / 2, trajectory_time=2.0)
+    cfg = config(controlled_mass=3, theta_ref=math.pi / 2, trajectory_time=2.0)
     tau = 0.005  # N m on the last load from t = 4 s: 1.8 deg deflection per joint
     return closed_loop(p, identified(p), cfg, T=9.0,
                        tau_ext=lambda t: tau if t >= 4.0 else 0.0), tau
@@ -221,7 +238,7 @@ def test_external_torque_estimate() -> None:
 
 @pytest.mark.xfail(reason="known weakness: under a static load torque the motor holds a "
                           "torque in friction and the loop hunts (0.1-0.3 deg p2p)",
-                   strict=False)
+                   strict=True)
 def test_external_torque_rejection() -> None:
     run, _ = _external_run()
     err, p2p, _, _ = setpoint_metrics(run, 3, math.pi / 2)
@@ -229,55 +246,20 @@ def test_external_torque_rejection() -> None:
 
 
 # ------------------------------------------------------------------ state, validation
-def test_state_round_trip_is_bit_exact() -> None:
-    p = REALISTIC
-    model = identified(p)
-    cfg = ControllerConfig(controlled_mass=2, theta_ref=math.pi / 2, trajectory_time=1.0)
-    plant = FlexibleDriveModel(p)
-    obs = KalmanChainObserver(model, H)
-    ctrl = EstimationController(cfg, model)
-    y, u_prev, fr_prev = plant.outputs, 0.0, 0.0
-
-    def advance(k0: int, n: int) -> list[float]:
-        nonlocal y, u_prev, fr_prev
-        out = []
-        for k in range(k0, k0 + n):
-            est = obs.step(u_prev, y.i_a, y.omega_m, fr_prev)
-            u = ctrl.step(k * H, est)
-            fr_prev = ctrl.observer_known_torque()
-            y = plant.step(u_prev, 0.0, H)
-            u_prev = u
-            out.append(u)
-        return out
-
-    advance(0, 700)
-    saved = json.loads(json.dumps({"obs": obs.get_state(), "ctrl": ctrl.get_state(),
-                                   "plant": plant.get_state(), "u": u_prev, "fr": fr_prev}))
-    first = advance(700, 1500)
-    obs.set_state(saved["obs"])
-    ctrl.set_state(saved["ctrl"])
-    plant.set_state(saved["plant"])
-    y, u_prev, fr_prev = plant.outputs, saved["u"], saved["fr"]
-    second = advance(700, 1500)
-    assert first == second
-
-
 def test_model_and_config_must_agree() -> None:
     model = IdentifiedModel(J_m=2.09e-5, J=(5e-4, 5e-4), k=0.16, B=0.0, k_t=0.04)
-    with pytest.raises(ParameterError):
-        EstimationController(ControllerConfig(), model)
+    with pytest.raises(ParameterError, match="differ in n"):
+        DampedPid(ControllerConfig(), DiscreteModel(model, H, 100.0), ControlStart(0, 0, 0, 0))
 
 
 def test_current_limit_holds_and_the_move_is_stretched() -> None:
     """With a current limit far below what a 2 s move of 90 deg needs without
     stretching, the command stays within +-i_max (it touches it), the move is
     stretched instead of running away, and load 3 still ends within 0.05 deg, still."""
-    from fmu_src.sensorless_supervisor import SensorlessController
-
     plant = FlexibleDriveModel(DriveParameters(encoder_cpr=8000, current_noise=2e-3,
                                                tau_coulomb=2e-4, seed=3))
     i_max = 0.1
-    ctrl = SensorlessController(ControllerConfig(mode=2, i_max=i_max, trajectory_time=0.0))
+    ctrl = SensorlessController(config(mode=2, i_max=i_max, trajectory_time=0.0))
     u, y, cmds, th = 0.0, plant.outputs, [], []
     for _ in range(15000):
         u_next = ctrl.step(y.i_a, y.omega_m).i_ref
@@ -288,7 +270,7 @@ def test_current_limit_holds_and_the_move_is_stretched() -> None:
     cmds, th = np.array(cmds), np.degrees(np.array(th))
     assert np.max(np.abs(cmds)) <= i_max + 1e-12
     assert np.sum(np.abs(cmds) >= i_max - 1e-9) > 0          # the limit is reached
-    assert ctrl.control.traj.T > 2.0                          # the move was stretched
+    assert ctrl.law.traj.T > 2.0                              # the move was stretched
     assert abs(th[-1000:, 2].mean() - 90.0) < 0.05
     assert np.ptp(th[-1000:], axis=0).max() < 0.05
     assert th[:, 2].max() - 90.0 < 1.0                        # no windup overshoot
@@ -298,18 +280,15 @@ def test_sine_trajectory_beyond_the_current_limit_is_refused() -> None:
     """A sine trajectory whose feed-forward alone needs more than half of i_max is
     refused at initialisation, naming trajectory_freq and the current it needs."""
     with pytest.raises(ParameterError, match="trajectory_freq = 20.*needs 8.23 A"):
-        ControllerConfig(trajectory=2, theta_ref=0.5, trajectory_freq=20.0).validate()
+        config(trajectory=2, theta_ref=0.5, trajectory_freq=20.0)
 
 
 @pytest.mark.parametrize("trajectory", [1, 2])
 def test_state_restore_with_custom_trajectory_is_bit_exact(trajectory: int) -> None:
-    """The Fig. 10 trajectories are rebuilt from the configuration and the control
-    phase's start on restore: in mode 0, save mid-move, run on, restore (through JSON)
-    into a fresh instance (which has not identified yet), rerun: the same commands bit
-    for bit."""
-    from fmu_src.sensorless_supervisor import SensorlessController
-
-    cfg = ControllerConfig(mode=0, trajectory=trajectory, theta_ref=0.5, trajectory_freq=4.0)
+    """The Fig. 10 trajectories are part of the law's state: in mode 0, save mid-move,
+    run on, restore (through JSON) into a fresh instance (which has not identified
+    yet), rerun: the same commands bit for bit."""
+    cfg = config(mode=0, trajectory=trajectory, theta_ref=0.5, trajectory_freq=4.0)
     params = DriveParameters(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=5)
     plant, ctrl = FlexibleDriveModel(params), SensorlessController(cfg)
 

@@ -13,7 +13,7 @@ The closed loop is the plain plant model with the briefing's one-step delay::
     for k: u_next = ctrl.step(y.i_a, y.omega_m); y = plant.step(u_prev, 0, h); u_prev = u_next
 
 Note: a PythonFMU FMU runs in the host's interpreter and shares ``sys.modules``: in this
-process the FMU's facade imports the ``fmu_src`` modules this file imported.  The
+process the FMU's facade imports the ``sensorless`` modules this file imported.  The
 equality tests therefore check the facade and the FMI layer (variable mapping, input
 and state handling); that the bundled sources are today's is test_dist_fresh's job.
 """
@@ -32,16 +32,16 @@ from fmu_instance import FmuInstance
 from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 
-from fmu_src.sensorless_config import ControllerConfig
-from fmu_src.sensorless_identification import (ActuatorEstimate, ActuatorExperiment,
-                                               ChainExperiment)
-from fmu_src.sensorless_supervisor import SensorlessController
+from sensorless.config import ControllerConfig
+from sensorless.estimates import ActuatorEstimate
+from sensorless.experiments import ActuatorExperiment, ChainExperiment
+from sensorless.supervisor import SensorlessController
 from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
 
 ROOT = Path(__file__).resolve().parent.parent
 CTRL_FMU = ROOT / "dist" / "SensorlessPID.fmu"
 H = 1e-3
-FMI_OK, FMI_DISCARD, FMI_ERROR = 0, 2, 3
+FMI_OK, FMI_DISCARD, FMI_ERROR, FMI_FATAL = 0, 2, 3, 4
 #: The briefing's realistic plant (encoder, current noise, Coulomb friction), seeded.
 REALISTIC = dict(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=11)
 P_EXP1, P_EXP2, P_CONTROL = 1, 2, 4
@@ -56,11 +56,15 @@ def ctrl_dir(extract_fmu: Callable[[Path], Path]) -> Path:
 
 def experiments_steps(cfg: ControllerConfig) -> int:
     """Steps of experiment 1 plus experiment 2 (mode 0's identification) for ``cfg``."""
-    act = ActuatorEstimate(k_t=cfg.k_t_nom, i_coulomb=0.0, i_visc=0.0, tau_coulomb=0.0,
-                           b_visc=0.0)
-    exc = "multisine" if cfg.excitation == 1 else "sine"
-    T = ActuatorExperiment(cfg).duration + ChainExperiment(cfg, act, excitation=exc).duration
-    return int(round(T / cfg.sample_time))
+    act = ActuatorEstimate.nominal(cfg.drive)
+    T = (ActuatorExperiment(cfg.drive).duration
+         + ChainExperiment(cfg.drive, cfg.identification, act).duration)
+    return int(round(T / cfg.h))
+
+
+def config(**par: Any) -> ControllerConfig:
+    """The controller's configuration from flat FMU parameter names."""
+    return ControllerConfig.from_parameters(par)
 
 
 # ---------------------------------------------------------------- instances and loops
@@ -171,14 +175,14 @@ CONTRACT = {  # INTERFACE.md, Controller table: name -> (causality, unit); None 
     "J_m_nom": ("parameter", "kg.m2"), "k_t_nom": ("parameter", "N.m/A"),
     "g_dist": ("parameter", "rad/s"), "g_lpf": ("parameter", "rad/s"),
     "f_init": ("parameter", "rad/s"), "theta_ref": ("parameter", "rad"),
-    "kp": ("parameter", ""), "ki": ("parameter", ""), "kd": ("parameter", ""),
-    "controlled_mass": ("parameter", None),
+    "kp": ("parameter", "A/rad"), "ki": ("parameter", "A/(rad.s)"),
+    "kd": ("parameter", "A.s/rad"), "controlled_mass": ("parameter", None),
+    "control_law": ("parameter", None), "fault": ("output", "Boolean"),
     **{f"theta_hat[{i}]": ("output", "rad") for i in (1, 2, 3)},
     **{f"J[{i}]": ("parameter", "kg.m2") for i in (1, 2, 3)},
 }
-#: Reals without a physical unit: the facade documents kp, ki, kd as scale factors of the
-#: designed gains (dimensionless).  Every other Real must declare a unit.
-DIMENSIONLESS = {"kp", "ki", "kd"}
+#: Reals without a physical unit (none: kp, ki, kd are gains in A/rad, A/(rad s), A s/rad).
+DIMENSIONLESS: set[str] = set()
 
 
 def test_units_descriptions_and_contract(ctrl_dir: Path) -> None:
@@ -195,12 +199,14 @@ def test_units_descriptions_and_contract(ctrl_dir: Path) -> None:
         assert v.causality == causality, (name, v.causality)
         if unit is None:
             assert v.type == "Integer", (name, v.type)
+        elif unit == "Boolean":
+            assert v.type == "Boolean", (name, v.type)
         else:
             assert v.type == "Real", (name, v.type)
             assert (v.unit or "") == unit, (name, v.unit)
     assert "theta_hat[4]" not in variables  # n = 3 in dist/
     # the phase output documents its values (INTERFACE.md: "its documentation lists them")
-    for value in range(6):
+    for value in (0, 1, 2, 3, 4, 5, 9):
         assert f"{value} " in variables["phase"].description
     # no direct feedthrough declared for any output
     assert md.outputs and all(o.dependencies == [] for o in md.outputs)
@@ -215,11 +221,11 @@ def test_default_experiment_covers_identification_and_control(ctrl_dir: Path) ->
     start = {n: v.start for n, v in variables.items() if v.causality == "parameter"}
     cfg = ControllerConfig()
     h = float(start["sample_time"])
-    assert float(de.stepSize) == h == cfg.sample_time
+    assert float(de.stepSize) == h == cfg.h
     assert int(start["mode"]) == 0
     # mode 0 must identify (both experiments), move (trajectory_time) and then hold for a
     # few seconds, with either excitation
-    worst = max(experiments_steps(replace(cfg, excitation=e)) for e in (0, 1)) * h
+    worst = max(experiments_steps(config(excitation=e)) for e in (0, 1)) * h
     need = worst + float(start["trajectory_time"]) + 5.0
     assert float(de.startTime) == 0.0
     assert float(de.stopTime) >= need, (de.stopTime, need)
@@ -237,7 +243,8 @@ INVALID: list[tuple[str, float | int, dict[str, float | int]]] = [
     ("B_hat_start", -1e-6, {}), ("k_hat_start", 0.0, {"mode": 2}),
     ("k_hat_start", -0.1, {"mode": 2}), ("g_dist", 1500.0, {}),
     ("g_dist", 600.0, {"sample_time": 2e-3}), ("J_m_nom", math.nan, {}),
-    ("theta_ref", math.inf, {}),
+    ("theta_ref", math.inf, {}), ("control_law", 2, {}), ("k_source", 3, {}),
+    ("kp", 0.0, {"control_law": 1}), ("trajectory", 3, {}),
 ]
 
 
@@ -282,7 +289,7 @@ def test_host_survives_freeing_refused_instances(make_slave, ctrl_dir: Path) -> 
     good = Controller(make_slave, ctrl_dir, name="after", params={"mode": 2}).init()
     plant = DriveParameters(**REALISTIC)
     assert_same(fmu_loop(good, 300, plant),
-                plain_loop(ControllerConfig(mode=2), good.out_names, 300, plant),
+                plain_loop(config(mode=2), good.out_names, 300, plant),
                 good.out_names, "after refused instances")
 
 
@@ -300,28 +307,28 @@ def _interrupted_run(ctrl: Controller, n_steps: int, k_bad: int,
     return np.vstack([first, rest])
 
 
-STEP_CASES = [(0, 2e-3), (0, 5e-4), (0, 1.001e-3), (2, 2e-3)]
+STEP_CASES = [(0, 2e-3), (0, 5e-4), (0, 1.001e-3), (2, 2e-3), (0, 0.032)]
 
 
 @pytest.mark.parametrize("mode, bad_h", STEP_CASES, ids=[f"mode{m}-h={h}" for m, h in STEP_CASES])
-def test_wrong_step_size_refused_then_goes_on(make_slave, ctrl_dir: Path, mode: int,
-                                              bad_h: float) -> None:
-    N, k_bad = 500, 250
-    ref_ctrl = Controller(make_slave, ctrl_dir, name="ref", params={"mode": mode}).init()
-    ref = fmu_loop(ref_ctrl, N, DriveParameters(**REALISTIC))
-
-    def refuse(ctrl: Controller, k: int, y: tuple[float, float]) -> None:
-        ctrl.slave.setReal(ctrl._vr_in, list(y))
-        with pytest.raises(FMICallException) as err:
-            ctrl.slave.doStep(currentCommunicationPoint=k * H, communicationStepSize=bad_h)
-        assert err.value.status == FMI_DISCARD
-        msgs = ctrl.log.messages(FMI_ERROR)
-        assert any("step_size" in m and repr(bad_h) in m for m in msgs), ctrl.log.records
-
+def test_wrong_step_size_ends_the_simulation_naming_the_step(make_slave, ctrl_dir: Path, mode: int,
+                                                             bad_h: float) -> None:
+    """A step other than sample_time is not a normal end (fmpy takes fmi2Discard for
+    one): fmi2Fatal, the only error status PythonFMU 0.7 has, with a message naming the
+    step, its time and the sample time; the outputs stay those of the last good step."""
+    N, k_bad = 300, 250
     ctrl = Controller(make_slave, ctrl_dir, name="h", params={"mode": mode}).init()
-    assert_same(_interrupted_run(ctrl, N, k_bad, refuse), ref, ctrl.out_names,
-                f"mode {mode} after a refused step of {bad_h}")
-    assert len(ctrl.log.messages(FMI_ERROR)) == 1
+    loop = Loop(DriveParameters(**REALISTIC))
+    loop.run(ctrl.step, k_bad, ctrl.i_ref_col)
+    before = ctrl.outputs()
+    ctrl.slave.setReal(ctrl._vr_in, list(loop.y))
+    with pytest.raises(FMICallException) as err:
+        ctrl.slave.doStep(currentCommunicationPoint=k_bad * H, communicationStepSize=bad_h)
+    assert err.value.status == FMI_FATAL
+    msgs = ctrl.log.messages(FMI_ERROR)
+    assert any("step_size" in m and repr(bad_h) in m and f"sample_time = {H!r}" in m
+               and f"t = {k_bad * H!r}" in m for m in msgs), ctrl.log.records
+    np.testing.assert_array_equal(ctrl.outputs(), before)
 
 
 BAD_INPUTS = [(0, "i_a", math.nan), (0, "omega_m", math.nan), (0, "omega_m", math.inf),
@@ -414,7 +421,7 @@ def test_fmu_equals_plain_controller_in_mode_0(make_slave, ctrl_dir: Path) -> No
     if not _MODE0:
         _MODE0.update(_mode0_session(make_slave, ctrl_dir))
     names = _MODE0["ctrl"].out_names
-    plain = plain_loop(ControllerConfig(), names, _MODE0["N"], DriveParameters(**REALISTIC))
+    plain = plain_loop(config(), names, _MODE0["N"], DriveParameters(**REALISTIC))
     assert_same(_MODE0["ref"], plain, names, "mode 0: FMU vs plain controller")
     # the run exercised identification: k_hat changed from its pre-identification value
     col = names.index("k_hat")
@@ -432,7 +439,7 @@ def test_fmu_state_and_equality_in_mode_2(make_slave, ctrl_dir: Path) -> None:
                    (k_save,))
     assert np.all(ref[:, -1] == P_CONTROL)
     names = ctrl.out_names
-    assert_same(ref, plain_loop(ControllerConfig(mode=2), names, N, DriveParameters(**REALISTIC)),
+    assert_same(ref, plain_loop(config(mode=2), names, N, DriveParameters(**REALISTIC)),
                 names, "mode 2: FMU vs plain controller")
     ctrl.slave.setFMUstate(saved["s"])
     loop = Loop(DriveParameters(**REALISTIC))
@@ -449,7 +456,7 @@ def test_fmu_state_and_equality_in_mode_2(make_slave, ctrl_dir: Path) -> None:
     # the recursive observer's path (observer = 1) too, against the plain controller
     rec = Controller(make_slave, ctrl_dir, name="mode2r", params={"mode": 2, "observer": 1}).init()
     assert_same(fmu_loop(rec, 800, DriveParameters(**REALISTIC)),
-                plain_loop(ControllerConfig(mode=2, observer=1), names, 800,
+                plain_loop(config(mode=2, observer=1), names, 800,
                            DriveParameters(**REALISTIC)),
                 names, "mode 2, recursive observer: FMU vs plain controller")
 
@@ -464,7 +471,7 @@ def test_reset_gives_a_fresh_instance(make_slave, ctrl_dir: Path) -> None:
     ctrl.slave.terminate()
     ctrl.slave.reset()
     assert ctrl.slave.getInteger([ctrl.vars["mode"].valueReference]) == [0]
-    assert ctrl.slave.getReal([ctrl.vars["kp"].valueReference]) == [1.0]
+    assert ctrl.slave.getReal([ctrl.vars["kp"].valueReference]) == [0.0]  # the default
     ctrl.slave.setupExperiment(startTime=0.0)
     ctrl.slave.enterInitializationMode()
     ctrl.init()
@@ -499,7 +506,7 @@ def test_other_n_builds_validates_and_runs(make_slave, extract_fmu, tmp_path: Pa
     assert int(ctrl.vars["controlled_mass"].start) == 2  # clipped to n
     ctrl.init()
     J2 = (5.15299e-4, 5.15299e-4)
-    cfg = ControllerConfig(mode=2, J=J2, controlled_mass=2)
+    cfg = config(mode=2, J=J2, controlled_mass=2)
     plant = DriveParameters(J=J2, **REALISTIC)
     N = 600
     fmu = fmu_loop(ctrl, N, plant)

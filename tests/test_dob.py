@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from fmu_src.sensorless_dob import FirstOrderLag, ReflectedTorqueObserver
+from sensorless.measurement import FirstOrderLag, ReflectedTorqueObserver
 from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
 
 H = 1e-3

@@ -11,11 +11,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from fmu_src.sensorless_config import ControllerConfig
-from fmu_src.sensorless_identification import (ActuatorEstimate, ActuatorExperiment,
-                                               ChainEstimate, ChainExperiment,
-                                               driving_point_impedance, identify,
-                                               stiffness_gamma)
+from sensorless.config import DriveData, IdentificationConfig
+from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
+from sensorless.experiments import ActuatorExperiment, ChainExperiment
+from sensorless.fits import driving_point_impedance, fit_actuator, fit_chain, stiffness_gamma
+from sensorless.measurement import FirstOrderLag, Measurement
 from plant_models.flexible_drive_model import DEFAULT_J, DriveParameters, FlexibleDriveModel
 
 H = 1e-3
@@ -32,35 +32,54 @@ PLANTS = {
 }
 
 
-def _run(exp, plant: FlexibleDriveModel) -> list[float]:
+G_DIST = 100.0
+MULTISINE, SINE = 1, 0
+
+
+def _run(exp, plant: FlexibleDriveModel, meas: Measurement) -> list[float]:
     """Closed loop with the one-step delay; returns the commands."""
     u_prev = 0.0
     y = plant.outputs
     out = []
     while not exp.done:
-        u = exp.step(y.i_a, y.omega_m)
+        u = exp.step(meas.step(y.i_a, y.omega_m))
         out.append(u)
         y = plant.step(u_prev, 0.0, H)
         u_prev = u
     return out
 
 
+def chain_experiment(drive: DriveData, act: ActuatorEstimate, excitation: int = MULTISINE,
+                     theta_m0: float = 0.0, **kw) -> tuple[ChainExperiment, Measurement]:
+    """Experiment 2 and the measurement block set up as the supervisor sets them up."""
+    meas = Measurement(G_DIST, H)
+    meas.angle.theta = theta_m0
+    meas.set_actuator(drive.J_m_nom, act.k_t, act.friction_torque)
+    exp = ChainExperiment(drive, IdentificationConfig(excitation=excitation), act,
+                          theta_m0=theta_m0, **kw)
+    return exp, meas
+
+
+def chain_fit(exp: ChainExperiment, drive: DriveData, act: ActuatorEstimate) -> ChainEstimate:
+    return fit_chain(exp.records(), exp.windows, exp.lines_w, drive, act, G_DIST, exp.multisine)
+
+
 _CACHE: dict[tuple, tuple] = {}
 
 
-def identified(name: str, excitation: str = "multisine"):
+def identified(name: str, excitation: int = MULTISINE):
     key = (name, excitation)
     if key not in _CACHE:
         p, J = PLANTS[name] if name in PLANTS else (DriveParameters(), DEFAULT_J)
-        cfg = ControllerConfig(J=J)
+        drive = DriveData(J=J)
         plant = FlexibleDriveModel(p)
-        e1 = ActuatorExperiment(cfg)
-        _run(e1, plant)
-        act = e1.result()
+        e1, m1 = ActuatorExperiment(drive), Measurement(G_DIST, H)
+        _run(e1, plant, m1)
+        act = fit_actuator(e1.records(), e1.plateaus, e1.J_total)
         end1 = plant.outputs
-        e2 = ChainExperiment(cfg, act, excitation=excitation, theta_m0=e1.theta_m)
-        _run(e2, plant)
-        _CACHE[key] = (p, cfg, e1, act, end1, e2, e2.result(), plant.outputs)
+        e2, m2 = chain_experiment(drive, act, excitation, theta_m0=m1.angle.value)
+        _run(e2, plant, m2)
+        _CACHE[key] = (p, drive, e1, act, end1, e2, chain_fit(e2, drive, act), plant.outputs)
     return _CACHE[key]
 
 
@@ -94,24 +113,24 @@ def test_b_is_reported_with_an_interval() -> None:
     assert np.isfinite(ch.B_hat) and 0.0 < ch.B_ci < 1e-3
 
 
-@pytest.mark.parametrize("excitation", ["sine", "multisine"])
-def test_paper_regression_bias_and_gamma_correction_on_ideal_data(excitation: str) -> None:
+@pytest.mark.parametrize("excitation", [SINE, MULTISINE])
+def test_paper_regression_bias_and_gamma_correction_on_ideal_data(excitation: int) -> None:
     """Eq. (15) as printed returns k/gamma (NOTES.md: -38 % on the rig); gamma fixes it.
 
     Ideal data: ideal plant and exact actuator data (k_t true, no friction), so that
     only the rigid-motion assumption is tested, not experiment 1 (the paper's method
     moves k by ~60 % per 1 % of k_t error at 1 rad/s, NOTES.md)."""
     p = DriveParameters()
-    cfg = ControllerConfig()
+    drive = DriveData()
     act = ActuatorEstimate(k_t=p.k_t, i_coulomb=0.0, i_visc=0.0, tau_coulomb=0.0, b_visc=0.0)
-    exp = ChainExperiment(cfg, act, excitation=excitation)
-    _run(exp, FlexibleDriveModel(p))
-    ch = exp.result()
-    g = stiffness_gamma(cfg.J)
+    exp, meas = chain_experiment(drive, act, excitation)
+    _run(exp, FlexibleDriveModel(p), meas)
+    ch = chain_fit(exp, drive, act)
+    g = stiffness_gamma(drive.J)
     assert g == pytest.approx(1.61, abs=0.01)
     assert ch.k_hat_paper_raw / p.k - 1 == pytest.approx(1 / g - 1, abs=0.04)
     assert abs(ch.k_hat_paper / p.k - 1) < 0.05
-    if excitation == "multisine":
+    if excitation == MULTISINE:
         assert abs(ch.k_hat / p.k - 1) < 0.001  # the impedance fit: no rigid assumption
 
 
@@ -143,31 +162,35 @@ def test_impedance_is_rigid_at_low_frequency() -> None:
 
 @pytest.mark.parametrize("cls", ["actuator", "chain"])
 def test_state_restore_is_bit_exact(cls: str) -> None:
-    cfg = ControllerConfig()
+    drive = DriveData()
     p = DriveParameters(**REAL)
     act = ActuatorEstimate(k_t=0.0406, i_coulomb=2e-4 / 0.0406, i_visc=0.0,
                            tau_coulomb=2e-4, b_visc=0.0)
     # The restored chain experiment is built as the supervisor rebuilds it (without
     # theta_m0): the state must carry everything.
-    make = (lambda **kw: ActuatorExperiment(cfg)) if cls == "actuator" else (
-        lambda **kw: ChainExperiment(cfg, act, t_settle=0.5, **kw))
-    exp, plant = make(theta_m0=0.25) if cls == "chain" else make(), FlexibleDriveModel(p)
+    def make(**kw):
+        if cls == "actuator":
+            m = Measurement(G_DIST, H)
+            return ActuatorExperiment(drive), m
+        return chain_experiment(drive, act, t_settle=0.5, **kw)
+    (exp, meas), plant = make(theta_m0=0.25), FlexibleDriveModel(p)
     u_prev, y = 0.0, plant.outputs
     for _ in range(2500):
-        u = exp.step(y.i_a, y.omega_m)
+        u = exp.step(meas.step(y.i_a, y.omega_m))
         y = plant.step(u_prev, 0.0, H)
         u_prev = u
-    saved = json.loads(json.dumps(exp.get_state()))
+    saved = json.loads(json.dumps((exp.get_state(), meas.get_state())))
     psaved = json.loads(json.dumps(plant.get_state()))
     runs = []
     for attempt in range(2):
         if attempt:
-            exp = make()
-            exp.set_state(saved)
+            exp, meas = make()
+            exp.set_state(saved[0])
+            meas.set_state(saved[1])
             plant.set_state(psaved)
         up, yy, us = u_prev, plant.outputs, []
         for _ in range(1500):
-            u = exp.step(yy.i_a, yy.omega_m)
+            u = exp.step(meas.step(yy.i_a, yy.omega_m))
             us.append(u)
             yy = plant.step(up, 0.0, H)
             up = u
@@ -190,17 +213,18 @@ def test_online_rigid_motion_estimate_fig5(f_init: float) -> None:
     1 rad/s within 3 % of the sine's amplitude; at 4 rad/s the chain flexes and it does
     not (paper Fig. 5).  Exact actuator data, ideal plant: only the rigid assumption
     is tested."""
-    from fmu_src.sensorless_dob import FirstOrderLag
-
     p = DriveParameters()
-    cfg = ControllerConfig(f_init=f_init, excitation=0)  # the single sine, as below
+    drive = DriveData()
     act = ActuatorEstimate(k_t=p.k_t, i_coulomb=0.0, i_visc=0.0, tau_coulomb=0.0, b_visc=0.0)
-    exp = ChainExperiment(cfg, act, excitation="sine", t_settle=0.0, sine_amplitude=2.0)
+    meas = Measurement(G_DIST, H)
+    meas.set_actuator(drive.J_m_nom, act.k_t, act.friction_torque)
+    exp = ChainExperiment(drive, IdentificationConfig(f_init=f_init, excitation=SINE), act,
+                          t_settle=0.0, sine_amplitude=2.0)
     plant = FlexibleDriveModel(p)
-    lags = [FirstOrderLag(cfg.g_dist, H) for _ in p.J]
+    lags = [FirstOrderLag(G_DIST, H) for _ in p.J]
     u_prev, y, err = 0.0, plant.outputs, 0.0
     for _ in range(8000):
-        u = exp.step(y.i_a, y.omega_m)
+        u = exp.step(meas.step(y.i_a, y.omega_m))
         for lag, th in zip(lags, y.theta):
             err = max(err, abs(exp.theta_hat_rigid - lag.step(float(th))))
         y = plant.step(u_prev, 0.0, H)
@@ -214,13 +238,26 @@ def test_online_rigid_motion_estimate_fig5(f_init: float) -> None:
 def test_bad_parameters_are_refused() -> None:
     from flexdrive_common.errors import ParameterError
 
-    cfg = ControllerConfig()
+    drive = DriveData()
     act = ActuatorEstimate(k_t=0.0406, i_coulomb=0.0, i_visc=0.0, tau_coulomb=0.0, b_visc=0.0)
-    with pytest.raises(ParameterError):
-        ChainExperiment(cfg, act, excitation="chirp")
-    with pytest.raises(ParameterError):
-        ChainExperiment(cfg, act, drift=0.9)
-    with pytest.raises(ParameterError):
-        ActuatorExperiment(cfg, speeds=(6.0, 2.0))
-    with pytest.raises(ParameterError):
-        ActuatorExperiment(cfg).result()  # not done yet
+    with pytest.raises(ParameterError, match="excitation = 2"):
+        IdentificationConfig(excitation=2)
+    with pytest.raises(ParameterError, match="drift"):
+        ChainExperiment(drive, IdentificationConfig(), act, drift=0.9)
+    with pytest.raises(ParameterError, match="speeds"):
+        ActuatorExperiment(drive, speeds=(6.0, 2.0))
+    with pytest.raises(ParameterError, match="before done"):
+        ActuatorExperiment(drive).records()  # not done yet
+
+
+def test_fits_are_pure_functions_of_the_records() -> None:
+    """A fit neither needs nor changes anything but its arguments: the same records
+    give the same estimate twice, with either window first, and the records stay."""
+    p, drive, _, act, _, e2, ch, _ = identified("realistic")
+    rec = e2.records()
+    before = rec.i_a.copy()
+    again = fit_chain(rec, e2.windows, e2.lines_w, drive, act, G_DIST, True)
+    assert again == ch
+    swapped = fit_chain(rec, e2.windows[::-1], e2.lines_w, drive, act, G_DIST, True)
+    assert swapped.k_hat == pytest.approx(ch.k_hat, rel=1e-9)
+    assert np.array_equal(rec.i_a, before)

@@ -15,8 +15,9 @@ import pytest
 
 from flexdrive_common.chain import modal_frequencies
 from flexdrive_common.errors import ParameterError
-from fmu_src.sensorless_kalman import KalmanChainObserver, KalmanTuning
-from fmu_src.sensorless_model import IdentifiedModel
+from sensorless.kalman import KalmanChainObserver, KalmanTuning
+from sensorless.measurement import Measurement
+from sensorless.model import IdentifiedModel
 from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
 
 H = 1e-3
@@ -42,14 +43,15 @@ def run_open_loop(p: DriveParameters, model: IdentifiedModel, tuning: KalmanTuni
                   n_steps: int = 6000, tau_ext=lambda t: 0.0):
     """Observer alongside the plant (one-step delay), returns (estimates, truths)."""
     plant = FlexibleDriveModel(p)
-    obs = KalmanChainObserver(model, H, tuning)
+    obs = KalmanChainObserver.for_model(model, H, tuning)
+    meas = Measurement(100.0, H)
     y = plant.outputs
     u_prev = 0.0
     est, tru, ext = [], [], []
     for k in range(n_steps):
         t = k * H
         u_next = forcing(p, t + H)
-        e = obs.step(u_prev, y.i_a, y.omega_m,
+        e = obs.step(meas.step(y.i_a, y.omega_m), u_prev,
                      -model.tau_coulomb * math.copysign(1.0, y.omega_m) if y.omega_m else 0.0)
         est.append(e.theta)
         tru.append(np.r_[y.theta_m, y.theta])
@@ -96,24 +98,25 @@ def test_state_round_trip_is_bit_exact() -> None:
     p = REALISTIC
     model = identified(p)
     plant = FlexibleDriveModel(p)
-    obs = KalmanChainObserver(model, H)
-    ys = []
-    for k in range(400):
-        ys.append(plant.step(forcing(p, k * H), 0.0, H))
-    for y in ys[:200]:
-        obs.step(0.1, y.i_a, y.omega_m)
+    obs = KalmanChainObserver.for_model(model, H)
+    meas = Measurement(100.0, H)
+    samples = [meas.step(y.i_a, y.omega_m)
+               for y in (plant.step(forcing(p, k * H), 0.0, H) for k in range(400))]
+    for s in samples[:200]:
+        obs.step(s, 0.1)
     saved = json.loads(json.dumps(obs.get_state()))
-    first = [obs.step(0.1, y.i_a, y.omega_m).theta.tolist() for y in ys[200:]]
+    first = [obs.step(s, 0.1).theta.tolist() for s in samples[200:]]
     obs.set_state(saved)
-    second = [obs.step(0.1, y.i_a, y.omega_m).theta.tolist() for y in ys[200:]]
+    second = [obs.step(s, 0.1).theta.tolist() for s in samples[200:]]
     assert first == second
 
 
 def test_invalid_parameters_raise() -> None:
     model = identified(REALISTIC)
     with pytest.raises(ParameterError):
-        KalmanChainObserver(model, 0.0)
-    with pytest.raises(ParameterError):
-        KalmanChainObserver(model, H, KalmanTuning(encoder_cpr=-1))
-    with pytest.raises(ParameterError):
-        KalmanChainObserver(IdentifiedModel(J_m=2.09e-5, J=(1e-4,), k=-1.0, B=0.0, k_t=0.04), H)
+        KalmanChainObserver.for_model(model, 0.0)
+    with pytest.raises(ParameterError, match="encoder_cpr"):
+        KalmanChainObserver.for_model(model, H, KalmanTuning(encoder_cpr=-1))
+    with pytest.raises(ParameterError, match="k = -1"):
+        KalmanChainObserver.for_model(IdentifiedModel(J_m=2.09e-5, J=(1e-4,), k=-1.0, B=0.0,
+                                                      k_t=0.04), H)

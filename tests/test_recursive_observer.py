@@ -20,9 +20,9 @@ from scipy.signal import lsim
 
 from flexdrive_common.chain import chain_state_space
 from flexdrive_common.errors import ParameterError
-from fmu_src.sensorless_dob import CountAngle, FirstOrderLag, ReflectedTorqueObserver
-from fmu_src.sensorless_model import IdentifiedModel
-from fmu_src.sensorless_recursive import RecursiveChainObserver
+from sensorless.measurement import CountAngle, FirstOrderLag, ReflectedTorqueObserver
+from sensorless.model import IdentifiedModel
+from sensorless.recursive import RecursiveChainObserver
 from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
 
 H = 1e-3
@@ -90,7 +90,7 @@ def _rel_rms(err: np.ndarray, ref: np.ndarray) -> float:
 def _dob_sampling_error(r: dict) -> np.ndarray:
     """``tau_ref_hat - L tau_ref`` that the DOB's held-velocity discretisation makes.
 
-    Derivation (sensorless_dob: ``tau_hat = Lag[k_t i + J_m g w~] - J_m g w~`` with the
+    Derivation (sensorless.measurement: ``tau_hat = Lag[k_t i + J_m g w~] - J_m g w~`` with the
     current exactly held and ``k_t i = J_m w' + tau_ref``):
     ``tau_hat_k = (L tau_ref)(t_k) + J_m [g (w - L w)(t_k) - g (w~_k - Lag[w~]_k)]``,
     ``w`` the true velocity, ``w~`` the count-difference one.  Computed from the truth.

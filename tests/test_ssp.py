@@ -36,8 +36,8 @@ import numpy as np
 import pytest
 from fmpy import read_model_description
 
-from fmu_src.sensorless_config import ControllerConfig
-from fmu_src.sensorless_supervisor import SensorlessController
+from sensorless.config import ControllerConfig
+from sensorless.supervisor import SensorlessController
 from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -233,7 +233,7 @@ def plain_loop(n_steps: int, step_sizes: list[float],
                plant_start: dict[str, float | int] = REALISTIC) -> dict[str, np.ndarray]:
     """The same closed loop with the plain models (Jacobi, one-step delay)."""
     plant = FlexibleDriveModel(DriveParameters(**plant_start))
-    ctrl = SensorlessController(ControllerConfig(**CONTROLLER))
+    ctrl = SensorlessController(ControllerConfig.from_parameters(CONTROLLER))
     y, o = plant.outputs, ctrl.out  # t_0: nothing has stepped yet
     rows = [[y.theta[2], o.i_ref, o.theta_hat[2], y.i_a, y.omega_m, o.phase]]
     u = 0.0

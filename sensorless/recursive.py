@@ -69,7 +69,7 @@ from scipy.signal import cont2discrete, tf2ss
 
 from flexdrive_common.errors import ParameterError, require_finite_input, require_positive
 
-from fmu_src.sensorless_model import IdentifiedModel
+from sensorless.model import IdentifiedModel
 
 
 def chain_polynomials(J: Sequence[float], k: float, B: float,

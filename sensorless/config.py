@@ -1,0 +1,288 @@
+"""Configuration of the sensorless controller: one section per block, each validated once.
+
+The FMU's parameters (``../shared/INTERFACE.md`` names, SI units) are flat; the blocks
+take only their own section.  :meth:`ControllerConfig.from_parameters` maps the flat
+names onto the sections and :meth:`ControllerConfig.parameters` back, so the facade
+never lists them twice.  Every section checks itself in ``__post_init__``; the few
+checks that need two sections (a sine trajectory's current against ``i_max``,
+``g_dist`` against the sample time) are in :class:`ControllerConfig`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
+
+#: Table 1 of the paper (SI units): the known load inertias of the rig.
+NOMINAL_J = (5.15299e-4, 5.15299e-4, 6.192707e-4)
+
+MODE_FULL, MODE_IDENTIFY, MODE_CONTROL = 0, 1, 2
+OBSERVER_KALMAN, OBSERVER_RECURSIVE = 0, 1
+LAW_PRODUCT, LAW_PAPER = 0, 1
+#: Stiffness used: the impedance fit, Eq. 15 corrected for n loads, Eq. 15 as printed.
+K_IMPEDANCE, K_PAPER_CORRECTED, K_PAPER_PRINTED = 0, 1, 2
+TRAJ_MOVE, TRAJ_SEGMENTS, TRAJ_SINE = 0, 1, 2
+#: Lines of experiment 2's multi-sine: f_init, 2 f_init, ... MULTISINE_LINES f_init.
+MULTISINE_LINES = 5
+#: Share of ``i_max`` a trajectory's feed-forward may take (the rest is the feedback's):
+#: the LQR of a flexible chain is not stable under a saturated command.
+FF_SHARE = 0.5
+
+
+def _choice(name: str, value: int, allowed: dict[int, str]) -> None:
+    if value not in allowed:
+        raise ParameterError(name, value, "must be " + ", ".join(f"{k} ({v})" for k, v in allowed.items()))
+
+
+@dataclass(frozen=True)
+class DriveData:
+    """What the data sheet and the user know of the drive (not the plant's truth).
+
+    Attributes:
+        J_m_nom: nominal rotor inertia (kg m^2).
+        k_t_nom: nominal torque constant (N m/A).
+        J: known load inertias (kg m^2), n >= 1.
+        i_max: current limit of the command (A).
+        sample_time: the communication step every block is designed for (s).
+        encoder_cpr: encoder resolution (counts/rev); 0 = ideal encoder.
+    """
+
+    J_m_nom: float = 2.09e-5
+    k_t_nom: float = 0.0406
+    J: tuple[float, ...] = NOMINAL_J
+    i_max: float = 2.0
+    sample_time: float = 1e-3
+    encoder_cpr: int = 8000
+
+    def __post_init__(self) -> None:
+        require_positive("J_m_nom", self.J_m_nom)
+        require_positive("k_t_nom", self.k_t_nom)
+        if len(self.J) < 1:
+            raise ParameterError("J", self.J, "at least one load inertia")
+        for i, Ji in enumerate(self.J, start=1):
+            require_positive(f"J[{i}]", Ji)
+        require_positive("i_max", self.i_max)
+        require_positive("sample_time", self.sample_time)
+        if int(self.encoder_cpr) != self.encoder_cpr or self.encoder_cpr < 0:
+            raise ParameterError("encoder_cpr", self.encoder_cpr, "must be an integer >= 0")
+
+    @property
+    def n(self) -> int:
+        """Number of load inertias."""
+        return len(self.J)
+
+    @property
+    def count(self) -> float:
+        """One encoder count (rad); 0 for an ideal encoder."""
+        return 2.0 * math.pi / self.encoder_cpr if self.encoder_cpr > 0 else 0.0
+
+
+@dataclass(frozen=True)
+class MeasurementConfig:
+    """Disturbance-observer and velocity-filter cut-offs (rad/s), Table 1: 100, 100."""
+
+    g_dist: float = 100.0
+    g_lpf: float = 100.0
+
+    def __post_init__(self) -> None:
+        require_positive("g_dist", self.g_dist)
+        require_positive("g_lpf", self.g_lpf)
+
+
+@dataclass(frozen=True)
+class IdentificationConfig:
+    """The off-line experiments.
+
+    Attributes:
+        f_init: fundamental of experiment 2's excitation (rad/s), Table 1: 1.
+        excitation: 0 the paper's single sine at ``f_init``; 1 a multi-sine on
+            ``f_init .. MULTISINE_LINES f_init``.
+        k_source: the stiffness the controller uses: 0 the impedance fit, 1 Eq. 15
+            corrected for n loads, 2 Eq. 15 as printed (both on the band below 4 rad/s).
+    """
+
+    f_init: float = 1.0
+    excitation: int = 1
+    k_source: int = K_IMPEDANCE
+
+    def __post_init__(self) -> None:
+        require_positive("f_init", self.f_init)
+        _choice("excitation", self.excitation, {0: "sine", 1: "multi-sine"})
+        _choice("k_source", self.k_source, {K_IMPEDANCE: "impedance fit",
+                                            K_PAPER_CORRECTED: "Eq. 15 corrected for n",
+                                            K_PAPER_PRINTED: "Eq. 15 as printed"})
+
+    @property
+    def top_line(self) -> float:
+        """Highest excitation line (rad/s)."""
+        return self.f_init * (MULTISINE_LINES if self.excitation == 1 else 1)
+
+
+@dataclass(frozen=True)
+class StartValues:
+    """Mode 2's model: what an earlier identification found (SI units)."""
+
+    k_hat_start: float = 0.1627
+    B_hat_start: float = 8.82e-6
+    tau_coulomb_start: float = 0.0
+    b_visc_start: float = 0.0
+
+    def __post_init__(self) -> None:
+        # k_hat_start > 0 only where it is used: mode 2 (ControllerConfig)
+        for f in ("k_hat_start", "B_hat_start", "tau_coulomb_start", "b_visc_start"):
+            require_non_negative(f, getattr(self, f))
+
+
+@dataclass(frozen=True)
+class ObserverConfig:
+    """Which flexible-motion estimate is fed back: 0 Kalman, 1 the recursive chain."""
+
+    observer: int = OBSERVER_KALMAN
+
+    def __post_init__(self) -> None:
+        _choice("observer", self.observer, {OBSERVER_KALMAN: "Kalman",
+                                            OBSERVER_RECURSIVE: "recursive chain"})
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """The control law and the reference.
+
+    Attributes:
+        control_law: 0 the product's (PID on the estimate with active damping of every
+            mode, feed-forward); 1 Eq. 22 exactly as printed.
+        controlled_mass: which load's estimate is fed back, 1..n.
+        theta_ref: set-point of the controlled load (rad), relative to the start.
+        kp, ki, kd: PID gains on the estimated error (A/rad, A/(rad s), A s/rad);
+            all three 0 in law 0: the product's own tuning.
+        trajectory: 0 a move to ``theta_ref`` (law 0: smooth over ``trajectory_time``;
+            law 1: a step), 1 the multi-segment trajectory of Fig. 10a, 2 a sine of
+            amplitude ``theta_ref`` at ``trajectory_freq`` (Fig. 10b).
+        trajectory_time: duration of the smooth move (s), or the sine's fade-in.
+        trajectory_freq: angular frequency of the sine (rad/s).
+    """
+
+    control_law: int = LAW_PRODUCT
+    controlled_mass: int = 3
+    theta_ref: float = math.pi / 2
+    kp: float = 0.0
+    ki: float = 0.0
+    kd: float = 0.0
+    trajectory: int = TRAJ_MOVE
+    trajectory_time: float = 2.0
+    trajectory_freq: float = 2.0
+
+    def __post_init__(self) -> None:
+        _choice("control_law", self.control_law, {LAW_PRODUCT: "the product's",
+                                                  LAW_PAPER: "Eq. 22 as printed"})
+        if not math.isfinite(self.theta_ref):
+            raise ParameterError("theta_ref", self.theta_ref, "must be finite")
+        for f in ("kp", "ki", "kd", "trajectory_time"):
+            require_non_negative(f, getattr(self, f))
+        if self.control_law == LAW_PAPER and self.kp == self.ki == self.kd == 0.0:
+            raise ParameterError("kp", self.kp, "Eq. 22 (control_law = 1) needs gains: kp, ki, "
+                                 "kd are all 0")
+        _choice("trajectory", self.trajectory, {TRAJ_MOVE: "move", TRAJ_SEGMENTS: "segments",
+                                                TRAJ_SINE: "sine"})
+        if self.trajectory == TRAJ_SINE:
+            require_positive("trajectory_freq", self.trajectory_freq)
+            require_positive("trajectory_time", self.trajectory_time)
+
+    @property
+    def gains_given(self) -> bool:
+        """True when the user chose the PID gains (any of them non-zero)."""
+        return not (self.kp == self.ki == self.kd == 0.0)
+
+
+@dataclass(frozen=True)
+class EstimationTestConfig:
+    """Fig. 7's estimation test: ``forcing_amplitude`` > 0 (A) replaces control by a
+    multi-sine current through the resonances."""
+
+    forcing_amplitude: float = 0.0
+
+    def __post_init__(self) -> None:
+        require_non_negative("forcing_amplitude", self.forcing_amplitude)
+
+
+_SECTIONS = ("drive", "measurement", "identification", "start", "observer", "control", "test")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Everything the controller is told, by section; nothing about the plant's truth."""
+
+    mode: int = MODE_FULL
+    drive: DriveData = field(default_factory=DriveData)
+    measurement: MeasurementConfig = field(default_factory=MeasurementConfig)
+    identification: IdentificationConfig = field(default_factory=IdentificationConfig)
+    start: StartValues = field(default_factory=StartValues)
+    observer: ObserverConfig = field(default_factory=ObserverConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    test: EstimationTestConfig = field(default_factory=EstimationTestConfig)
+
+    def __post_init__(self) -> None:
+        _choice("mode", self.mode, {MODE_FULL: "identify then control",
+                                    MODE_IDENTIFY: "identify only", MODE_CONTROL: "control only"})
+        d, c = self.drive, self.control
+        if self.mode == MODE_CONTROL:
+            require_positive("k_hat_start", self.start.k_hat_start)
+        if not 1 <= c.controlled_mass <= d.n:
+            raise ParameterError("controlled_mass", c.controlled_mass, f"must be in 1..{d.n}")
+        if self.measurement.g_dist * d.sample_time > 1.0:
+            raise ParameterError("g_dist", self.measurement.g_dist,
+                                 f"too high for the sample time {d.sample_time} s "
+                                 "(g_dist * sample_time must be <= 1)")
+        if c.trajectory == TRAJ_SINE:
+            need = (d.J_m_nom + sum(d.J)) * abs(c.theta_ref) * c.trajectory_freq ** 2 / d.k_t_nom
+            if need > FF_SHARE * d.i_max:
+                raise ParameterError("trajectory_freq", c.trajectory_freq,
+                                     f"a sine of {c.theta_ref:g} rad at this frequency needs "
+                                     f"{need:.3g} A of feed-forward, more than {FF_SHARE:g} x "
+                                     f"i_max = {FF_SHARE * d.i_max:g} A")
+
+    @property
+    def n(self) -> int:
+        """Number of load inertias."""
+        return self.drive.n
+
+    @property
+    def h(self) -> float:
+        """Sample time (s)."""
+        return self.drive.sample_time
+
+    # ------------------------------------------------------------ flat parameters
+    @classmethod
+    def from_parameters(cls, par: dict[str, Any]) -> "ControllerConfig":
+        """Build from the FMU's flat parameter names (``J`` a sequence); unknown names
+        raise :class:`ParameterError`."""
+        rest = dict(par)
+        kw: dict[str, Any] = {}
+        if "mode" in rest:
+            kw["mode"] = int(rest.pop("mode"))
+        for sec, typ in _section_types().items():
+            names = {f.name: f.type for f in fields(typ)}
+            args = {k: rest.pop(k) for k in list(rest) if k in names}
+            if "J" in args:
+                args["J"] = tuple(float(v) for v in args["J"])
+            kw[sec] = typ(**args)
+        if rest:
+            name = sorted(rest)[0]
+            raise ParameterError(name, rest[name], "is not a parameter of the controller")
+        return cls(**kw)
+
+    def parameters(self) -> dict[str, Any]:
+        """The flat parameter names and values (inverse of :meth:`from_parameters`)."""
+        out: dict[str, Any] = {"mode": self.mode}
+        for sec in _SECTIONS:
+            part = getattr(self, sec)
+            out.update({f.name: getattr(part, f.name) for f in fields(part)})
+        return out
+
+
+def _section_types() -> dict[str, type]:
+    return {"drive": DriveData, "measurement": MeasurementConfig,
+            "identification": IdentificationConfig, "start": StartValues,
+            "observer": ObserverConfig, "control": ControlConfig, "test": EstimationTestConfig}

@@ -1,0 +1,239 @@
+"""The product's control law (law 0): an estimation-based PID with active damping of every
+mode, model-based feed-forward and friction compensation (Sec. 3.2, Eq. 21-22, Fig. 10).
+
+Why (NOTES.md "Control"): the loads are non-collocated and their modes have
+zeta ~ 5e-4, so a PID on ``theta_hat_i`` alone rings.  The command is a discrete state
+feedback on the observer's predicted state ``z = [x_{k+1}, xi, u_fb_prev]`` (``xi`` the
+integral of the controlled load's error), designed by :func:`design`:
+
+* **gains given** (any of ``kp``, ``ki``, ``kd`` non-zero): the PID part is exactly
+  ``kp e + ki int e + kd de/dt`` on the controlled load's estimated error (A/rad,
+  A/(rad s), A s/rad; ``de/dt`` is the observer's velocity error, nothing is
+  differentiated), and the damping feedback is the LQR for the loop with that PID
+  already closed, weighing only the energy of the flexible motion (spring energy and
+  the kinetic energy relative to the centre of inertia): it damps the modes and leaves
+  the rigid-body response to the PID.
+* **all three 0**: the product's tuning, one LQR that weighs the chain's energy, the
+  controlled load's angle error and its integral; the gains in use
+  (:attr:`DampedPid.gains`) are then its gains on the controlled load's angle, its
+  integral and its velocity.
+
+Both weigh the change of the feedback command per step (``r_du``), which rolls the
+compensator off against the count noise (a count step moved the command by 0.26 A
+without it, 15 mA with it).
+
+Reference: :func:`sensorless.laws.make_reference`; the identified chain's inverse
+dynamics (:class:`~sensorless.feedforward.ChainFeedForward`) give every body's
+reference state and the feed-forward torque.  Friction: the identified Coulomb and
+viscous friction is fed forward with the sign of the motor's reference velocity while
+the reference moves, of the observer's predicted motor velocity once arrived (tanh over
+``friction_eps``); the observer is told the same torque.  Ending: once arrived, the
+command is held while the motor count's centre is within ``band`` (0.6 count) of the
+set-point (with the chain at rest and no load torque every angle equals the motor's).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from flexdrive_common.chain import chain_matrices
+from flexdrive_common.errors import ParameterError
+from sensorless.config import ControllerConfig
+from sensorless.feedforward import ChainFeedForward
+from sensorless.kalman import ChainEstimates
+from sensorless.laws import ControlStart, make_reference
+from sensorless.measurement import Sample
+from sensorless.model import DiscreteModel
+from sensorless.trajectories import trajectory_from_dict
+
+
+@dataclass(frozen=True)
+class LqrWeights:
+    """Weights of the LQR (per unit of the current command squared, 1/A^2).
+
+    Attributes:
+        w_energy: chain energy (kinetic + spring) per J of every error state.
+        w_pos: controlled load's angle error (1/rad^2), product tuning only.
+        w_int: integral of the controlled load's error (1/(rad s)^2), product tuning only.
+        r_du: weight of the feedback command's change per step (relative to 1 for the
+            command itself).
+    """
+
+    w_energy: float = 2e4
+    w_pos: float = 2e3
+    w_int: float = 1e4
+    r_du: float = 1000.0
+
+
+@dataclass(frozen=True)
+class ControlOptions:
+    """Design options of :class:`DampedPid` (SI units).
+
+    Attributes:
+        weights: LQR weights.
+        smoothness: vanishing derivatives of a move at both ends (None: 2n+2).
+        friction_eps: velocity (rad/s) over which the friction feed-forward's sign is
+            smoothed (tanh).
+        band: accepted final error of the motor count's centre (rad); None = 0.6 count.
+        settle_time: time after the reference arrives before the hold may engage (s).
+        feedforward: False drops the model-based feed-forward torque (for comparison).
+    """
+
+    weights: LqrWeights = field(default_factory=LqrWeights)
+    smoothness: int | None = None
+    friction_eps: float = 0.1
+    band: float | None = None
+    settle_time: float = 0.3
+    feedforward: bool = True
+
+
+def design(dm: DiscreteModel, j: int, K_pid: np.ndarray, Q: np.ndarray,
+           r_du: float) -> tuple[np.ndarray, np.ndarray]:
+    """Total feedback ``K`` (``u_fb = -K z``) for ``z = [x, xi, u_fb_prev]`` and the
+    closed loop's eigenvalues.  ``K_pid`` is a fixed part already closed; the LQR adds
+    ``K_v`` minimising ``sum z'Qz + u^2 + r_du (u - u_prev)^2`` with ``u = -(K_pid + K_v) z``."""
+    nc = dm.nc
+    nz = nc + 2
+    Pa = np.eye(nz)
+    Pa[:nc, :nc] = dm.chain_phi
+    Pa[nc, j] = dm.h  # xi+ = xi + h (theta_j - ref)
+    Pa[nc + 1, nc + 1] = 0.0  # u_prev+ = u
+    Ga = np.zeros((nz, 1))
+    Ga[:nc, 0] = dm.chain_gam
+    Ga[nc + 1, 0] = 1.0
+    A_cl = Pa - Ga @ K_pid[None, :]
+    # stage cost in [z; v]: Q + c_u c_u' + r_du c_du c_du', u = v - K_pid z
+    c_u = np.append(-K_pid, 1.0)
+    last = np.zeros(nz + 1)
+    last[nc + 1] = 1.0
+    c_du = c_u - last
+    W = np.zeros((nz + 1, nz + 1))
+    W[:nz, :nz] = Q
+    W += np.outer(c_u, c_u) + r_du * np.outer(c_du, c_du)
+    Qz, R, N = W[:nz, :nz], W[nz:, nz:], W[:nz, nz:]
+    P = solve_discrete_are(A_cl, Ga, Qz, R, s=N)
+    K_v = np.linalg.solve(R + Ga.T @ P @ Ga, Ga.T @ P @ A_cl + N.T).ravel()
+    K = K_pid + K_v
+    return K, np.linalg.eigvals(Pa - Ga @ K[None, :])
+
+
+class DampedPid:
+    """Law 0 (module docstring).
+
+    Args:
+        cfg: controller configuration (control section, drive's ``i_max``, ``h``).
+        dm: the identified model discretised (shared with the observers).
+        start: where control starts (:class:`~sensorless.laws.ControlStart`).
+        options: design options.
+    """
+
+    def __init__(self, cfg: ControllerConfig, dm: DiscreteModel, start: ControlStart,
+                 options: ControlOptions | None = None) -> None:
+        self.opt = options if options is not None else ControlOptions()
+        mod = dm.model
+        if mod.n != cfg.n:
+            raise ParameterError("J", mod.J, "model and configuration differ in n")
+        self.cfg, self.model, self.h = cfg, mod, cfg.h
+        self.m = mod.n + 1
+        self.j = cfg.control.controlled_mass  # index in [theta_m, theta_1..]
+        self.ff = ChainFeedForward(mod)
+        self.r = self.opt.smoothness if self.opt.smoothness is not None else 2 * mod.n + 2
+        K, self.closed_loop_eigs = self._design(dm)
+        nc = 2 * self.m
+        self.K, self.Ki, self.Ku = K[:nc].copy(), float(K[nc]), float(K[nc + 1])
+        c = cfg.control
+        self.gains = ((c.kp, c.ki, c.kd) if c.gains_given
+                      else (float(K[self.j]), self.Ki, float(K[self.m + self.j])))
+        q = cfg.drive.count
+        self.q = q
+        self.band = self.opt.band if self.opt.band is not None else max(0.6 * q, 1e-6)
+        self.traj = make_reference(cfg, mod, start, self.r)
+        self.xi = 0.0
+        self.holding = False
+        self.u_hold = self.u_last = self.u_fb_last = 0.0
+        self.tau_fric = 0.0
+        self.theta_ref_now = float(self.traj.derivatives(start.t_first, 0)[0])
+
+    def _design(self, dm: DiscreteModel) -> tuple[np.ndarray, np.ndarray]:
+        mod, w, c = self.model, self.opt.weights, self.cfg.control
+        m, nc, j = self.m, 2 * self.m, self.j
+        M, _, Kmat = chain_matrices(mod.J_m, mod.J, mod.k, mod.B)
+        Q = np.zeros((nc + 2, nc + 2))
+        Q[:m, :m] = w.w_energy * Kmat
+        K_pid = np.zeros(nc + 2)
+        if c.gains_given:
+            mass = np.diag(M)
+            Q[m:nc, m:nc] = w.w_energy * (M - np.outer(mass, mass) / mass.sum())
+            K_pid[j], K_pid[m + j], K_pid[nc] = c.kp, c.kd, c.ki
+        else:
+            Q[m:nc, m:nc] = w.w_energy * M
+            Q[j, j] += w.w_pos
+            Q[nc, nc] = w.w_int
+        return design(dm, j, K_pid, Q, w.r_du)
+
+    # ------------------------------------------------------------------ per step
+    def reference(self, t: float) -> tuple[np.ndarray, float]:
+        """Reference state [theta, omega] (rad, rad/s) and feed-forward torque (N m)."""
+        return self.ff(self.traj.derivatives(t, self.ff.n_derivs - 1))
+
+    def friction_torque(self, omega_ref_m: float) -> float:
+        """Identified motor friction at the reference velocity (N m), smoothed sign."""
+        mod = self.model
+        return (mod.tau_coulomb * math.tanh(omega_ref_m / self.opt.friction_eps)
+                + mod.b_visc * omega_ref_m)
+
+    def step(self, t: float, est: ChainEstimates, s: Sample) -> float:
+        """Command (A) for ``[t + h, t + 2h]`` from the estimates at ``t`` (s)."""
+        h, mod, m = self.h, self.model, self.m
+        t1 = t + h
+        x_ref0, _ = self.reference(t)
+        x_ref1, _ = self.reference(t1)
+        x_mid, tau_ff = self.reference(t1 + 0.5 * h)  # torque held over [t1, t1 + h]
+        self.theta_ref_now = float(x_ref0[self.j])
+        if not self.opt.feedforward:
+            tau_ff = 0.0
+        moving = t < self.traj.t_end
+        omega_ref_m = float(x_mid[m]) if moving else float(est.x_next[m])
+        self.tau_fric = self.friction_torque(omega_ref_m)
+        e = float(est.theta[self.j] - x_ref0[self.j])
+        if not moving and t >= self.traj.t_end + self.opt.settle_time:
+            e_count = est.theta_count + 0.5 * self.q - x_ref0[self.j]
+            if abs(e_count) <= self.band:
+                if not self.holding:
+                    self.holding = True
+                    self.u_hold = self.u_last
+                return self.u_hold
+            self.holding = False
+        dx = est.x_next - x_ref1
+        xi_new = self.xi + h * e
+        u_fb = -float(self.K @ dx) - self.Ki * xi_new - self.Ku * self.u_fb_last
+        u = (tau_ff + self.tau_fric - est.d_motor - est.tau_ext) / mod.k_t + u_fb
+        i_max = self.cfg.drive.i_max
+        u_sat = min(max(u, -i_max), i_max)
+        # Anti-windup: integrate only when not saturated (or when it unwinds).
+        if u == u_sat or (u > i_max and e < 0) or (u < -i_max and e > 0):
+            self.xi = xi_new
+        self.u_fb_last = u_fb + (u_sat - u)
+        self.u_last = u_sat
+        return u_sat
+
+    def known_torque(self) -> float:
+        """Motor-side torque the observer should model over the coming step (N m): the
+        plant's friction as identified, opposing the fed-forward compensation."""
+        return -self.tau_fric
+
+    # ------------------------------------------------------------------ state
+    def get_state(self) -> dict[str, Any]:
+        return {"traj": self.traj.to_dict(), "xi": self.xi, "holding": self.holding,
+                "u_hold": self.u_hold, "u_last": self.u_last, "u_fb_last": self.u_fb_last,
+                "tau_fric": self.tau_fric, "theta_ref_now": self.theta_ref_now}
+
+    def set_state(self, st: dict[str, Any]) -> None:
+        self.traj = trajectory_from_dict(st["traj"])
+        for name in ("xi", "u_hold", "u_last", "u_fb_last", "tau_fric", "theta_ref_now"):
+            setattr(self, name, float(st[name]))
+        self.holding = bool(st["holding"])

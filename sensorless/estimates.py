@@ -1,0 +1,121 @@
+"""Results of the identification and the model built from them (plain data, SI units)."""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from sensorless.config import K_PAPER_CORRECTED, K_PAPER_PRINTED, DriveData
+from sensorless.model import IdentifiedModel
+
+
+@dataclass(frozen=True)
+class ActuatorEstimate:
+    """Result of experiment 1.
+
+    Attributes:
+        k_t: torque constant (N m/A) from the momentum change between plateaus with the
+            known total inertia ``J_m_nom + sum J``.
+        i_coulomb: Coulomb friction as the current that balances it (A).
+        i_visc: viscous friction as current per speed (A s/rad).
+        tau_coulomb: Coulomb friction torque ``k_t i_coulomb`` (N m).
+        b_visc: viscous friction ``k_t i_visc`` (N m s/rad).
+        plateau_speeds, plateau_currents: mean motor speed (rad/s) and mean current (A)
+            over each plateau window (the data of the friction fit).
+    """
+
+    k_t: float
+    i_coulomb: float
+    i_visc: float
+    tau_coulomb: float
+    b_visc: float
+    plateau_speeds: tuple[float, ...] = ()
+    plateau_currents: tuple[float, ...] = ()
+
+    @classmethod
+    def nominal(cls, drive: DriveData) -> "ActuatorEstimate":
+        """What is known before experiment 1: the data sheet's ``k_t``, no friction."""
+        return cls(k_t=drive.k_t_nom, i_coulomb=0.0, i_visc=0.0, tau_coulomb=0.0, b_visc=0.0)
+
+    def friction_current(self, omega: float) -> float:
+        """Friction at speed ``omega`` (rad/s) as current (A); 0 at rest."""
+        if omega == 0.0:
+            return 0.0
+        return math.copysign(self.i_coulomb, omega) + self.i_visc * omega
+
+    def friction_torque(self, omega: float) -> float:
+        """Friction at speed ``omega`` (rad/s) as torque (N m); 0 at rest."""
+        return self.k_t * self.friction_current(omega)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["plateau_speeds"] = list(self.plateau_speeds)
+        d["plateau_currents"] = list(self.plateau_currents)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ActuatorEstimate":
+        return cls(**{**d, "plateau_speeds": tuple(d["plateau_speeds"]),
+                      "plateau_currents": tuple(d["plateau_currents"])})
+
+
+@dataclass(frozen=True)
+class ChainEstimate:
+    """Result of experiment 2 (``*_ci`` are 95 % half-widths).
+
+    Attributes:
+        k_hat, k_ci: stiffness (N m/rad) from the driving-point impedance fit.
+        B_hat, B_ci: damping (N m s/rad) from the same fit (poorly determined: NOTES.md).
+        torque_scale, torque_scale_ci: true torque per torque computed with experiment
+            1's ``k_t`` (1 = experiment 1 was right).
+        k_t_hat: the torque constant the controller should use (N m/A).
+        k_hat_paper, k_ci_paper, B_hat_paper, B_ci_paper: the paper's Eq. (15) with the
+            ``gamma`` correction (NOTES.md), on the band below 4 rad/s.
+        k_hat_paper_raw: the paper's Eq. (15) as printed (no correction; ~k/gamma).
+        gamma: ``sum_j S_j^2 / S_1^2`` of the known inertias.
+        lines: excitation lines (rad/s).
+        rms_residual: RMS torque residual of the impedance fit (N m).
+    """
+
+    k_hat: float
+    k_ci: float
+    B_hat: float
+    B_ci: float
+    torque_scale: float
+    torque_scale_ci: float
+    k_t_hat: float
+    k_hat_paper: float
+    k_ci_paper: float
+    B_hat_paper: float
+    B_ci_paper: float
+    k_hat_paper_raw: float
+    gamma: float
+    lines: tuple[float, ...]
+    rms_residual: float
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["lines"] = list(self.lines)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ChainEstimate":
+        return cls(**{**d, "lines": tuple(d["lines"])})
+
+
+def identify(actuator: ActuatorEstimate, chain: ChainEstimate, drive: DriveData,
+             k_source: int = 0) -> IdentifiedModel:
+    """The identified model: ``J_m`` nominal, ``J`` as told, ``k``, ``B`` from the fit
+    ``k_source`` names (the impedance fit, or Eq. 15 corrected or as printed; ``B``
+    clipped at 0), ``k_t`` from experiment 1 times the impedance fit's torque scale
+    (Eq. 15 cannot separate a torque scale: experiment 1's ``k_t`` is kept with it),
+    friction from experiment 1's currents times that ``k_t``."""
+    if k_source == K_PAPER_CORRECTED:
+        k, B, k_t = chain.k_hat_paper, chain.B_hat_paper, actuator.k_t
+    elif k_source == K_PAPER_PRINTED:
+        k, B, k_t = chain.k_hat_paper_raw, chain.B_hat_paper, actuator.k_t
+    else:
+        k, B, k_t = chain.k_hat, chain.B_hat, chain.k_t_hat
+    return IdentifiedModel(J_m=drive.J_m_nom, J=tuple(drive.J), k=k, B=max(0.0, B), k_t=k_t,
+                           tau_coulomb=max(0.0, k_t * actuator.i_coulomb),
+                           b_visc=max(0.0, k_t * actuator.i_visc))

@@ -1,0 +1,136 @@
+"""What the off-line experiments drive the motor with: velocity profiles, the
+multi-sine, and the collocated motor loop that tracks them (paper Sec. 4.1-4.2).
+
+The tracking accuracy does not matter for identification, only the measurements do;
+the loop is collocated (motor angle and velocity), hence stable for any chain.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+
+from sensorless.measurement import FirstOrderLag
+
+
+def ramp(tau: float, T: float) -> tuple[float, float, float]:
+    """Raised-cosine blend 0 -> 1 over ``T`` s: value, first and second derivative."""
+    if tau <= 0.0:
+        return 0.0, 0.0, 0.0
+    if tau >= T:
+        return 1.0, 0.0, 0.0
+    a = math.pi / T
+    return 0.5 * (1.0 - math.cos(a * tau)), 0.5 * a * math.sin(a * tau), 0.5 * a * a * math.cos(a * tau)
+
+
+class VelocityProfile:
+    """Piecewise motor velocity: smooth ramps between levels, plateaus between.
+
+    ``segments`` = [(duration s, v_start, v_end)]; the position is the exact integral.
+    ``cycloidal``: ramps whose acceleration is a ``sin^2`` pulse (continuous jerk; its
+    spectrum falls as ``w^-3``, so the chain's modes ring about 3x less at 30 rad/s than
+    after a raised-cosine ramp, whose acceleration is a half-sine).
+    """
+
+    def __init__(self, segments: Sequence[tuple[float, float, float]],
+                 cycloidal: bool = False) -> None:
+        self.segments = [(float(T), float(u), float(w)) for T, u, w in segments]
+        self.cycloidal = bool(cycloidal)
+        self.starts: list[float] = []
+        self.pos0: list[float] = []
+        t = p = 0.0
+        for T, u, w in self.segments:
+            self.starts.append(t)
+            self.pos0.append(p)
+            t += T
+            p += 0.5 * (u + w) * T  # both blends are odd about their middle
+        self.duration = t
+
+    def at(self, t: float) -> tuple[float, float, float]:
+        """Position (rad), velocity (rad/s), acceleration (rad/s^2) at ``t``."""
+        if t >= self.duration:
+            T, u, w = self.segments[-1]
+            return self.pos0[-1] + 0.5 * (u + w) * T + w * (t - self.duration), w, 0.0
+        i = max(0, int(np.searchsorted(self.starts, t, side="right")) - 1)
+        T, u, w = self.segments[i]
+        tau = t - self.starts[i]
+        if u == w:
+            return self.pos0[i] + u * tau, u, 0.0
+        if self.cycloidal:
+            c = 2.0 * math.pi / T  # r = tau/T - sin(2 pi tau/T)/(2 pi)
+            r = tau / T - math.sin(c * tau) / (2.0 * math.pi)
+            dr = (1.0 - math.cos(c * tau)) / T
+            R = tau * tau / (2.0 * T) + (math.cos(c * tau) - 1.0) / (c * 2.0 * math.pi)
+        else:
+            a = math.pi / T  # r = (1 - cos(pi tau/T))/2
+            r, dr, _ = ramp(tau, T)
+            R = 0.5 * (tau - math.sin(a * tau) / a)
+        return self.pos0[i] + u * tau + (w - u) * R, u + (w - u) * r, (w - u) * dr
+
+
+class MultiSine:
+    """Motor-angle multi-sine ``sum_l a_l sin(w_l t + phi_l)`` (rad) on whole periods.
+
+    ``lines``: integers l of the lines ``l f0``; ``f0`` is the requested fundamental
+    rounded so that one period is ``N0`` whole samples of ``h``.  Schroeder phases
+    ``-pi l (l-1) / L`` keep the velocity's crest factor low.
+    """
+
+    def __init__(self, f_init: float, h: float, n_lines: int, amplitude: float,
+                 schroeder: bool = True) -> None:
+        self.N0 = int(round(2.0 * math.pi / (f_init * h)))  # samples per period
+        self.f0 = 2.0 * math.pi / (self.N0 * h)
+        ls = np.arange(1, n_lines + 1)
+        self.w = ls * self.f0
+        self.phase = -math.pi * ls * (ls - 1) / n_lines if schroeder else np.zeros(n_lines)
+        self.amp = np.full(n_lines, float(amplitude))
+        tt = np.arange(self.N0) * h
+        vel = (self.amp[:, None] * self.w[:, None]
+               * np.cos(self.w[:, None] * tt + self.phase[:, None])).sum(axis=0)
+        self.peak_speed = float(np.max(np.abs(vel)))
+
+    def at(self, t: float) -> tuple[float, float, float]:
+        """Angle (rad), velocity (rad/s), acceleration (rad/s^2) at ``t``."""
+        arg = self.w * t + self.phase
+        s = float(np.sum(self.amp * np.sin(arg)))
+        ds = float(np.sum(self.amp * self.w * np.cos(arg)))
+        dds = float(-np.sum(self.amp * self.w ** 2 * np.sin(arg)))
+        return s, ds, dds
+
+
+class MotorLoop:
+    """Collocated PID on the motor's count angle with rigid-body feed-forward.
+
+    Torque command ``J_ff a_ref + kp e + kd (w_ref - w_f) + ki int e + friction ff``,
+    divided by ``k_t`` (A).  ``w_f`` is ``omega_m`` through a first-order lag at
+    ``g_vel`` (the count-difference velocity is quantised).  Collocated PD is passive,
+    so the loop is stable for any chain; ``kd`` near ``sqrt(k J_1)`` damps the modes.
+    """
+
+    def __init__(self, J_ff: float, k_t: float, h: float, i_max: float, wn: float = 2.0,
+                 kd: float = 5e-3, g_vel: float = 300.0) -> None:
+        self.J_ff, self.k_t, self.h, self.i_max = J_ff, k_t, h, i_max
+        self.kp = J_ff * wn * wn
+        self.kd = kd
+        self.ki = self.kp * 0.5
+        self.vel = FirstOrderLag(g_vel, h)
+        self.integ = 0.0
+
+    def step(self, theta_m: float, omega_m: float, ref: tuple[float, float, float],
+             tau_ff: float = 0.0) -> float:
+        """One sample: count angle (rad), velocity (rad/s), reference (rad, rad/s,
+        rad/s^2) and an extra feed-forward torque (N m); returns the command (A)."""
+        wf = self.vel.step(omega_m)
+        e = ref[0] - theta_m
+        self.integ += self.h * e
+        tau = (self.J_ff * ref[2] + self.kp * e + self.kd * (ref[1] - wf)
+               + self.ki * self.integ + tau_ff)
+        return max(-self.i_max, min(self.i_max, tau / self.k_t))
+
+    def get_state(self) -> dict[str, Any]:
+        return {"vel": self.vel.get_state(), "integ": self.integ}
+
+    def set_state(self, s: dict[str, Any]) -> None:
+        self.vel.set_state(s["vel"])
+        self.integ = float(s["integ"])

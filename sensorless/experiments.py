@@ -1,0 +1,249 @@
+"""The two off-line identification experiments (paper Sec. 2.2-2.4, 4.1-4.2): they drive
+the motor and record; the fits (:mod:`sensorless.fits`) are pure functions of what they
+recorded.
+
+Both are step-wise: the supervisor calls ``step(sample)`` once per sample (a
+:class:`~sensorless.measurement.Sample`) and applies the returned current command (A)
+one step later.  ``get_state``/``set_state`` carry every recorded sample, so a restore
+is bit-exact.
+
+Experiment 1, :class:`ActuatorExperiment` (actuator and friction).
+    A collocated PID on the motor's count angle drives a velocity profile of ramps and
+    plateaus at ``+v1, -v1, +v2, -v2`` that integrates to zero, so the run ends at rest
+    where it started.  Its fit is :func:`sensorless.fits.fit_actuator`.
+
+Experiment 2, :class:`ChainExperiment` (stiffness and damping, Eq. 10-15).
+    The same loop tracks a drift velocity (forward, then backward, back to angle 0) plus
+    a multi-sine on ``l f0``, ``l = 1..5`` (``excitation`` 1), or the paper's single sine
+    at ``f0`` (``excitation`` 0); ``f0`` is ``f_init`` rounded to whole samples per
+    period.  The drift keeps the motor from reversing, so Coulomb friction is a constant
+    torque, off the lines.  One whole period per direction is analysed
+    (:attr:`ChainExperiment.windows`).  Its fits are
+    :func:`sensorless.fits.fit_impedance` and :func:`sensorless.fits.fit_paper_regression`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
+from sensorless.config import MULTISINE_LINES, DriveData, IdentificationConfig
+from sensorless.estimates import ActuatorEstimate
+from sensorless.excitation import MotorLoop, MultiSine, VelocityProfile, ramp
+from sensorless.measurement import Sample
+
+
+@dataclass(frozen=True)
+class Records:
+    """What an experiment recorded, one entry per sample (SI units).
+
+    Attributes:
+        h: sample time (s).
+        i_a: measured current (A).
+        omega_m: count-difference velocity (rad/s).
+        tau_hat: disturbance observer's reflected torque (N m); empty in experiment 1.
+        theta_m0: the count angle before the first sample (rad).
+    """
+
+    h: float
+    i_a: np.ndarray
+    omega_m: np.ndarray
+    tau_hat: np.ndarray
+    theta_m0: float = 0.0
+
+
+class _Experiment:
+    """What both experiments share: ``n_steps`` samples of ``h`` s, counted by ``k``."""
+
+    def __init__(self, h: float) -> None:
+        self.h = h
+        self.k = 0
+        self.n_steps = 0
+        self.i_a: list[float] = []
+        self.omega_m: list[float] = []
+        self.tau_hat: list[float] = []
+        self.theta_m0 = 0.0
+
+    @property
+    def duration(self) -> float:
+        """Simulated duration (s)."""
+        return self.n_steps * self.h
+
+    @property
+    def done(self) -> bool:
+        """All samples taken."""
+        return self.k >= self.n_steps
+
+    def _record(self, s: Sample, tau: bool) -> None:
+        if self.k < self.n_steps:
+            self.i_a.append(s.i_a)
+            self.omega_m.append(s.omega_m)
+            if tau:
+                self.tau_hat.append(s.tau_ref_hat)
+        self.k += 1
+
+    def records(self) -> Records:
+        """The recorded arrays (after :attr:`done`)."""
+        if not self.done:
+            raise ParameterError(type(self).__name__, self.k, f"records before done ({self.n_steps} samples)")
+        return Records(self.h, np.asarray(self.i_a), np.asarray(self.omega_m),
+                       np.asarray(self.tau_hat), self.theta_m0)
+
+    def get_state(self) -> dict[str, Any]:
+        return {"k": self.k, "loop": self.loop.get_state(), "i_a": list(self.i_a),
+                "omega_m": list(self.omega_m), "tau_hat": list(self.tau_hat),
+                "theta_m0": self.theta_m0, **self._extra_state()}
+
+    def set_state(self, s: dict[str, Any]) -> None:
+        self.k = int(s["k"])
+        self.loop.set_state(s["loop"])
+        self.i_a = [float(v) for v in s["i_a"]]
+        self.omega_m = [float(v) for v in s["omega_m"]]
+        self.tau_hat = [float(v) for v in s["tau_hat"]]
+        self.theta_m0 = float(s["theta_m0"])
+        self._set_extra_state(s)
+
+    def _extra_state(self) -> dict[str, Any]:
+        return {}
+
+    def _set_extra_state(self, s: dict[str, Any]) -> None:
+        pass
+
+
+class ActuatorExperiment(_Experiment):
+    """Experiment 1: plateaus at ``+v1, -v1, +v2, -v2`` (rad/s) between smooth ramps.
+
+    Args:
+        drive: nominal ``J_m_nom``, ``k_t_nom``, the known ``J``, ``i_max``, ``h``.
+        speeds: the two plateau speeds (rad/s), each run in both directions.
+        t_ramp, t_plateau, t_window: ramp and plateau durations and the averaging window
+            at the end of each plateau (s).
+        t_rest, t_final: rest before the first ramp and after the last (s).
+        cycloidal: cycloidal ramps (less ringing) instead of raised-cosine ones.
+    """
+
+    def __init__(self, drive: DriveData, speeds: tuple[float, float] = (2.0, 6.0),
+                 t_ramp: float = 0.8, t_plateau: float = 1.1, t_window: float = 0.75,
+                 t_rest: float = 0.3, t_final: float = 1.2, cycloidal: bool = True) -> None:
+        super().__init__(drive.sample_time)
+        for name, val in (("t_ramp", t_ramp), ("t_plateau", t_plateau), ("t_window", t_window)):
+            require_positive(name, val)
+        if not (len(speeds) == 2 and 0.0 < speeds[0] < speeds[1]):
+            raise ParameterError("speeds", speeds, "two speeds, 0 < v1 < v2")
+        if not t_window <= t_plateau:
+            raise ParameterError("t_window", t_window, "must not exceed t_plateau")
+        v1, v2 = float(speeds[0]), float(speeds[1])
+        seg = [(t_rest, 0.0, 0.0), (t_ramp, 0.0, v1)]
+        #: (first sample, last+1 sample, speed) of each plateau's averaging window
+        self.plateaus: list[tuple[int, int, float]] = []
+        levels = [v1, -v1, v2, -v2]
+        t = t_rest + t_ramp
+        for i, v in enumerate(levels):
+            seg.append((t_plateau, v, v))
+            k1 = int(round((t + t_plateau) / self.h))
+            self.plateaus.append((k1 - int(round(t_window / self.h)), k1, v))
+            t += t_plateau
+            nxt = levels[i + 1] if i + 1 < len(levels) else 0.0
+            seg.append((t_ramp, v, nxt))
+            t += t_ramp
+        seg.append((t_final, 0.0, 0.0))
+        self.profile = VelocityProfile(seg, cycloidal=cycloidal)
+        self.n_steps = int(round(self.profile.duration / self.h))
+        self.J_total = drive.J_m_nom + float(sum(drive.J))
+        self.loop = MotorLoop(self.J_total, drive.k_t_nom, self.h, drive.i_max)
+
+    def reference(self, k: int) -> tuple[float, float, float]:
+        """The motor reference at step ``k`` (rad, rad/s, rad/s^2)."""
+        return self.profile.at(k * self.h)
+
+    def step(self, s: Sample) -> float:
+        """Record the sample and return the current command (A)."""
+        self._record(s, tau=False)
+        return self.loop.step(s.theta_m, s.omega_m, self.reference(self.k))
+
+
+class ChainExperiment(_Experiment):
+    """Experiment 2: drift plus excitation, forward then back, with analysis windows.
+
+    Args:
+        drive: the known drive data.
+        ident: ``f_init`` and ``excitation``.
+        actuator: experiment 1's result (the loop's ``k_t`` and friction feed-forward).
+        n_lines: lines of the multi-sine.
+        amplitude: motor-angle amplitude per line of the multi-sine (rad).
+        sine_amplitude: motor-angle amplitude of the single sine (rad).
+        drift: drift speed as a multiple of the excitation's peak speed (> 1: no reversal).
+        t_ramp, t_settle: ramp and settling times (s) before each analysis period (the
+            closed loop's transients leak into the lines: 3 s keeps k's interval below
+            0.5 % also on a heavier chain).
+        t_final: rest at the end (s).
+        theta_m0: the count angle at the start (rad); the reference is absolute.
+    """
+
+    def __init__(self, drive: DriveData, ident: IdentificationConfig, actuator: ActuatorEstimate,
+                 n_lines: int = MULTISINE_LINES, amplitude: float = 0.3,
+                 sine_amplitude: float = 2.0, drift: float = 1.25, t_ramp: float = 1.5,
+                 t_settle: float = 3.0, t_final: float = 1.0, theta_m0: float = 0.0) -> None:
+        super().__init__(drive.sample_time)
+        if int(n_lines) != n_lines or n_lines < 1:
+            raise ParameterError("n_lines", n_lines, "must be an integer >= 1")
+        for name, val in (("amplitude", amplitude), ("sine_amplitude", sine_amplitude),
+                          ("t_ramp", t_ramp)):
+            require_positive(name, val)
+        for name, val in (("t_settle", t_settle), ("t_final", t_final)):
+            require_non_negative(name, val)
+        if not drift > 1.0:
+            raise ParameterError("drift", drift, "must be > 1 (the motor must not reverse)")
+        self.act = actuator
+        self.multisine = ident.excitation == 1
+        h = self.h
+        self.sine = (MultiSine(ident.f_init, h, n_lines, amplitude) if self.multisine
+                     else MultiSine(ident.f_init, h, 1, sine_amplitude))
+        self.N0, self.lines_w = self.sine.N0, self.sine.w
+        v_d = drift * self.sine.peak_speed
+        T1 = t_settle + self.N0 * h
+        seg = [(t_ramp, 0.0, v_d), (T1, v_d, v_d), (t_ramp, v_d, -v_d), (T1, -v_d, -v_d),
+               (t_ramp, -v_d, 0.0), (t_final, 0.0, 0.0)]
+        self.drift_profile = VelocityProfile(seg)
+        self.t_ramp = t_ramp
+        self.t_env_off = t_ramp + 2 * T1 + t_ramp  # the envelope ramps down with the drift
+        k_end1 = int(round((t_ramp + T1) / h))
+        k_end2 = int(round((2 * t_ramp + 2 * T1) / h))
+        #: the analysis periods (first sample, last+1), forward and backward
+        self.windows = ((k_end1 - self.N0, k_end1), (k_end2 - self.N0, k_end2))
+        self.n_steps = int(round(self.drift_profile.duration / h))
+        self.S_total = float(sum(drive.J))
+        self.loop = MotorLoop(drive.J_m_nom + self.S_total, actuator.k_t, h, drive.i_max)
+        self.theta_m0 = float(theta_m0)
+        self.w_hat = 0.0  # rigid-motion velocity (Eq. 10, c1 = c2 = 0), end of step
+        self.theta_hat_rigid = 0.0
+
+    def reference(self, k: int) -> tuple[float, float, float]:
+        """Motor reference at step ``k``: drift plus enveloped excitation (rad, rad/s, rad/s^2)."""
+        t = k * self.h
+        p, v, a = self.drift_profile.at(t)
+        e_on, de_on, dde_on = ramp(t, self.t_ramp)
+        e_off, de_off, dde_off = ramp(t - self.t_env_off, self.t_ramp)
+        e, de, dde = e_on - e_off, de_on - de_off, dde_on - dde_off
+        s, ds, dds = self.sine.at(t)
+        return p + e * s, v + de * s + e * ds, a + dde * s + 2 * de * ds + e * dds
+
+    def step(self, s: Sample) -> float:
+        """Record the sample, update the online rigid-motion estimate (Eq. 10 with
+        c1 = c2 = 0, trapezoidal), return the current command (A)."""
+        w_new = self.w_hat + self.h * s.tau_ref_hat / self.S_total
+        self.theta_hat_rigid += 0.5 * self.h * (self.w_hat + w_new)
+        self.w_hat = w_new
+        self._record(s, tau=True)
+        ref = self.reference(self.k)
+        ff = self.act.k_t * self.act.friction_current(ref[1])
+        return self.loop.step(s.theta_m, s.omega_m, ref, ff)
+
+    def _extra_state(self) -> dict[str, Any]:
+        return {"w_hat": self.w_hat, "theta_hat_rigid": self.theta_hat_rigid}
+
+    def _set_extra_state(self, s: dict[str, Any]) -> None:
+        self.w_hat = float(s["w_hat"])
+        self.theta_hat_rigid = float(s["theta_hat_rigid"])

@@ -1,0 +1,216 @@
+"""The identification's fits: pure functions of what the experiments recorded
+(:class:`~sensorless.experiments.Records`), paper Sec. 2.3-2.4 and beyond.
+
+* :func:`fit_actuator`: experiment 1's momentum balances -> ``k_t``, friction.
+* :func:`fit_impedance`: experiment 2's spectra at the lines against the exact
+  driving-point impedance ``Z(jw; k, B)`` with a free torque scale (NOTES.md: the
+  ``w^2`` dependence separates the torque scale from the stiffness).
+* :func:`fit_paper_regression`: the paper's Eq. (10)-(15), with ``c1, c2`` in the
+  same least squares, on the band below 4 rad/s the paper assumes (Fig. 5).
+* :func:`fit_chain`: both, with the forward/backward replicate spread in the intervals.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.signal import butter, lfilter, sosfiltfilt
+from scipy.stats import t as student_t
+
+from flexdrive_common.chain import chain_matrices
+from flexdrive_common.errors import ParameterError
+from sensorless.config import DriveData
+from sensorless.estimates import ActuatorEstimate, ChainEstimate
+from sensorless.experiments import Records
+
+Window = tuple[int, int]
+#: Upper end (rad/s) of the band where the rigid-motion assumption holds (Fig. 5).
+PAPER_BAND = 4.0
+
+
+def stiffness_gamma(J: Sequence[float]) -> float:
+    """``gamma = sum_j S_j^2 / S_1^2``, ``S_j = sum_{i>=j} J_i`` (NOTES.md: the paper's
+    Eq. (15) returns ``k / gamma`` for ``n > 1`` loads)."""
+    S = np.cumsum(np.asarray(J, dtype=float)[::-1])[::-1]
+    return float(np.sum(S ** 2) / S[0] ** 2)
+
+
+def driving_point_impedance(w: np.ndarray, J_m: float, J: Sequence[float], k: float,
+                            B: float, b_visc: float = 0.0) -> np.ndarray:
+    """Motor torque per motor angle (N m/rad) at ``w`` (rad/s): the Schur complement of
+    the chain's dynamic stiffness ``-w^2 M + j w D + K`` (Eq. 1) onto the motor."""
+    M, D, K = chain_matrices(J_m, J, k, B, b_visc)
+    w = np.asarray(w, dtype=float)[:, None, None]
+    Z = -w * w * M + 1j * w * D + K  # (nw, n+1, n+1)
+    x = np.linalg.solve(Z[:, 1:, 1:], Z[:, 1:, :1])[..., 0]
+    return Z[:, 0, 0] - np.einsum("fi,fi->f", Z[:, 0, 1:], x)
+
+
+def ols(A: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear least squares with 95 % half-widths from the covariance ``s^2 (A'A)^-1``."""
+    x, *_ = np.linalg.lstsq(A, y, rcond=None)
+    dof = max(1, A.shape[0] - A.shape[1])
+    s2 = float(np.sum((y - A @ x) ** 2)) / dof
+    cov = s2 * np.linalg.pinv(A.T @ A)
+    return x, student_t.ppf(0.975, dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
+
+
+def fit_actuator(rec: Records, plateaus: Sequence[tuple[int, int, float]],
+                 J_total: float) -> ActuatorEstimate:
+    """Momentum balance between averaging windows of experiment 1.
+
+    ``k_t i - tau_c sign(w) - b w = dP/dt`` with ``P = J_total w_m + sum J_i (w_i -
+    w_m)``; averaged over a plateau window the last term is small.  Between windows A
+    and B: ``k_t dmean(int i) - tau_c dmean(int sign w) - b dmean(theta_m) = J_total
+    dmean(w_m)``, linear in ``(k_t, tau_c, b)``.  Each plateau window is split in two
+    halves: 8 windows, 7 equations for 3 unknowns.
+    """
+    h, i, w = rec.h, rec.i_a, rec.omega_m
+    Ci, Cs, Cw = np.cumsum(i) * h, np.cumsum(np.sign(w)) * h, np.cumsum(w) * h
+    wins: list[Window] = []
+    speeds, currents = [], []
+    for a, b, _ in plateaus:
+        m = (a + b) // 2
+        wins += [(a, m), (m, b)]
+        speeds.append(float(np.mean(w[a:b])))
+        currents.append(float(np.mean(i[a:b])))
+    feats = np.array([[np.mean(Ci[a:b]), -np.mean(Cs[a:b]), -np.mean(Cw[a:b]),
+                       J_total * np.mean(w[a:b])] for a, b in wins])
+    d = feats[1:] - feats[:1]
+    x, *_ = np.linalg.lstsq(d[:, :3], d[:, 3], rcond=None)
+    k_t, tau_c, b_v = (float(v) for v in x)
+    if not k_t > 0.0:
+        raise ParameterError("k_t_hat", k_t, "experiment 1 found no positive torque constant")
+    return ActuatorEstimate(k_t=k_t, i_coulomb=tau_c / k_t, i_visc=b_v / k_t,
+                            tau_coulomb=tau_c, b_visc=b_v,
+                            plateau_speeds=tuple(speeds), plateau_currents=tuple(currents))
+
+
+def line_spectra(rec: Records, windows: Sequence[Window], lines: np.ndarray,
+                 k_t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Motor torque ``T`` and angle ``Theta`` phasors at the lines over each window, and
+    the lines repeated (concatenated over windows).  ``i_a[k]`` is held over
+    ``(t_{k-1}, t_k]``: centred ``h/2`` before the angle sample, hence ``exp(+j w h/2)``;
+    ``Theta`` from the count velocity, ``Omega h / (1 - exp(-j w h))`` (exact)."""
+    h = rec.h
+    zoh = np.exp(1j * lines * h / 2)
+    T, Th = [], []
+    for a, b in windows:
+        E = np.exp(-1j * np.outer(lines, np.arange(a, b) * h))
+        T.append(k_t * (E @ rec.i_a[a:b]) * zoh)
+        Th.append((E @ rec.omega_m[a:b]) * h / (1.0 - np.exp(-1j * lines * h)))
+    return np.concatenate(T), np.concatenate(Th), np.concatenate([lines] * len(windows))
+
+
+def fit_impedance(T: np.ndarray, Th: np.ndarray, wl: np.ndarray, drive: DriveData,
+                  b_visc: float, fit_scale: bool, k_start: float | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Fit ``T = c Z(jw; k, B) Theta`` (``c = 1/s``, ``s`` the torque scale); returns
+    ``([k, B, s], 95 % half-widths, rms residual in N m)``.  Without ``k_start`` a
+    log grid over ``k`` (B = 0, ``c`` solved linearly) gives the start value: the
+    controller does not know ``k`` before this fit."""
+    best = (math.inf, 1.0 if k_start is None else float(k_start))
+    for k_try in (np.logspace(-3, 3, 121) if k_start is None else ()):
+        ZT = driving_point_impedance(wl, drive.J_m_nom, drive.J, k_try, 0.0, b_visc) * Th
+        c_try = float(np.real(np.vdot(ZT, T)) / np.real(np.vdot(ZT, ZT))) if fit_scale else 1.0
+        cost = float(np.sum(np.abs(T - c_try * ZT) ** 2))
+        if cost < best[0]:
+            best = (cost, float(k_try))
+    k0 = best[1]
+    scale_T = float(np.max(np.abs(T)))
+
+    def residual(p: np.ndarray) -> np.ndarray:
+        c = p[2] if fit_scale else 1.0
+        Z = driving_point_impedance(wl, drive.J_m_nom, drive.J, p[0] * k0, p[1] * 1e-5, b_visc)
+        r = (T - c * Z * Th) / scale_T
+        return np.concatenate([r.real, r.imag])
+
+    sol = least_squares(residual, np.array([1.0, 0.0, 1.0] if fit_scale else [1.0, 0.0]),
+                        method="lm", x_scale="jac")
+    J = sol.jac
+    dof = max(1, J.shape[0] - J.shape[1])
+    cov = float(np.sum(sol.fun ** 2)) / dof * np.linalg.pinv(J.T @ J)
+    ci = student_t.ppf(0.975, dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
+    rms = math.sqrt(float(np.mean(sol.fun ** 2))) * scale_T
+    if fit_scale:
+        c, c_ci = float(sol.x[2]), float(ci[2])
+        s_hat, s_ci = 1.0 / c, c_ci / (c * c)
+    else:
+        s_hat, s_ci = 1.0, 0.0
+    return (np.array([sol.x[0] * k0, sol.x[1] * 1e-5, s_hat]),
+            np.array([ci[0] * k0, ci[1] * 1e-5, s_ci]), rms)
+
+
+def fit_paper_regression(rec: Records, windows: Sequence[Window], J: Sequence[float],
+                         g_dist: float, band: float | None = PAPER_BAND
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (10)-(15): ``tau_ref_hat = k xi + B eta`` with ``c1 t + c2`` per window in the
+    same least squares, and a ``t^2`` term per window (a residual friction error ``d`` is
+    a constant torque while the drift keeps the motor from reversing; Eq. 10's double
+    integral turns it into ``d t^2 / (2 sum J)``).  ``theta_m``, ``omega_m`` pass through
+    the DOB's low-pass to line up with ``tau_ref_hat`` (NOTES.md).  ``band`` (rad/s):
+    every signal is low-passed there first (zero-phase Butterworth, order 4), the band
+    the paper assumes rigid (Fig. 5); None: the whole record.  Returns ``([k, B],
+    half-widths)``, ``k`` as printed (``~k/gamma``)."""
+    h, w, tau = rec.h, rec.omega_m, rec.tau_hat
+    S = float(sum(J))
+    theta_m = rec.theta_m0 + np.cumsum(w) * h  # exact count angle
+    a = math.exp(-g_dist * h)
+    th_f = lfilter([1 - a], [1, -a], theta_m)
+    w_f = lfilter([1 - a], [1, -a], w)
+    w_end = np.cumsum(tau) * h / S
+    w_mean = w_end - 0.5 * h * tau / S
+    th_hat = np.cumsum(w_mean) * h
+    xi, eta = th_f - th_hat, w_f - w_mean  # Eq. (12)
+    if band is not None:
+        # linear, so applying one filter to every signal keeps Eq. (13) exact
+        sos = butter(4, band * h / math.pi, output="sos")
+        xi, eta, tau = (sosfiltfilt(sos, v) for v in (xi, eta, tau))
+    rows, ys = [], []
+    nwin = len(windows)
+    for j, (a0, b0) in enumerate(windows):
+        tt = np.arange(b0 - a0) * h
+        cols = np.zeros((b0 - a0, 2 + 3 * nwin))
+        cols[:, 0], cols[:, 1] = xi[a0:b0], eta[a0:b0]
+        cols[:, 2 + 3 * j], cols[:, 3 + 3 * j], cols[:, 4 + 3 * j] = tt, 1.0, tt * tt
+        rows.append(cols)
+        ys.append(tau[a0:b0])
+    x, ci = ols(np.vstack(rows), np.concatenate(ys))
+    return x[:2], ci[:2]
+
+
+def _with_spread(ci: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The covariance assumes white residuals; the closed loop's transients leak into the
+    lines systematically.  The forward and backward periods are replicates: their spread
+    (``1.96 |a - b| / 2``) is added in quadrature."""
+    return np.hypot(ci, 1.96 * np.abs(a - b) / 2.0)
+
+
+def fit_chain(rec: Records, windows: Sequence[Window], lines: np.ndarray, drive: DriveData,
+              actuator: ActuatorEstimate, g_dist: float, multisine: bool) -> ChainEstimate:
+    """Both fits of experiment 2 (the impedance fit; Eq. 15 for comparison), with
+    intervals that include the forward/backward spread.  With the single sine the
+    torque scale cannot be separated from ``k``: it is held at experiment 1's."""
+    T, Th, wl = line_spectra(rec, windows, lines, actuator.k_t)
+    x, ci, rms = fit_impedance(T, Th, wl, drive, actuator.b_visc, multisine)
+    nl = len(lines)
+    per = [fit_impedance(T[j * nl:(j + 1) * nl], Th[j * nl:(j + 1) * nl], lines, drive,
+                         actuator.b_visc, multisine, k_start=x[0])[0]
+           for j in range(len(windows))]
+    if len(per) == 2:
+        ci = _with_spread(ci, per[0], per[1])
+    band = PAPER_BAND if lines.max() > PAPER_BAND else None
+    kp, kp_ci = fit_paper_regression(rec, windows, drive.J, g_dist, band)
+    perp = [fit_paper_regression(rec, [wdw], drive.J, g_dist, band)[0] for wdw in windows]
+    if len(perp) == 2:
+        kp_ci = _with_spread(kp_ci, perp[0], perp[1])
+    g = stiffness_gamma(drive.J)
+    return ChainEstimate(
+        k_hat=float(x[0]), k_ci=float(ci[0]), B_hat=float(x[1]), B_ci=float(ci[1]),
+        torque_scale=float(x[2]), torque_scale_ci=float(ci[2]),
+        k_t_hat=float(actuator.k_t * x[2]),
+        k_hat_paper=float(kp[0] * g), k_ci_paper=float(kp_ci[0] * g),
+        B_hat_paper=float(kp[1]), B_ci_paper=float(kp_ci[1]), k_hat_paper_raw=float(kp[0]),
+        gamma=g, lines=tuple(float(v) for v in lines), rms_residual=float(rms))

@@ -1,0 +1,178 @@
+"""Steady-state Kalman observer of the whole chain from the motor angle (NOTES.md
+"Flexible motion": a state observer on the identified model instead of the paper's
+explicit differentiation, Sec. 3.1).
+
+Model: :class:`~sensorless.model.DiscreteModel`, the identified chain (Eq. 1) with two
+slowly leaking disturbance torques, ``d_m`` on the motor (friction left after the
+identified model, torque-constant and inertia errors times the motion) and ``tau_ext``
+on the last load (an INTERFACE output).  Input: the current the plant applies over the
+coming step (the controller's own previous command: the coupling's one-step delay)
+times ``k_t``, plus a known motor-side torque (the modelled friction).  Measurement: the
+count angle, ``floor(theta_m / q) q``: the observer adds ``q/2`` and models the rest as
+white noise of variance ``q^2/12`` (uniform quantisation).  Gains from
+``scipy.linalg.solve_discrete_are``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
+from sensorless.measurement import Sample
+from sensorless.model import DiscreteModel, IdentifiedModel
+
+
+@dataclass(frozen=True)
+class KalmanTuning:
+    """Noise model of the observer (continuous-time intensities, SI units).
+
+    Attributes:
+        encoder_cpr: encoder resolution (counts/rev) the measurement noise is derived
+            from (variance q^2/12); 0 = ideal encoder, then ``sigma_angle`` is used.
+        sigma_angle: measurement standard deviation with an ideal encoder (rad).
+        w_motor: white torque noise on the motor (N m / sqrt(Hz)).
+        w_load: white torque noise on every load (N m / sqrt(Hz)): model errors.
+        w_dm: random-walk intensity of the motor disturbance (N m/s / sqrt(Hz)).
+        w_ext: random-walk intensity of the external torque (N m/s / sqrt(Hz)).
+        t_leak: correlation time (s) of both disturbances.  A static torque held by the
+            motor cannot be split between the motor side and the last load from the
+            motor angle (a constant d_m = -tau_ext only squeezes the chain): only
+            transients separate them; a long but finite correlation time keeps the
+            Riccati equation well posed.
+    """
+
+    encoder_cpr: int = 8000
+    sigma_angle: float = 1e-6
+    w_motor: float = 1e-3
+    w_load: float = 1e-3
+    w_dm: float = 2e-3
+    w_ext: float = 2e-2
+    t_leak: float = 100.0
+
+    def __post_init__(self) -> None:
+        if int(self.encoder_cpr) != self.encoder_cpr or self.encoder_cpr < 0:
+            raise ParameterError("encoder_cpr", self.encoder_cpr, "must be an integer >= 0")
+        require_positive("sigma_angle", self.sigma_angle)
+        require_positive("t_leak", self.t_leak)
+        for name in ("w_motor", "w_load", "w_dm", "w_ext"):
+            require_non_negative(name, getattr(self, name))
+
+    @classmethod
+    def for_estimation(cls, encoder_cpr: int = 8000) -> "KalmanTuning":
+        """The best open-loop estimate under strong excitation (identification,
+        monitoring): the model's motor side trusted less, the loads more.  The
+        defaults are the closed loop's tuning (less noise into the command)."""
+        return cls(encoder_cpr=encoder_cpr, w_motor=2e-2, w_load=1e-4, w_dm=2e-2)
+
+
+@dataclass
+class ChainEstimates:
+    """What an observer reports at sample ``t_k`` (SI units).
+
+    Attributes:
+        theta: filtered angles at t_k, motor first (rad), length n+1.
+        omega: filtered velocities at t_k, motor first (rad/s).
+        tau_ext: external torque on the last load (N m).
+        d_motor: motor-side disturbance torque (N m).
+        x_next: predicted chain state ``[theta, omega]`` at t_{k+1}, where the command
+            computed now starts to act (one-step delay compensation).
+        theta_count: the count angle of the motor (rad), raw measurement.
+    """
+
+    theta: np.ndarray
+    omega: np.ndarray
+    tau_ext: float
+    d_motor: float
+    x_next: np.ndarray
+    theta_count: float
+
+
+def _prior_covariance(Phi: np.ndarray, C: np.ndarray, Qd: np.ndarray, R: float) -> np.ndarray:
+    """A-priori steady-state covariance from the filter DARE (scipy).  With ``B_hat = 0``
+    the modes sit on the unit circle and the pencil can be judged too close to it; the
+    covariance of a model contracted by 1 - 1e-9 per step is then used (same gains to
+    1e-6)."""
+    Rm = np.array([[R]])
+    for rho in (1.0, 1.0 - 1e-9, 1.0 - 1e-7, 1.0 - 1e-5):
+        try:
+            return solve_discrete_are(rho * Phi.T, C.T, Qd, Rm)
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+    raise ParameterError("model", "chain", "the Kalman Riccati equation has no solution")
+
+
+class KalmanChainObserver:
+    """Steady-state Kalman filter of the identified chain, corrected by the count angle.
+
+    Args:
+        dm: the discretised identified model (its ``t_leak`` must be the tuning's).
+        tuning: noise model.
+        initial_angle: the angle (rad) of every body when the observer starts (at rest).
+        use_measured_current: drive the model with the measured ``i_a`` (it includes the
+            current loop and the limit) instead of the command.
+    """
+
+    def __init__(self, dm: DiscreteModel, tuning: KalmanTuning, initial_angle: float = 0.0,
+                 use_measured_current: bool = False) -> None:
+        if dm.t_leak != tuning.t_leak:
+            raise ParameterError("t_leak", tuning.t_leak, f"the model was discretised with {dm.t_leak}")
+        self.tuning, self.dm = tuning, dm
+        self.model = dm.model
+        self.use_measured_current = bool(use_measured_current)
+        m, nc, nx, h = dm.m, dm.nc, dm.nx, dm.h
+        self.m, self.nc, self.nx = m, nc, nx
+        self.Phi = dm.Phi
+        self.Gam_u = dm.Gam[:, :2].copy()
+        Gw = dm.Gam[:, 2:] / h  # noise held over the step -> discrete covariance below
+        t = tuning
+        w2 = np.array([t.w_motor] + [t.w_load] * self.model.n + [t.w_dm, t.w_ext]) ** 2
+        Qd = Gw @ np.diag(w2) @ Gw.T * h  # white noise of intensity w^2
+        C = np.zeros((1, nx))
+        C[0, 0] = 1.0
+        if t.encoder_cpr > 0:
+            self.q = 2.0 * math.pi / t.encoder_cpr
+            R = self.q ** 2 / 12.0
+        else:
+            self.q = 0.0
+            R = t.sigma_angle ** 2
+        P = _prior_covariance(self.Phi, C, Qd, R)
+        self.L = (P @ C.T / (float(P[0, 0]) + R)).ravel()
+        self.x_pred = np.zeros(nx)  # a priori estimate at the current sample
+        self.x_pred[:m] = float(initial_angle)
+        self.innovation = 0.0
+
+    @classmethod
+    def for_model(cls, model: IdentifiedModel, h: float, tuning: KalmanTuning | None = None,
+                  **kw: Any) -> "KalmanChainObserver":
+        """The observer of ``model`` at sample time ``h`` (s), discretised here."""
+        tuning = tuning if tuning is not None else KalmanTuning()
+        return cls(DiscreteModel(model, h, tuning.t_leak), tuning, **kw)
+
+    def step(self, s: Sample, i_applied: float, tau_known: float = 0.0) -> ChainEstimates:
+        """One sample: measurements ``s``, the command (A) the plant applies over
+        ``[t_k, t_{k+1}]`` and the known motor torque (N m) over that step."""
+        y = s.theta_m + 0.5 * self.q  # count angle is floor(theta/q) q: centre it
+        self.innovation = y - self.x_pred[0]
+        x = self.x_pred + self.L * self.innovation
+        u = s.i_a if self.use_measured_current else float(i_applied)
+        self.x_pred = self.Phi @ x + self.Gam_u @ np.array([u, float(tau_known)])
+        m, nc = self.m, self.nc
+        return ChainEstimates(theta=x[:m].copy(), omega=x[m:nc].copy(),
+                              tau_ext=float(x[nc + 1]), d_motor=float(x[nc]),
+                              x_next=self.x_pred[:nc].copy(), theta_count=s.theta_m)
+
+    def get_state(self) -> dict[str, Any]:
+        """JSON-able state (floats round-trip exactly)."""
+        return {"x_pred": [float(v) for v in self.x_pred], "innovation": self.innovation}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore a state taken by :meth:`get_state`."""
+        x = np.array(state["x_pred"], dtype=float)
+        if x.shape != (self.nx,):
+            raise ParameterError("x_pred", len(x), f"must have {self.nx} entries")
+        self.x_pred = x
+        self.innovation = float(state["innovation"])

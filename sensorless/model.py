@@ -1,0 +1,119 @@
+"""What the controller knows or has identified about the drive, and its one
+discretisation.
+
+:class:`IdentifiedModel` is plain data.  :class:`DiscreteModel` is the identified chain
+(``flexdrive_common.chain``, Eq. 1) discretised exactly (ZOH) at the sample time, once,
+augmented with the two slowly leaking disturbance torques the Kalman observer
+estimates; the observers, the prediction of the recursive estimate and the control
+laws all take their matrices from it, so the chain is discretised in one place.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from flexdrive_common.chain import chain_state_space, zoh
+from flexdrive_common.errors import require_non_negative, require_positive
+
+
+@dataclass(frozen=True)
+class IdentifiedModel:
+    """The drive as the controller sees it after the off-line experiments (SI units).
+
+    Attributes:
+        J_m: rotor inertia used (kg m^2); the nominal value.
+        J: known load inertias (kg m^2).
+        k: joint stiffness k_hat (N m/rad).
+        B: joint damping the observers and laws are designed for (N m s/rad).
+        k_t: torque constant k_t_hat (N m/A).
+        tau_coulomb: Coulomb friction of the motor (N m), from experiment 1.
+        b_visc: viscous friction of the motor (N m s/rad), from experiment 1.
+    """
+
+    J_m: float
+    J: tuple[float, ...]
+    k: float
+    B: float
+    k_t: float
+    tau_coulomb: float = 0.0
+    b_visc: float = 0.0
+
+    def __post_init__(self) -> None:
+        require_positive("J_m", self.J_m)
+        require_positive("k", self.k)
+        require_positive("k_t", self.k_t)
+        for name in ("B", "tau_coulomb", "b_visc"):
+            require_non_negative(name, getattr(self, name))
+
+    @property
+    def n(self) -> int:
+        """Number of load inertias."""
+        return len(self.J)
+
+    @property
+    def masses(self) -> np.ndarray:
+        """``[J_m, J_1 .. J_n]`` (kg m^2)."""
+        return np.array([self.J_m, *self.J])
+
+    def friction(self, omega: float) -> float:
+        """Identified motor friction torque at ``omega`` (rad/s), N m; 0 at rest."""
+        s = 1.0 if omega > 0.0 else (-1.0 if omega < 0.0 else 0.0)
+        return self.tau_coulomb * s + self.b_visc * omega
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form (for the FMU state)."""
+        d = asdict(self)
+        d["J"] = list(self.J)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "IdentifiedModel":
+        """Inverse of :meth:`to_dict`."""
+        return cls(**{**d, "J": tuple(d["J"])})
+
+
+class DiscreteModel:
+    """The identified chain, ZOH-discretised at ``h``, with disturbance states.
+
+    State ``x = [theta (n+1), omega (n+1), d_m, tau_ext]``; inputs ``[current (A), known
+    motor torque (N m), torque noise on each body (N m), d_m', tau_ext']``.  ``d_m`` acts
+    on the motor, ``tau_ext`` on the last load; both leak with time constant ``t_leak``
+    (s).  Attributes: ``Phi`` (nx, nx), ``Gam`` (nx, nu), ``nc`` = 2(n+1) chain states.
+    The chain's own ``(Phi_c, gam_c)`` for the current input are :attr:`chain_phi` and
+    :attr:`chain_gam` (the upper-left block: the disturbance states do not feed back).
+    """
+
+    def __init__(self, model: IdentifiedModel, h: float, t_leak: float) -> None:
+        require_positive("h", h)
+        require_positive("t_leak", t_leak)
+        self.model, self.h, self.t_leak = model, float(h), float(t_leak)
+        m = model.n + 1
+        nc = 2 * m
+        A, G = chain_state_space(model.J_m, model.J, model.k, model.B, model.b_visc)
+        nx = nc + 2
+        Aa = np.zeros((nx, nx))
+        Aa[:nc, :nc] = A
+        Aa[:nc, nc] = G[:, 0]
+        Aa[:nc, nc + 1] = G[:, 1]
+        Aa[nc, nc] = Aa[nc + 1, nc + 1] = -1.0 / t_leak
+        Ga = np.zeros((nx, 2 + m + 2))
+        Ga[:nc, 0] = G[:, 0] * model.k_t
+        Ga[:nc, 1] = G[:, 0]
+        for i, Ji in enumerate(model.masses):
+            Ga[m + i, 2 + i] = 1.0 / Ji
+        Ga[nc, 2 + m] = 1.0
+        Ga[nc + 1, 2 + m + 1] = 1.0
+        self.Phi, self.Gam = zoh(Aa, Ga, self.h)
+        self.m, self.nc, self.nx = m, nc, nx
+
+    @property
+    def chain_phi(self) -> np.ndarray:
+        """Chain transition over one step, ``[theta, omega]`` (2(n+1) square)."""
+        return self.Phi[: self.nc, : self.nc]
+
+    @property
+    def chain_gam(self) -> np.ndarray:
+        """Chain response to one ampere held over the step (2(n+1),)."""
+        return self.Gam[: self.nc, 0]

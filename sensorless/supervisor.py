@@ -1,0 +1,302 @@
+"""The controller's phase machine: which block runs, and what each phase hands on.
+
+:class:`SensorlessController` is everything the controller FMU does, in plain Python.
+One call of :meth:`SensorlessController.step` per sample with the two measurements of
+the step just ended (``i_a`` in A, ``omega_m`` in rad/s); the command it leaves in
+``out.i_ref`` is applied by the plant one step later (INTERFACE.md coupling).  The
+blocks, in the order a sample passes them: :mod:`~sensorless.measurement` (count
+angle, reflected torque) -> the running experiment (:mod:`~sensorless.experiments`,
+fitted by :mod:`~sensorless.fits`) or the observers (:mod:`~sensorless.observers`) ->
+the control law (:mod:`~sensorless.laws`).
+
+Phases (the FMU's ``phase`` output, :data:`PHASES`): mode 0 runs 1 -> 2 -> 4 (or 5),
+mode 1 runs 1 -> 2 -> 3, mode 2 starts in 4 (or 5) with the start values.  Phase 9:
+the controller has stopped itself (``out.fault``, command 0 from then on, the reason in
+:attr:`SensorlessController.messages`).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from flexdrive_common.errors import FlexDriveError
+from sensorless.config import MODE_CONTROL, MODE_IDENTIFY, LAW_PAPER, ControllerConfig
+from sensorless.damped_pid import DampedPid
+from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
+from sensorless.experiments import ActuatorExperiment, ChainExperiment
+from sensorless.fits import fit_actuator, fit_chain
+from sensorless.kalman import KalmanTuning
+from sensorless.laws import ControlLaw, ControlStart, ForcingTest, PaperPid
+from sensorless.measurement import Measurement, Sample
+from sensorless.model import DiscreteModel, IdentifiedModel
+from sensorless.observers import ObserverBank
+
+PHASES: dict[int, str] = {
+    0: "initialising",
+    1: "experiment 1 (actuator: friction, torque constant)",
+    2: "experiment 2 (chain: stiffness, damping)",
+    3: "identified, motor released (mode 1 ends here)",
+    4: "control",
+    5: "estimation test: forcing through the resonances (Fig. 7)",
+    9: "fault: the controller stopped itself (command 0; the log says which check failed)",
+}
+P_INIT, P_EXP1, P_EXP2, P_IDENTIFIED, P_CONTROL, P_FORCING = range(6)
+P_FAULT = 9
+
+
+@dataclass
+class ControllerOutputs:
+    """The controller's outputs after a step (SI units; see the FMU's variables)."""
+
+    n: int
+    i_ref: float = 0.0
+    theta_hat_m: float = 0.0
+    theta_hat: list[float] = field(default_factory=list)
+    theta_hat_kalman: list[float] = field(default_factory=list)
+    theta_hat_recursive: list[float] = field(default_factory=list)
+    theta_hat_rigid: float = 0.0
+    tau_ref_hat: float = 0.0
+    tau_ext_hat: float = 0.0
+    k_hat: float = 0.0
+    B_hat: float = 0.0
+    k_hat_ci: float = 0.0
+    B_hat_ci: float = 0.0
+    k_hat_paper: float = 0.0
+    k_t_hat: float = 0.0
+    tau_coulomb_hat: float = 0.0
+    b_visc_hat: float = 0.0
+    theta_ref_traj: float = 0.0
+    kp_used: float = 0.0
+    ki_used: float = 0.0
+    kd_used: float = 0.0
+    phase: int = P_INIT
+    fault: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("theta_hat", "theta_hat_kalman", "theta_hat_recursive"):
+            if not getattr(self, name):
+                setattr(self, name, [0.0] * self.n)
+
+
+class SensorlessController:
+    """The whole controller (module docstring)."""
+
+    def __init__(self, cfg: ControllerConfig) -> None:
+        self.cfg = cfg
+        self.h = cfg.h
+        self.measure = Measurement(cfg.measurement.g_dist, self.h)
+        self.out = ControllerOutputs(n=cfg.n, k_t_hat=cfg.drive.k_t_nom)
+        self.exp: ActuatorExperiment | ChainExperiment | None = None
+        self.actuator: ActuatorEstimate | None = None
+        self.chain: ChainEstimate | None = None
+        self.model: IdentifiedModel | None = None
+        self.observers: ObserverBank | None = None
+        self.law: ControlLaw | None = None
+        self.start: ControlStart | None = None
+        self.t_now = 0.0  # time of the sample being processed (s): t = k h
+        self.t_phase = 0.0  # when the phase began (s)
+        self.theta_hold = 0.0  # the count angle then (rad)
+        self.u_last = 0.0  # the command the plant applies over the coming step (A)
+        self.tau_known = 0.0  # the motor torque the observer is told of (N m)
+        #: what the controller has to say (the FMU logs and clears it after each step)
+        self.messages: list[str] = []
+        if cfg.mode == MODE_CONTROL:
+            s = cfg.start
+            self._enter_control(IdentifiedModel(
+                J_m=cfg.drive.J_m_nom, J=tuple(cfg.drive.J), k=s.k_hat_start, B=s.B_hat_start,
+                k_t=cfg.drive.k_t_nom, tau_coulomb=s.tau_coulomb_start, b_visc=s.b_visc_start))
+        else:
+            self.exp = ActuatorExperiment(cfg.drive)
+            self._set_phase(P_EXP1)
+
+    @property
+    def phase(self) -> int:
+        """The ``phase`` output (:data:`PHASES`)."""
+        return self.out.phase
+
+    def _set_phase(self, value: int) -> None:
+        self.out.phase = value
+        self.t_phase = self.t_now
+        self.theta_hold = self.measure.angle.value
+
+    # ------------------------------------------------------------------ transitions
+    def _start_chain_experiment(self, actuator: ActuatorEstimate, theta_m0: float) -> None:
+        self.actuator = actuator
+        self.measure.set_actuator(self.cfg.drive.J_m_nom, actuator.k_t, actuator.friction_torque)
+        self.exp = ChainExperiment(self.cfg.drive, self.cfg.identification, actuator,
+                                   theta_m0=theta_m0)
+
+    def _show_model(self, model: IdentifiedModel) -> None:
+        out = self.out
+        out.k_hat, out.B_hat, out.k_t_hat = model.k, model.B, model.k_t
+        out.tau_coulomb_hat, out.b_visc_hat = model.tau_coulomb, model.b_visc
+
+    def _enter_control(self, model: IdentifiedModel) -> None:
+        """Enter control (or the estimation test) on ``model``."""
+        self.model = model
+        self._show_model(model)
+        self._set_phase(P_FORCING if self.cfg.test.forcing_amplitude > 0.0 else P_CONTROL)
+        self._build_observers(model, self.theta_hold)
+
+    def _build_observers(self, model: IdentifiedModel, theta0: float) -> None:
+        """The discretised model, the reflected torque on it and both observers, every
+        body at rest at ``theta0`` (rad)."""
+        cfg = self.cfg
+        testing = cfg.test.forcing_amplitude > 0.0
+        # The closed-loop tuning trades estimation accuracy for a quiet command; the
+        # estimation test has no loop to disturb and uses the estimation preset.
+        cpr = cfg.drive.encoder_cpr
+        tuning = KalmanTuning.for_estimation(cpr) if testing else KalmanTuning(encoder_cpr=cpr)
+        self.dm = DiscreteModel(model, self.h, tuning.t_leak)
+        self.measure.set_actuator(model.J_m, model.k_t, model.friction)
+        self.observers = ObserverBank(cfg, self.dm, tuning, theta0)
+
+    def _make_law(self, start: ControlStart) -> ControlLaw:
+        cfg = self.cfg
+        if self.phase == P_FORCING:
+            return ForcingTest(cfg, self.model, start)
+        if cfg.control.control_law == LAW_PAPER:
+            return PaperPid(cfg, self.model, start)
+        return DampedPid(cfg, self.dm, start)
+
+    def _finish_identification(self) -> None:
+        assert isinstance(self.exp, ChainExperiment) and self.actuator is not None
+        cfg, exp = self.cfg, self.exp
+        self.chain = fit_chain(exp.records(), exp.windows, exp.lines_w, cfg.drive, self.actuator,
+                               cfg.measurement.g_dist, exp.multisine)
+        model = identify(self.actuator, self.chain, cfg.drive, cfg.identification.k_source)
+        out = self.out
+        out.k_hat_ci, out.B_hat_ci = self.chain.k_ci, self.chain.B_ci
+        out.k_hat_paper = self.chain.k_hat_paper
+        self.exp = None
+        if cfg.mode == MODE_IDENTIFY:
+            self.model = model
+            self._show_model(model)
+            self._set_phase(P_IDENTIFIED)
+        else:
+            self._enter_control(model)
+
+    def fault(self, check: str, detail: str) -> None:
+        """Stop: command 0 from now on, phase 9, ``out.fault``; says which check failed."""
+        self.messages.append(f"fault at t = {self.t_now:.3f} s: {check}: {detail}; "
+                             "the controller has stopped itself (i_ref = 0 from now on)")
+        self.exp = self.observers = self.law = None
+        self.out.fault = True
+        self._set_phase(P_FAULT)
+
+    # ------------------------------------------------------------------ per step
+    def step(self, i_a: float, omega_m: float) -> ControllerOutputs:
+        """One sample with the measurements at ``t_k = k h``; returns the outputs.
+        A non-finite input raises :class:`~flexdrive_common.errors.InputError` and
+        changes nothing."""
+        s = self.measure.step(i_a, omega_m)
+        self.t_now = s.t
+        out = self.out
+        out.theta_hat_m = s.theta_m
+        handlers: dict[int, Callable[[Sample], float]] = {
+            P_EXP1: self._step_actuator, P_EXP2: self._step_chain,
+            P_CONTROL: self._step_control, P_FORCING: self._step_control}
+        try:
+            u = handlers[self.phase](s) if self.phase in handlers else 0.0
+        except (FlexDriveError, np.linalg.LinAlgError, ValueError) as err:
+            # an identification outside physical sense, or a model no law can be
+            # designed for (the Riccati equations have no solution)
+            self.fault("identification" if self.phase in (P_EXP1, P_EXP2) else "control design",
+                       str(err))
+            u = 0.0
+        if self.phase in (P_IDENTIFIED, P_FAULT):
+            out.theta_hat = [s.theta_m] * self.cfg.n
+        out.i_ref = float(u)
+        self.u_last = float(u)
+        return out
+
+    def _step_actuator(self, s: Sample) -> float:
+        exp = self.exp
+        assert isinstance(exp, ActuatorExperiment)
+        u = exp.step(s)
+        self.out.theta_hat = [s.theta_m] * self.cfg.n
+        if exp.done:
+            act = fit_actuator(exp.records(), exp.plateaus, exp.J_total)
+            out = self.out
+            out.k_t_hat = act.k_t
+            out.tau_coulomb_hat, out.b_visc_hat = act.tau_coulomb, act.b_visc
+            self._start_chain_experiment(act, s.theta_m)
+            self._set_phase(P_EXP2)
+        return u
+
+    def _step_chain(self, s: Sample) -> float:
+        exp = self.exp
+        assert isinstance(exp, ChainExperiment)
+        u = exp.step(s)
+        out = self.out
+        out.theta_hat_rigid = exp.theta_hat_rigid
+        out.tau_ref_hat = s.tau_ref_hat
+        out.theta_hat = [exp.theta_hat_rigid] * self.cfg.n
+        if exp.done:
+            self._finish_identification()
+        return u
+
+    def _step_control(self, s: Sample) -> float:
+        out, obs = self.out, self.observers
+        est = obs.step(s, self.u_last, self.tau_known)
+        out.tau_ref_hat = s.tau_ref_hat
+        out.theta_hat_kalman = obs.kalman_est.theta[1:].tolist()
+        out.theta_hat_recursive = obs.recursive_est.theta[1:].tolist()
+        out.tau_ext_hat = obs.kalman_est.tau_ext
+        out.theta_hat = est.theta[1:].tolist()
+        if self.law is None:
+            masses = self.model.masses
+            self.start = ControlStart(self.t_phase, s.t, self.theta_hold,
+                                      float(masses @ est.theta / masses.sum()))
+            self.law = self._make_law(self.start)
+            out.kp_used, out.ki_used, out.kd_used = self.law.gains
+        u = self.law.step(s.t, est, s)
+        self.tau_known = self.law.known_torque()
+        out.theta_ref_traj = self.law.theta_ref_now
+        return u
+
+    # ------------------------------------------------------------------ state
+    def get_state(self) -> dict[str, Any]:
+        """Everything needed to continue bit for bit (JSON-able): ``{block: state}``."""
+        return {
+            "out": asdict(self.out), "t_now": self.t_now, "t_phase": self.t_phase, "theta_hold": self.theta_hold,
+            "u_last": self.u_last, "tau_known": self.tau_known,
+            "measure": self.measure.get_state(),
+            "actuator": self.actuator.to_dict() if self.actuator else None,
+            "chain": self.chain.to_dict() if self.chain else None,
+            "model": self.model.to_dict() if self.model else None,
+            "start": asdict(self.start) if self.start else None,
+            "exp": self.exp.get_state() if self.exp else None,
+            "observers": self.observers.get_state() if self.observers else None,
+            "law": self.law.get_state() if self.law else None,
+        }
+
+    def set_state(self, st: dict[str, Any]) -> None:
+        """Restore :meth:`get_state`'s dict: the blocks follow from the phase and the
+        results it holds (no rebuilding order), then each block takes its own state."""
+        cfg = self.cfg
+        self.out = ControllerOutputs(**st["out"])
+        self.actuator = ActuatorEstimate.from_dict(st["actuator"]) if st["actuator"] else None
+        self.chain = ChainEstimate.from_dict(st["chain"]) if st["chain"] else None
+        self.model = IdentifiedModel.from_dict(st["model"]) if st["model"] else None
+        self.measure = Measurement(cfg.measurement.g_dist, self.h)
+        self.exp = self.observers = self.law = self.start = None
+        if self.phase == P_EXP1:
+            self.exp = ActuatorExperiment(cfg.drive)
+        elif self.phase == P_EXP2:
+            self._start_chain_experiment(self.actuator, 0.0)
+        elif self.phase in (P_CONTROL, P_FORCING):
+            self._build_observers(self.model, float(st["theta_hold"]))
+            if st["start"] is not None:
+                self.start = ControlStart(**st["start"])
+                self.law = self._make_law(self.start)
+        for block, key in ((self.exp, "exp"), (self.observers, "observers"), (self.law, "law")):
+            if block is not None:
+                block.set_state(st[key])
+        self.measure.set_state(st["measure"])
+        self.t_now, self.t_phase = float(st["t_now"]), float(st["t_phase"])
+        self.theta_hold = float(st["theta_hold"])
+        self.u_last, self.tau_known = float(st["u_last"]), float(st["tau_known"])
+        self.messages = []
