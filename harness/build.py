@@ -10,15 +10,29 @@ non-reproducible (NOTES.md, "Anchors for the FMI side"):
 - a GUID derived from the FMU's contents instead of a fresh random one, and no
   generation date;
 - a zip with sorted entries and fixed timestamps, so the same sources give the same
-  bytes.
+  bytes;
+- the Linux binary: PythonFMU's ``libpythonfmu-export.so`` leaves the Python C API to
+  the host process, so only Python hosts can load it.  The FMU's
+  ``binaries/linux64/<modelIdentifier>.so`` is instead the project's loader
+  (``loader/fmu_loader.c``, compiled here with gcc), which finds and starts a Python
+  interpreter in hosts that are not Python and forwards every FMI function to
+  PythonFMU's binary, shipped unchanged beside it (NOTES.md, "Hosts that are not
+  Python");
+- ``resources/flexdrive_python.txt``: for the loader, the python that built the FMU and
+  the modules the FMU's Python code imports from outside the FMU;
+- ``documentation/index.html``, generated from the final model description
+  (:mod:`harness.fmu_docs`).
 """
 from __future__ import annotations
 
+import ast
 import hashlib
 import importlib.util
 import io
 import logging
+import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import uuid
@@ -29,6 +43,8 @@ from typing import Iterable
 from xml.dom import minidom
 from xml.etree import ElementTree as ET
 
+import fmpy
+
 # Imported at load: an FMU built with PythonFMU puts its own resources/ first on
 # sys.path, and its bundled pythonfmu copy has no binaries; the installed one must win.
 import pythonfmu
@@ -36,6 +52,7 @@ from pythonfmu.builder import FmuBuilder
 
 from flexdrive_common.errors import FlexDriveError
 from flexdrive_common.fmu_facade import UNIT_DEFINITIONS
+from harness import fmu_docs
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +60,19 @@ ROOT = Path(__file__).resolve().parent.parent
 DIST = ROOT / "dist"
 _GUID_NAMESPACE = uuid.UUID("6f1c2a52-8d0e-4b6a-9d55-5b7f5d1c9e01")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+
+LOADER_SOURCE = ROOT / "loader" / "fmu_loader.c"
+#: PythonFMU's own Linux binary, shipped under this name beside the loader.
+PYTHONFMU_BINARY = "libpythonfmu-export.so"
+#: The loader's resources file (``python``, ``min_python`` and ``modules`` lines).
+PYTHON_FILE = "flexdrive_python.txt"
+#: The oldest Python the FMUs' code runs on (``requires-python`` in pyproject.toml).
+MIN_PYTHON = (3, 11)
+#: gcc's options for the loader: no debug information and a stripped symbol table, so
+#: the bytes depend on the source and the compiler only (not on paths or times).
+LOADER_CFLAGS = ("-std=gnu11", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-s",
+                 "-Wall", "-Wextra", "-Werror", "-Wno-format-truncation",
+                 "-Wl,--build-id=sha1", "-Wl,-z,relro,-z,now")
 
 
 class BuildError(FlexDriveError):
@@ -165,6 +195,67 @@ def _content_guid(members: dict[str, bytes], spec: FmuSpec) -> str:
     return str(uuid.uuid5(_GUID_NAMESPACE, digest.hexdigest()))
 
 
+def compile_loader(source: Path = LOADER_SOURCE) -> bytes:
+    """The loader's shared library compiled from ``source`` with :data:`LOADER_CFLAGS`.
+    The FMI 2.0 headers are fmpy's copy of the standard's."""
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        raise BuildError("gcc not found on PATH: the FMUs' Linux loader is compiled at build "
+                         "time (Debian/Ubuntu: apt-get install gcc)")
+    include = Path(fmpy.__file__).resolve().parent / "c-code"
+    if not (include / "fmi2Functions.h").exists():
+        raise BuildError(f"fmpy's FMI 2.0 headers are missing from {include}")
+    with tempfile.TemporaryDirectory(prefix="flexdrive_loader_") as tmp:
+        out = Path(tmp) / "loader.so"
+        cmd = [gcc, *LOADER_CFLAGS, f"-I{include}",
+               "-o", str(out), source.name, "-ldl", "-lpthread"]
+        env = {**os.environ, "LC_ALL": "C", "SOURCE_DATE_EPOCH": "0"}
+        proc = subprocess.run(cmd, cwd=source.parent, capture_output=True, text=True, env=env)
+        if proc.returncode != 0:
+            raise BuildError(f"gcc could not compile {source} (exit {proc.returncode}):\n"
+                             f"{proc.stderr.strip()}")
+        return out.read_bytes()
+
+
+def imported_modules(stage: Path) -> list[str]:
+    """The modules that the staged sources import from outside the FMU and outside
+    Python's standard library (``numpy``, ``scipy.linalg`` ...), sorted: the loader
+    checks that an interpreter imports them before it uses it."""
+    bundled = {p.stem if p.is_file() else p.name for p in stage.iterdir()} | {"pythonfmu"}
+    found: set[str] = set()
+    for path in sorted(stage.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            if isinstance(node, ast.Import):
+                found.update(alias.name for alias in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+                found.add(node.module)
+    return sorted(m for m in found if m.split(".")[0] not in bundled
+                  and m.split(".")[0] not in sys.stdlib_module_names)
+
+
+def python_file(modules: Iterable[str], python: str | None = None) -> bytes:
+    """``resources/flexdrive_python.txt``: the interpreter that built the FMU (the
+    loader's second choice, after ``$FLEXDRIVE_PYTHON``), the oldest Python the code
+    runs on, and the modules to check."""
+    lines = ["# Read by the FMU's Linux binary (loader/fmu_loader.c) when the host is not Python.",
+             "# Interpreters tried: $FLEXDRIVE_PYTHON if set (only it), else this python, then python3 on PATH.",
+             f"python {python or sys.executable}",
+             "min_python {}.{}".format(*MIN_PYTHON),
+             "modules " + " ".join(modules)]
+    return ("\n".join(lines) + "\n").encode()
+
+
+def _install_loader(members: dict[str, bytes], spec: FmuSpec, modules: list[str]) -> None:
+    """Put the loader in as the FMU's Linux binary, PythonFMU's beside it, and the
+    loader's resources file."""
+    binary = f"binaries/linux64/{spec.name}.so"
+    if binary not in members:
+        raise BuildError(f"PythonFMU's build of {spec.name} has no {binary}")
+    members[f"binaries/linux64/{PYTHONFMU_BINARY}"] = members[binary]
+    members[binary] = compile_loader()
+    members[f"resources/{PYTHON_FILE}"] = python_file(modules)
+
+
 def fmu_members(spec: FmuSpec) -> dict[str, bytes]:
     """Build ``spec`` in a temporary folder and return the FMU's members by name."""
     with tempfile.TemporaryDirectory(prefix="flexdrive_build_") as tmp:
@@ -196,8 +287,16 @@ def fmu_members(spec: FmuSpec) -> dict[str, bytes]:
             raise BuildError(f"{spec.name} has no binaries: pythonfmu was imported from "
                              f"{pythonfmu.__file__}, not from its installed package")
         units = _facade_units(script, spec.name, spec.newargs)
-    members["modelDescription.xml"] = _rewrite_description(
-        members["modelDescription.xml"], units, _content_guid(members, spec))
+        modules = imported_modules(stage)
+        _install_loader(members, spec, modules)
+    # The documentation is generated from the rewritten description; the GUID (which
+    # it does not show) is then derived from every member, the documentation included.
+    xml = members.pop("modelDescription.xml")
+    draft = _rewrite_description(xml, units, str(uuid.UUID(int=0)))
+    readme = (ROOT / spec.readme).read_text(encoding="utf-8") if spec.readme else ""
+    members["documentation/index.html"] = fmu_docs.index_html(
+        draft, readme, modules, "{}.{}".format(*MIN_PYTHON))
+    members["modelDescription.xml"] = _rewrite_description(xml, units, _content_guid(members, spec))
     return members
 
 

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from harness.build import DIST, FmuSpec, default_specs, fmu_members, plant_spec, write_fmu
+from harness.build import (DIST, LOADER_SOURCE, PYTHONFMU_BINARY, FmuSpec, compile_loader,
+                           default_specs, fmu_members, plant_spec, write_fmu)
 
 SPECS = default_specs()
 
@@ -46,3 +47,34 @@ def test_two_builds_give_identical_bytes(tmp_path: Path) -> None:
         names = zf.namelist()
     assert names == sorted(names)
     assert any(n.startswith("binaries/linux64/") for n in names), "no Linux binary in the FMU"
+
+
+@pytest.fixture(scope="module")
+def loader() -> bytes:
+    return compile_loader()
+
+
+@pytest.mark.parametrize("spec", SPECS, ids=[s.filename() for s in SPECS])
+def test_linux_binary_is_the_loader_from_the_tree(spec: FmuSpec, loader: bytes) -> None:
+    """binaries/linux64/<id>.so is loader/fmu_loader.c as the build compiles it now, and
+    PythonFMU's binary beside it is the installed pythonfmu's, unchanged."""
+    import pythonfmu
+
+    with zipfile.ZipFile(DIST / spec.filename()) as zf:
+        binary = zf.read(f"binaries/linux64/{spec.name}.so")
+        pythonfmu_binary = zf.read(f"binaries/linux64/{PYTHONFMU_BINARY}")
+    assert binary == loader, (f"dist/{spec.filename()}'s Linux binary is not {LOADER_SOURCE} "
+                              "compiled now: run `flexdrive build`")
+    installed = Path(pythonfmu.__file__).parent / "resources" / "binaries" / "linux64" / PYTHONFMU_BINARY
+    assert pythonfmu_binary == installed.read_bytes()
+
+
+def test_a_changed_loader_source_gives_another_binary(tmp_path: Path, loader: bytes) -> None:
+    """The comparison above can fail: one changed message in the source changes the bytes,
+    and compiling the same source twice does not."""
+    changed = tmp_path / LOADER_SOURCE.name
+    text = LOADER_SOURCE.read_text()
+    assert "no usable Python interpreter" in text
+    changed.write_text(text.replace("no usable Python interpreter", "no usable Python"))
+    assert compile_loader(changed) != loader
+    assert compile_loader() == loader
