@@ -181,19 +181,23 @@ def _hosts_html(model: str, modules: list[str], min_python: str) -> str:
 result = simulate_fmu("{model}.fmu", stop_time=2.0, output_interval=1e-3)</pre>
 <h3>libcosim (libcosimpy) and ecos: the closed loop</h3>
 <p><code>ClosedLoop.ssp</code> (beside this FMU in the project's <code>dist/</code>) couples
-FlexibleDrive and SensorlessPID at 1 ms:</p>
+the two FMUs at 1 ms: FlexibleDrive's <code>i_a</code> and <code>omega_m</code> to
+SensorlessPID's inputs of the same names, SensorlessPID's <code>i_ref</code> to
+FlexibleDrive's.</p>
 <pre>from libcosimpy.CosimExecution import CosimExecution
 ex = CosimExecution.from_ssp_file("ClosedLoop.ssp")   # step from its OSP annotation
 ex.step(3000)</pre>
 <pre>LD_LIBRARY_PATH=$(python3 -c 'import sys; print(sys.prefix)')/lib \\
     ecos simulate --path ClosedLoop.ssp --stepSize 0.001 --stopTime 3</pre>
-<p>(<code>pip install ecospy tbb</code>; ecos itself needs the <code>tbb</code> wheel's
-<code>libtbb.so.12</code> on <code>LD_LIBRARY_PATH</code>, the FMU does not.)</p>
+<p>(<code>pip install ecospy tbb</code>; <code>ecos</code> is the wheel's
+<code>ecospy/binaries/ecos</code>, which needs its run bit set; ecos itself needs the
+<code>tbb</code> wheel's <code>libtbb.so.12</code> on <code>LD_LIBRARY_PATH</code>, the FMU
+does not.)</p>
 <h3>A Modelica tool (OpenModelica, Dymola)</h3>
 <p>Import the FMU as an FMI 2.0 co-simulation FMU (OpenModelica: File &gt; Import &gt; FMU,
 or <code>importFMU("{model}.fmu")</code>; Dymola: File &gt; Import &gt; FMU), connect its
 inputs and outputs as in the variables table, and set the import's communication step
-size to the step below. The tool's process has no Python: the FMU starts one itself, as
+size as under "Communication step" above. The tool's process has no Python: the FMU starts one itself, as
 described above, so the machine needs that Python. (Not run in the project's tests: no
 Modelica tool is available there; a C host that loads the FMU the same way is.)</p>"""
     return f"""

@@ -292,6 +292,35 @@ def test_no_interpreter_is_reported_not_a_crash(host: Path, work: Path) -> None:
                          "python3 from PATH: cannot be run (No such file or directory)")
 
 
+FAKE_ANSWERS = {
+    # what a stand-in "python" prints -> what the loader must say about it
+    "old": ("version=3.10.4\nexecutable=/fake/python\nlibpython=/fake/libpython3.10.so\n"
+            "missing=\ndone=1", "is Python 3.10.4; the FMU needs Python 3.11 or newer"),
+    "static": ("version=3.11.2\nexecutable=/fake/python\nlibpython=\nmissing=\ndone=1",
+               "(/fake/python) has no shared libpython: it was built without --enable-shared"),
+    "broken": ("Fatal Python error: init_fs_encoding\nexit 1",
+               "did not answer (exit status 1: Fatal Python error: init_fs_encoding)"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(FAKE_ANSWERS))
+def test_unusable_interpreters_are_named_with_the_reason(host: Path, work: Path,
+                                                         fmus: dict[str, Path], case: str) -> None:
+    """A stand-in interpreter (a shell script answering the loader's question as a
+    real one would) that is too old, static or broken is refused with its reason."""
+    answer, reason = FAKE_ANSWERS[case]
+    fake = work / f"fake_{case}" / "python"
+    fake.parent.mkdir()
+    lines = answer.splitlines()
+    body = "".join(f"echo '{ln}'\n" for ln in lines if not ln.startswith("exit "))
+    status = next((ln.split()[1] for ln in lines if ln.startswith("exit ")), "0")
+    fake.write_text(f"#!/bin/sh\n{body}exit {status}\n")
+    fake.chmod(0o755)
+    proc = run_host(host, host_args(fmus, {}, {}, steps=10),
+                    clean_env(["/usr/bin", "/bin"], FLEXDRIVE_PYTHON=str(fake)))
+    _assert_loud_failure(proc, f"{fake} from $FLEXDRIVE_PYTHON: {reason}")
+
+
 # ---------------------------------------------------------------- ecos
 def ecos_command(work: Path) -> tuple[Path, str]:
     """ecos's CLI from the ecospy wheel (copied with its run bit) and the folder of the
