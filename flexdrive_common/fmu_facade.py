@@ -1,5 +1,6 @@
 """FMI glue shared by the two FMUs' ``Fmi2Slave`` facades (the only module here that
-imports pythonfmu).
+imports pythonfmu; PythonFMU's defects are worked around in
+:mod:`flexdrive_common.pythonfmu_workarounds`).
 
 It registers variables with their unit and description (PythonFMU's XML has no
 units: the build adds ``<UnitDefinitions>`` from :attr:`FacadeBase.units`), turns the
@@ -8,13 +9,13 @@ and the value, and keeps the FMU state a plain JSON-able dict.
 """
 from __future__ import annotations
 
-import ctypes
 from typing import Any, Callable, Optional
 
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
 from pythonfmu.enums import Fmi2Initial, Fmi2Status
 
 from flexdrive_common.errors import FlexDriveError
+from flexdrive_common.pythonfmu_workarounds import survive_fatal
 
 #: SI units of the contract, as FMI ``<BaseUnit>`` exponents.
 UNIT_DEFINITIONS: dict[str, dict[str, int]] = {
@@ -31,21 +32,6 @@ UNIT_DEFINITIONS: dict[str, dict[str, int]] = {
     "A/(rad.s)": {"A": 1, "rad": -1, "s": -1},
     "A.s/rad": {"A": 1, "s": 1, "rad": -1},
 }
-
-
-def survive_fatal(instance: Any) -> None:
-    """Balance PythonFMU 0.7's reference counts before an exception leaves a callback.
-
-    On an exception its C++ wrapper (``handle_py_exception``) releases the wrapper's
-    references to the slave class, the instance and its log queue, and
-    ``fmi2FreeInstance`` releases them a second time: after one refused instance is
-    freed, the next one crashes the host process (segmentation fault; seen with two
-    invalid-parameter instances in a row through FMPy).  One extra reference to each
-    makes the two releases balance; a host that never frees the instance leaks three
-    small objects.
-    """
-    for obj in (type(instance), instance, instance._get_log_queue()):
-        ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
 
 
 class FacadeBase(Fmi2Slave):

@@ -95,10 +95,12 @@ class ComparisonResult:
 
     signals: dict[str, SignalResult]
     extra: list[str] = field(default_factory=list)
+    #: why a compared file is partial ("" if both are complete): the comparison fails.
+    partial: str = ""
 
     @property
     def passed(self) -> bool:
-        return all(s.passed for s in self.signals.values())
+        return not self.partial and all(s.passed for s in self.signals.values())
 
     @property
     def failures(self) -> list[SignalResult]:
@@ -109,7 +111,8 @@ class ComparisonResult:
         n, bad = len(self.signals), self.failures
         head = (f"{n - len(bad)} of {n} signals inside their tubes"
                 + (f"; {len(bad)} fail" if bad else ""))
-        return "\n".join([head] + [s.describe() for s in bad])
+        lines = [head] + [s.describe() for s in bad]
+        return "\n".join(([f"FAIL: {self.partial}"] if self.partial else []) + lines)
 
 
 def _sparse_table(values: np.ndarray, op: np.ufunc) -> list[np.ndarray]:
@@ -240,7 +243,12 @@ def compare_files(test: str | Path, reference: str | Path,
                   tolerances: Mapping[str, Tolerance] | None = None,
                   default: Tolerance = Tolerance(),
                   signals: Sequence[str] | None = None) -> ComparisonResult:
-    """:func:`compare_traces` on two CSV files."""
-    from harness.recording import read_trace
+    """:func:`compare_traces` on two CSV files; a partial file (a run that did not
+    complete, :mod:`harness.recording`) fails the comparison, which says why."""
+    from harness.recording import read_trace_info
 
-    return compare_traces(read_trace(test), read_trace(reference), tolerances, default, signals)
+    (tt, t_partial), (rt, r_partial) = read_trace_info(test), read_trace_info(reference)
+    res = compare_traces(tt, rt, tolerances, default, signals)
+    res.partial = "; ".join(f"{path} is a {why}" for path, why in ((test, t_partial),
+                                                                   (reference, r_partial)) if why)
+    return res

@@ -15,10 +15,18 @@ Format (what :class:`CsvTraceWriter` writes and :func:`read_trace` reads)::
   ``-inf``: reading gives the exact doubles back, and two runs that compute the same
   doubles write byte-identical files.
 
-The writer flushes every ``flush_every`` rows (and on close), so a run that fails, or a
-process that dies, leaves a readable file of every row up to the last flush; the
-master closes its sinks on the way out of a failing run, so a failure reported by an
-FMU loses nothing.
+Nothing lost, and marked: the writer writes ``x.partial.csv`` (:func:`partial_path`)
+and renames it to ``x.csv`` only when the run completes. A run that fails or is
+stopped (an FMU failure, SIGINT, SIGTERM) ends its file with one marker line::
+
+    # partial trace: stopped at step 250 of 1000 (t = 0.25 s), last row t = 0.25 s: <why>
+
+and leaves it under the partial name. Rows are flushed every ``flush_every`` rows, so
+a process killed outright (SIGKILL) leaves ``x.partial.csv`` readable up to the last
+flush, without a marker: the name says it is partial. :func:`read_trace_info` reads a
+trace and says whether it is partial and why; :func:`harness.comparison.compare_files`
+fails on a partial trace. A complete file has no marker (the reference files are
+complete files).
 """
 from __future__ import annotations
 
@@ -26,14 +34,39 @@ import csv
 import io
 import logging
 import math
+import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 from harness.errors import RecordingError
+from harness.naming import PARTIAL_SUFFIX, partial_path
 
 log = logging.getLogger(__name__)
+
+#: First characters of the marker line of a partial trace.
+PARTIAL_MARK = "# partial trace:"
+
+
+@dataclass(frozen=True)
+class Stop:
+    """Where a run stopped before its end: step ``step`` of ``n_steps`` at ``time``
+    (both None: before the first step, at the FMUs' start), and why."""
+
+    step: int | None
+    time: float | None
+    n_steps: int
+    reason: str
+
+    def marker(self, last_time: float | None = None) -> str:
+        """The marker line (without its newline); ``last_time``: the time of the last
+        row written (None: no row)."""
+        where = ("during initialisation, before step 0" if self.step is None
+                 else f"at step {self.step} of {self.n_steps} (t = {self.time!r} s)")
+        rows = f"last row t = {last_time!r} s" if last_time is not None else "no rows"
+        return f"{PARTIAL_MARK} stopped {where}, {rows}: {' '.join(self.reason.split())}"
 
 
 def format_value(x: float | int) -> str:
@@ -44,45 +77,63 @@ def format_value(x: float | int) -> str:
 
 
 class CsvTraceWriter:
-    """Write rows to ``path`` incrementally (a :class:`harness.coupling.TraceSink`).
+    """Write rows incrementally to :func:`partial_path` of ``path``, renamed to ``path``
+    when closed complete (a :class:`harness.observers.TraceSink`).
 
     Args:
-        path: the CSV file (its folder is created).
+        path: the CSV file of the complete trace (its folder is created).
         flush_every: rows between flushes to the operating system.
     """
 
     def __init__(self, path: str | Path, flush_every: int = 100) -> None:
         self.path = Path(path)
+        self.partial = partial_path(self.path)
         self.flush_every = max(1, int(flush_every))
         self._f: io.TextIOWrapper | None = None
         self._n = 0
-        self._width = 0
+        self._last: float | None = None
+        self.stop: Stop | None = None
+
+    @property
+    def location(self) -> Path:
+        """Where the trace is now: ``path`` once complete, else the partial file."""
+        return self.path if self.path.is_file() and not self.partial.is_file() else self.partial
 
     def begin(self, names: Sequence[str]) -> None:
         if not names or names[0] != "time":
             raise RecordingError(f"{self.path}: the first column must be 'time', got {names[:1]}")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._f = open(self.path, "w", encoding="utf-8", newline="\n")
+            self.path.unlink(missing_ok=True)  # an older complete trace would mislead
+            self._f = open(self.partial, "w", encoding="utf-8", newline="\n")
         except OSError as err:
-            raise RecordingError(f"cannot write {self.path}: {err}") from err
-        self._width = len(names)
+            raise RecordingError(f"cannot write {self.partial}: {err}") from err
         self._f.write(",".join('"' + n.replace('"', '""') + '"' for n in names) + "\n")
         self._f.flush()
-        self._n = 0
+        self._n, self.stop, self._last = 0, None, None
 
     def write(self, row: Sequence[float | int]) -> None:
         if self._f is None:
             raise RecordingError(f"{self.path}: write before begin or after close")
         self._f.write(",".join(map(format_value, row)) + "\n")
         self._n += 1
+        self._last = row[0]
         if self._n % self.flush_every == 0:
             self._f.flush()
 
-    def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
+    def close(self, stop: Stop | None = None) -> None:
+        """Complete (``stop`` None: rename to ``path``) or mark the trace partial."""
+        if self._f is None:
+            return
+        f, self._f, self.stop = self._f, None, stop
+        try:
+            if stop is not None:
+                f.write(stop.marker(self._last) + "\n")
+            f.close()
+            if stop is None:
+                os.replace(self.partial, self.path)
+        except OSError as err:
+            raise RecordingError(f"cannot finish {self.partial}: {err}") from err
 
     @property
     def rows(self) -> int:
@@ -97,6 +148,7 @@ class MemoryTrace:
     def __init__(self) -> None:
         self.names: list[str] = []
         self.rows: list[list[float | int]] = []
+        self.stop: Stop | None = None
 
     def begin(self, names: Sequence[str]) -> None:
         self.names = list(names)
@@ -105,8 +157,8 @@ class MemoryTrace:
     def write(self, row: Sequence[float | int]) -> None:
         self.rows.append(list(row))
 
-    def close(self) -> None:
-        pass
+    def close(self, stop: Stop | None = None) -> None:
+        self.stop = stop
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Column name -> float64 array (time first)."""
@@ -116,11 +168,20 @@ class MemoryTrace:
 
 def read_trace(path: str | Path) -> dict[str, np.ndarray]:
     """Read a trace CSV (the format above, or any CSV with a header of names and a
-    ``time`` column first) into ``{name: float64 array}``, in file order.
+    ``time`` column first) into ``{name: float64 array}``, in file order; a partial
+    trace is read too (with a warning; :func:`read_trace_info` says why it is partial)."""
+    traces, partial = read_trace_info(path)
+    if partial:
+        log.warning("%s: %s", path, partial)
+    return traces
 
-    A last line without its newline (a writer killed mid-line, possibly mid-number)
-    is dropped with a warning; any other malformed row raises :class:`RecordingError`
-    naming the line."""
+
+def read_trace_info(path: str | Path) -> tuple[dict[str, np.ndarray], str]:
+    """The trace and ``""`` if it is complete, else what makes it partial (its marker,
+    or its partial name without a marker: the writer was killed or is still running).
+
+    A last line without its newline (a writer killed mid-line, possibly mid-number) is
+    dropped; any other malformed row raises :class:`RecordingError` naming the line."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -129,19 +190,24 @@ def read_trace(path: str | Path) -> dict[str, np.ndarray]:
     lines = text.split("\n")
     if not lines or not lines[0].strip():
         raise RecordingError(f"{p}: empty file, no header")
-    names = next(csv.reader([lines[0]]))
-    names = [n.strip() for n in names]
+    names = [n.strip() for n in next(csv.reader([lines[0]]))]
     if not names or names[0] != "time":
         raise RecordingError(f"{p}: the first column must be 'time', got {names[:1]}")
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})
         raise RecordingError(f"{p}: duplicate column names {dup}")
     body = lines[1:]
+    partial = ""
     if body and body[-1] == "":
         body.pop()
     elif body:  # no final newline: the writer was cut mid-line (even mid-number)
-        log.warning("%s: dropping the unterminated last line %d", p, len(body) + 1)
+        partial = f"the last line ({len(body) + 1}) is cut off"
         body.pop()
+    if body and body[-1].startswith(PARTIAL_MARK):
+        partial = "partial trace: " + body.pop()[len(PARTIAL_MARK):].strip()
+    elif p.stem.endswith(PARTIAL_SUFFIX) or partial:
+        partial = ("partial trace: no end marker (the writer was killed or is still "
+                   "running)" + (f"; {partial}" if partial else ""))
     rows: list[list[float]] = []
     for i, line in enumerate(body, start=2):
         parts = line.split(",")
@@ -152,4 +218,4 @@ def read_trace(path: str | Path) -> dict[str, np.ndarray]:
         except ValueError as err:
             raise RecordingError(f"{p}, line {i}: {err}") from err
     data = np.array(rows, dtype=float).reshape(len(rows), len(names))
-    return {n: data[:, j].copy() for j, n in enumerate(names)}
+    return {n: data[:, j].copy() for j, n in enumerate(names)}, partial

@@ -19,8 +19,11 @@ from typing import Any
 import numpy as np
 
 from flexdrive_common.errors import FlexDriveError
-from harness.errors import HarnessError
-from harness.scenarios import Scenario, run_scenario
+from harness.errors import HarnessError, describe
+from harness.naming import point_label, trace_path
+from harness.runner import run_scenario
+from harness.scenario_check import check_scenario, descriptions
+from harness.scenarios import Scenario
 
 log = logging.getLogger(__name__)
 
@@ -40,19 +43,13 @@ def _run_point(scn: Scenario, point: dict[str, Any], csv_path: Path | None) -> S
     try:
         run = run_scenario(scn.with_overrides(point), csv_path, progress=False)
     except FlexDriveError as err:  # returned, not raised: the caller names the point
-        return SweepRun(point, csv_path, {}, str(err))
+        return SweepRun(point, csv_path, {}, describe(err))
     return SweepRun(point, csv_path, run.traces)
-
-
-def point_label(point: dict[str, Any]) -> str:
-    """A file-name-safe label of a sweep point: ``controller.seed=3`` -> ``seed3``."""
-    parts = [f"{k.split('.')[-1]}{v}" for k, v in point.items()]
-    return "_".join(p.replace("[", "").replace("]", "") for p in parts) or "run"
 
 
 def run_sweep(scn: Scenario, out_dir: str | Path | None = None, *,
               scheduler: str = "processes", workers: int | None = None) -> list[SweepRun]:
-    """Run every point of ``scn``'s sweep; CSVs go to ``out_dir/<name>_<label>.csv``.
+    """Run every point of ``scn``'s sweep; CSVs go to ``out_dir`` (:func:`harness.naming.trace_path`).
 
     Raises :class:`HarnessError` for an unknown scheduler, or naming the first point
     that failed and why (every point's CSV is kept).
@@ -60,13 +57,12 @@ def run_sweep(scn: Scenario, out_dir: str | Path | None = None, *,
     import dask
 
     points = scn.sweep_points()
-    for point in points:  # bad keys fail here, before any process starts
-        scn.with_overrides(point)
+    check_scenario(scn, descriptions(scn))  # every point, before any process starts
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     tasks = [dask.delayed(_run_point)(
-        scn, point, out / f"{scn.name}_{point_label(point)}.csv" if out is not None else None)
+        scn, point, trace_path(out, scn.name, point) if out is not None else None)
         for point in points]
     log.info("sweep %s: %d points on %s", scn.name, len(points), scheduler)
     if scheduler.startswith("tcp://"):
@@ -92,3 +88,6 @@ def _checked(scn: Scenario, runs: list[SweepRun]) -> list[SweepRun]:
         raise HarnessError(f"sweep {scn.name}: {len(failed)} of {len(runs)} points failed; "
                            f"first {failed[0].point}: {failed[0].error}")
     return runs
+
+
+__all__ = ["SweepRun", "point_label", "run_sweep"]

@@ -6,7 +6,8 @@ ours: inputs ``i_a``, ``omega_m``; output ``i_ref`` (and ``theta_hat_m``, the co
 angle); parameters ``kp`` (A/rad), ``kd`` (A s/rad), ``theta_ref`` (rad), and for the
 failure tests ``fail_time`` (s, >= 0: ``do_step`` returns fmi2Discard with a log
 message from that time on) and ``nan_time`` (s, >= 0: ``i_ref`` is NaN from then on,
-which the plant refuses).
+which the plant refuses), and ``chatty`` (s, >= 0: a warning in its log at every
+step from then on, to see whose messages reach whom).
 """
 from __future__ import annotations
 
@@ -41,7 +42,8 @@ class HarnessTestPD(Fmi2Slave):
         self.theta_ref = 1.0
         self.fail_time = -1.0
         self.nan_time = -1.0
-        for name in ("kp", "kd", "theta_ref", "fail_time", "nan_time"):
+        self.chatty = -1.0
+        for name in ("kp", "kd", "theta_ref", "fail_time", "nan_time", "chatty"):
             self.register_variable(Real(name, causality=Fmi2Causality.parameter,
                                         variability=Fmi2Variability.tunable))
         for name in ("i_a", "omega_m"):
@@ -50,6 +52,8 @@ class HarnessTestPD(Fmi2Slave):
             self.register_variable(Real(name, causality=Fmi2Causality.output))
 
     def do_step(self, current_time, step_size):
+        if self.chatty >= 0 and current_time >= self.chatty - 1e-12:
+            self.log(f"HarnessTestPD: step at t = {current_time!r}", Fmi2Status.warning)
         if self.fail_time >= 0 and current_time >= self.fail_time - 1e-12:
             self.log(f"HarnessTestPD: refusing the step at t = {current_time!r} "
                      f"(fail_time = {self.fail_time!r})", Fmi2Status.error)

@@ -1,15 +1,19 @@
 """The ``flexdrive`` CLI: help, every exit code, a failing run's report and partial trace."""
 from __future__ import annotations
 
+import os
+import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from harness import cli, scenarios
-from harness.recording import CsvTraceWriter, read_trace
+from harness import cli, naming, scenarios
+from harness.recording import CsvTraceWriter, read_trace, read_trace_info
 from harness_testfmu import build_pd_fmu
 
 PD_SCENARIO = """\
@@ -146,15 +150,57 @@ def test_failing_fmu_exits_2_and_keeps_the_trace(capsys: pytest.CaptureFixture, 
     assert code == 2
     assert len(err.strip().splitlines()) == 1, err
     assert f"{role} FMU failed at step {step} (t = {time} s)" in err
-    assert said in err and str(tmp_path / "pd_check.csv") in err
-    part = read_trace(tmp_path / "pd_check.csv")
+    partial = tmp_path / "pd_check.partial.csv"
+    assert said in err and f"partial trace: {partial} ({step + 1} rows)" in err
+    assert not (tmp_path / "pd_check.csv").exists()
+    part, why = read_trace_info(partial)
     assert len(part["time"]) == step + 1 and part["time"][-1] == pytest.approx(float(time), abs=1e-15)
+    assert why.startswith(f"partial trace: stopped at step {step} of 1000 (t = {time} s), last "
+                          f"row t = {time} s: {role} FMU failed")
 
 
 def test_reference_regenerates_identical_bytes(capsys: pytest.CaptureFixture, tmp_path: Path,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
     committed = scenarios.load_scenario("plant_multisine").reference_path().read_bytes()
-    monkeypatch.setattr(scenarios, "REFERENCE_DIR", tmp_path)
+    monkeypatch.setattr(naming, "REFERENCE_DIR", tmp_path)
     code, out, _ = flexdrive(capsys, "reference", "--all", "--no-progress")
     assert code == 0 and "wrote" in out
     assert (tmp_path / "plant_multisine.csv").read_bytes() == committed
+
+
+@pytest.mark.parametrize("sig, said", [(signal.SIGTERM, "stopped by SIGTERM"),
+                                       (signal.SIGINT, "interrupted (SIGINT)")])
+def test_a_run_stopped_by_a_signal_leaves_a_marked_partial_trace(
+        capsys: pytest.CaptureFixture, tmp_path: Path, sig: signal.Signals, said: str) -> None:
+    """Stopped mid-way, a run keeps every row so far under the partial name, with a last
+    line saying where and why it stopped; `compare` on it fails and says so."""
+    env = dict(os.environ, FLEXDRIVE_CACHE=os.environ["FLEXDRIVE_CACHE"])
+    proc = subprocess.Popen([sys.executable, "-m", "harness.cli", "run", "plant_multisine",
+                             "--set", "duration=600", "--out", str(tmp_path), "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    partial = tmp_path / "plant_multisine.partial.csv"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if partial.is_file() and partial.stat().st_size > 400_000:   # > ~1500 rows
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2
+    assert len(err.strip().splitlines()) == 1 and said in err and str(partial) in err, err
+    assert not (tmp_path / "plant_multisine.csv").exists()
+    traces, why = read_trace_info(partial)
+    m = re.fullmatch(r"partial trace: stopped at step (\d+) of 600000 \(t = (\S+) s\), "
+                     r"last row t = (\S+) s: (.*)", why)
+    assert m and said in m.group(4), why
+    k, last = int(m.group(1)), float(m.group(3))
+    assert float(m.group(2)) == k * 1e-3
+    # every row to the last is there (the signal came before or after step k's row)
+    assert k >= 1000 and len(traces["time"]) in (k, k + 1) and traces["time"][-1] == last
+    assert np.array_equal(traces["time"], np.arange(len(traces["time"])) * 1e-3)
+    ref = str(scenarios.load_scenario("plant_multisine").reference_path())
+    code, out, err = flexdrive(capsys, "compare", str(partial), ref, "--scenario", "plant_multisine")
+    assert code == 1
+    assert out.startswith(f"FAIL: {partial} is a partial trace: stopped at step {k} of 600000")
+    assert len(err.strip().splitlines()) == 1 and "is a partial trace" in err and said in err

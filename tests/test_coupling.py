@@ -11,7 +11,7 @@ import pytest
 
 from harness.coupling import CoSimulation, FmuUnit
 from harness.errors import CoSimulationError, FmuLoadError, HarnessError, StartValueError
-from harness.recording import CsvTraceWriter, MemoryTrace, read_trace
+from harness.recording import CsvTraceWriter, MemoryTrace, read_trace_info
 from harness_testfmu import build_pd_fmu
 from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
 
@@ -159,9 +159,12 @@ def test_controller_failure_names_fmu_step_time_message(loop: CoSimulation, tmp_
     # the FMU's message went to Python logging too
     assert any(r.name == "harness.fmu.controller" and "refusing" in r.getMessage()
                for r in caplog.records)
-    # everything before the failing step is kept: rows t_0 .. t_300
-    part = read_trace(csv_path)
+    # everything before the failing step is kept, marked partial: rows t_0 .. t_300
+    assert not csv_path.exists()
+    part, partial = read_trace_info(tmp_path / "fail.partial.csv")
     assert len(part["time"]) == 301 and part["time"][-1] == 0.3
+    assert partial.startswith("partial trace: stopped at step 300 of 1000 (t = 0.3 s), last row "
+                              "t = 0.3 s: controller FMU failed at step 300")
     assert len(mem.rows) == 301
     # the broken instance is replaced on the next run
     tr = run(loop, 0.05)
@@ -182,12 +185,18 @@ def test_nan_command_makes_the_plant_fail_with_its_message(loop: CoSimulation) -
 
 
 def test_messages_are_routed_to_the_right_fmu(loop: CoSimulation) -> None:
-    # PythonFMU 0.7 hands every message to the callback registered last; the master
-    # routes by instance name, so the plant's message is the plant's.
-    with pytest.raises(CoSimulationError):
-        loop.run(1.0, controller_start={"nan_time": 0.01}, progress=False)
-    assert loop.plant.messages and all(m.role == "plant" for m in loop.plant.messages)
-    assert all("HarnessTestPD" in m.text for m in loop.controller.messages) or not loop.controller.messages
+    # PythonFMU 0.7 hands every message to the callback registered last; the unit
+    # routes by instance name, so each FMU's messages are its own. Both FMUs talk here:
+    # the controller at every step, the plant when it refuses the NaN command.
+    with pytest.raises(CoSimulationError) as info:
+        loop.run(1.0, controller_start={"nan_time": 0.01, "chatty": 0.0}, progress=False)
+    assert info.value.role == "plant" and info.value.step == 11
+    ctrl, plant = list(loop.controller.messages), list(loop.plant.messages)
+    # the controller logged its steps 0 .. 10 (the plant, stepped first, failed in step 11)
+    assert [m.text for m in ctrl] == [f"HarnessTestPD: step at t = {k * H!r}" for k in range(11)]
+    assert all(m.role == "controller" for m in ctrl)
+    assert plant and all(m.role == "plant" and "HarnessTestPD" not in m.text for m in plant)
+    assert any("invalid input i_ref = nan" in m.text for m in plant)
 
 
 def test_extraction_is_cached_by_content(fmu_cache: Path) -> None:
@@ -204,7 +213,10 @@ def test_failed_initialisation_is_reported_and_recovered(plant_only: CoSimulatio
     err = info.value
     assert err.step is None and err.role == "plant" and "during initialisation" in str(err)
     assert "invalid parameter k = -1.0" in err.fmu_message and "\n" not in str(err)
-    assert csv_path.read_text() == '"time","plant.theta_m"\n'   # header only, no stale rows
+    assert not csv_path.exists()      # header only, no stale rows, marked partial
+    lines = (tmp_path / "init.partial.csv").read_text().split("\n")
+    assert lines[0] == '"time","plant.theta_m"' and lines[2] == ""
+    assert lines[1].startswith("# partial trace: stopped during initialisation")
     assert len(run(plant_only, 0.1, record=["plant.theta_m"])["time"]) == 101
 
 

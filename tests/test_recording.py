@@ -9,8 +9,11 @@ import numpy as np
 import pytest
 
 from harness.errors import RecordingError
-from harness.recording import CsvTraceWriter, MemoryTrace, format_value, read_trace
-from harness.scenarios import load_scenario, run_scenario
+from harness.naming import partial_path
+from harness.recording import (CsvTraceWriter, MemoryTrace, Stop, format_value, read_trace,
+                               read_trace_info)
+from harness.runner import run_scenario
+from harness.scenarios import load_scenario
 
 
 @pytest.fixture(scope="module")
@@ -58,17 +61,48 @@ def test_flushed_rows_survive_a_writer_that_never_closes(tmp_path: Path) -> None
     w.begin(["time", "x"])
     for k in range(25):
         w.write([k * 1e-3, float(k)])
-    # no close: what a killed process leaves (the last 5 rows are still buffered)
-    back = read_trace(path)
-    assert len(back["time"]) >= 20 and np.array_equal(back["x"], np.arange(len(back["x"])))
+    # no close: what a killed process leaves (the last 5 rows are still buffered), under
+    # the partial name, and no file under the final one
+    assert not path.exists() and w.partial == tmp_path / "crash.partial.csv"
+    back, partial = read_trace_info(w.partial)
+    assert len(back["time"]) == 20 and np.array_equal(back["x"], np.arange(20))
+    assert "partial trace: no end marker" in partial
     w.close()
-    assert len(read_trace(path)["time"]) == 25
+    assert not w.partial.exists()
+    back, partial = read_trace_info(path)
+    assert len(back["time"]) == 25 and partial == ""
+
+
+def test_a_stopped_trace_is_marked_and_keeps_its_rows(tmp_path: Path) -> None:
+    path = tmp_path / "stopped.csv"
+    path.write_text('"time","x"\n0.0,9.0\n')        # an older complete trace: removed
+    w = CsvTraceWriter(path, flush_every=1000)
+    w.begin(["time", "x"])
+    for k in range(7):
+        w.write([k * 1e-3, float(k)])
+    assert not path.exists()
+    w.close(Stop(6, 0.006, 100, "controller FMU failed:\n  it said so"))
+    assert not path.exists() and w.partial == partial_path(path)
+    lines = w.partial.read_text().split("\n")
+    assert lines[-2] == ("# partial trace: stopped at step 6 of 100 (t = 0.006 s), last row "
+                         "t = 0.006 s: controller FMU failed: it said so") and lines[-1] == ""
+    back, partial = read_trace_info(w.partial)
+    assert np.array_equal(back["x"], np.arange(7.0))
+    assert partial == ("partial trace: stopped at step 6 of 100 (t = 0.006 s), last row "
+                       "t = 0.006 s: controller FMU failed: it said so")
+    assert np.array_equal(read_trace(w.partial)["x"], back["x"])   # readable as a trace
+    w2 = CsvTraceWriter(tmp_path / "init.csv")
+    w2.begin(["time", "x"])
+    w2.close(Stop(None, None, 100, "plant FMU failed during initialisation"))
+    assert read_trace_info(w2.partial)[1].startswith(
+        "partial trace: stopped during initialisation, before step 0, no rows: plant FMU failed")
 
 
 def test_a_cut_last_line_is_dropped_other_damage_raises(tmp_path: Path) -> None:
     p = tmp_path / "cut.csv"
     p.write_text('"time","x"\n0.0,1.0\n0.001,2.0\n0.002,3')
-    assert np.array_equal(read_trace(p)["x"], [1.0, 2.0])
+    back, partial = read_trace_info(p)
+    assert np.array_equal(back["x"], [1.0, 2.0]) and "the last line (4) is cut off" in partial
     p.write_text('"time","x"\n0.0,1.0\n0.001\n0.002,3.0\n')
     with pytest.raises(RecordingError, match="line 3"):
         read_trace(p)

@@ -13,19 +13,18 @@ import numpy as np
 import pytest
 
 from harness.report import evaluate
-from harness.scenarios import check_reference, list_scenarios
-from harness.sweep import point_label
+from harness.runner import check_reference
+from harness.scenarios import list_scenarios
 
 SCENARIOS = {s.name: s for s in list_scenarios()}
 
 
 def _reference(scn, point) -> Path:
-    path = scn.reference_path()
-    return path if not point else path.with_name(f"{path.stem}_{point_label(point)}.csv")
+    return scn.reference_path(point)
 
 
 def _run_all(scn_point):
-    from harness.scenarios import run_scenario
+    from harness.runner import run_scenario
 
     scn, point = scn_point
     return run_scenario(scn.with_overrides(point), None, progress=False).traces
@@ -91,7 +90,7 @@ def test_closed_loop_csv_is_byte_identical_on_rerun(tmp_path: Path) -> None:
     """Two runs of a closed-loop scenario with the same seed write the same bytes."""
     from dataclasses import replace
 
-    from harness.scenarios import run_scenario
+    from harness.runner import run_scenario
 
     base = SCENARIOS["setpoint_load3"]
     base = replace(base, record=base.record + ("plant.i_a",))  # the noisy measurement too
@@ -152,14 +151,144 @@ def test_cli_report_exits_1_when_a_target_fails(tmp_path: Path, capsys) -> None:
     assert "targets failed in strict" in capsys.readouterr().err
 
 
-def test_failing_sweep_point_exits_2_with_one_line(capsys) -> None:
-    """A sweep whose points fail (the plant refuses k = -1) names the point and the FMU's
-    reason on one stderr line and exits 2 (a run error, not a failed comparison)."""
+def test_failing_sweep_point_exits_2_with_one_line(capsys, tmp_path: Path) -> None:
+    """A sweep whose points fail (the controller refuses a step other than its
+    sample_time, which only it knows) names the point and the FMU's reason on one
+    stderr line and exits 2 (a run error, not a failed comparison)."""
     from harness.cli import main
 
-    rc = main(["run", "table2_identification", "--set", "plant.k=-1", "--set", "duration=0.01",
-               "--out", "/tmp/flexdrive_failing_sweep"])
+    rc = main(["run", "table2_identification", "--set", "controller.sample_time=0.002",
+               "--set", "duration=0.01", "--out", str(tmp_path), "--workers", "1"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2
     assert len(err) == 1
-    assert "{'seed': 1}" in err[0] and "invalid parameter k = -1.0" in err[0]
+    assert "{'seed': 1}" in err[0] and "sample_time" in err[0] and "controller FMU failed" in err[0]
+    assert f"partial trace: {tmp_path / 'table2_identification_seed1.partial.csv'}" in err[0]
+
+
+# ----------------------------------------------- scenario files checked before running
+BAD_TEMPLATE = """\
+name = "bad"
+description = "a plant-only scenario with one thing wrong"
+duration = 0.01
+closed_loop = false
+record = ["plant.theta[3]", "plant.i_a"]
+{top}
+[plant]
+encoder_cpr = 8000
+{plant}
+[inputs.i_ref]
+sines = [[0.03, 1.0, 0.0]]
+
+[tolerances]
+{tol}
+[sweep]
+{sweep}
+[targets.peak]
+metric = "{metric}"
+min = 0.0
+"""
+
+#: (what is wrong, template fields, the key named, the reason given)
+BAD_FILES = [
+    ("unknown key", {"top": "colsed_loop = true"}, "colsed_loop", "unknown key"),
+    ("wrong type", {"top": 'record_every = "ten"'}, "record_every", "must be an integer"),
+    ("unknown parameter", {"plant": "kk = 0.1"}, "plant.kk", "no such variable (near names: k"),
+    ("an output", {"plant": "theta_m = 0.1"}, "plant.theta_m", "is of causality 'output', which takes no start value"),
+    ("Real given a boolean", {"plant": "current_noise = true"}, "plant.current_noise",
+     "is a Real parameter"),
+    ("Integer given 2.5", {"plant": "seed = 2.5"}, "plant.seed", "2.5 is not a whole number"),
+    ("out of range", {"plant": "k = -0.1"}, "plant.k", "-0.1 is out of range: must be > 0"),
+    ("sweep out of range", {"sweep": '"plant.current_noise" = [1e-3, -1e-3]'},
+     "sweep plant.current_noise", "-0.001 is out of range: must be >= 0"),
+    ("tolerance not recorded", {"tol": '"plant.theta[1]" = { abs = 1.0 }'},
+     "tolerances.'plant.theta[1]'", "the scenario does not record this signal"),
+    ("unknown metric", {"metric": "peak_rad[3]"}, "targets.peak.metric",
+     "'peak_rad[3]' is not a metric of kind 'plant'"),
+    ("unknown kind", {"top": 'kind = "setpiont"'}, "kind", "'setpiont' is not one of"),
+    ("unknown profile", {"tol": 'profile = "closed"'}, "tolerances.profile",
+     "'closed' is not a profile"),
+]
+
+
+@pytest.fixture
+def no_fmu_may_load(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
+    """Loading or extracting any FMU fails the test; returns the (unused) cache folder."""
+    from harness import fmu, fmu_files
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("an FMU was loaded before the scenario was checked")
+
+    monkeypatch.setattr(fmu.FmuUnit, "__init__", refuse)
+    monkeypatch.setattr(fmu_files, "extract_cached", refuse)
+    monkeypatch.setattr(fmu, "extract_cached", refuse)
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("FLEXDRIVE_CACHE", str(cache))
+    return cache
+
+
+@pytest.mark.parametrize("what, fields, key, reason", BAD_FILES, ids=[c[0] for c in BAD_FILES])
+def test_a_bad_scenario_is_refused_before_any_fmu_loads(what, fields, key, reason, tmp_path: Path,
+                                                        capsys, no_fmu_may_load: Path) -> None:
+    from harness.cli import main
+
+    values = {"top": "", "plant": "", "tol": "", "sweep": "", "metric": "peak_abs_rad[3]"}
+    path = tmp_path / "bad.toml"
+    path.write_text(BAD_TEMPLATE.format(**{**values, **fields}))
+    rc = main(["run", str(path), "--out", str(tmp_path / "out"), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1, err
+    assert f"{path}: {key}: " in err[0] and reason in err[0], err[0]
+    assert not no_fmu_may_load.exists() and not (tmp_path / "out").exists()
+
+
+def test_the_template_itself_is_accepted(tmp_path: Path) -> None:
+    """The refusals above come from the one thing wrong: the file without it runs."""
+    from harness.runner import run_scenario
+    from harness.scenarios import load_scenario
+
+    path = tmp_path / "bad.toml"
+    path.write_text(BAD_TEMPLATE.format(top="", plant="", tol="", sweep="",
+                                        metric="peak_abs_rad[3]"))
+    run = run_scenario(load_scenario(path), None, progress=False, cache_dir=tmp_path / "c")
+    assert len(run.traces["time"]) == 11
+
+
+def test_a_bad_set_value_is_refused_before_any_fmu_loads(capsys, no_fmu_may_load: Path) -> None:
+    from harness.cli import main
+
+    for argv, key, reason in (
+            (["--set", "plant.k=-1"], "plant.k", "-1 is out of range: must be > 0"),
+            (["--set", "plant.encoder_cpr=0.5"], "plant.encoder_cpr", "is not a whole number"),
+            (["--set", "controller.kp=1"], "controller", "this scenario has no controller FMU")):
+        rc = main(["run", "plant_multisine", "--no-progress", *argv])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and f": {key}: " in err[0] and reason in err[0], err
+    assert not no_fmu_may_load.exists()
+
+
+def test_profiles_are_inherited_and_overridden(tmp_path: Path) -> None:
+    """A scenario's own entries override its profile's; unset fields come from the
+    effective default; the packaged closed-loop scenarios hold the profile's tubes."""
+    import tomllib
+
+    from harness import naming
+    from harness.scenarios import load_scenario
+
+    profile = tomllib.loads(naming.PROFILES.read_text())["closed_loop"]
+    scn = SCENARIOS["setpoint_load3"]
+    assert scn.default_tolerance.abs == profile["default"]["abs"]
+    assert scn.tolerances["controller.i_ref"].abs == profile["controller.i_ref"]["abs"]
+    assert scn.tolerances["controller.i_ref"].time == profile["default"]["time"]
+    text = scn.source.read_text().replace('name = "setpoint_load3"', 'name = "own"').replace(
+        'profile = "closed_loop"', 'profile = "closed_loop"\ndefault = { time = 5e-3 }\n'
+        '"controller.i_ref" = { abs = 0.2 }')
+    (tmp_path / "own.toml").write_text(text)
+    own = load_scenario(tmp_path / "own.toml")
+    assert own.tolerances["controller.i_ref"].abs == 0.2
+    assert own.tolerances["controller.i_ref"].time == 5e-3
+    assert own.default_tolerance.abs == profile["default"]["abs"]    # the profile's, kept
+    assert own.tolerances["plant.theta_m"].time == 5e-3               # the new default's
+    assert own.own_tolerances == ("controller.i_ref",)
+    closed = [s for s in SCENARIOS.values() if s.closed_loop]
+    assert len(closed) >= 11 and all(s.tolerances == scn.tolerances for s in closed)

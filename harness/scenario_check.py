@@ -1,0 +1,167 @@
+"""A scenario checked against the FMUs before anything runs.
+
+:func:`check_scenario` reads the FMUs' model descriptions from their zip files (nothing
+is extracted or loaded) and refuses, naming the file, the key and the reason:
+
+- a start value (``[plant]``, ``[controller]``, ``--set``, a sweep's column) for a
+  variable the FMU does not have or cannot take (outputs, constants);
+- a value of the wrong type (a non-integral or boolean value for an Integer, a number
+  for a Boolean, a boolean for a Real);
+- a value out of the parameter's range: the model description's ``min``/``max`` where
+  it gives them, else :data:`RANGES`;
+- a recorded signal, or an input, the FMU does not have;
+- a tolerance the file itself gives for a signal the scenario does not record (a
+  profile's entries may cover signals it does not record).
+
+:data:`RANGES` declares the ranges of the contract's parameters (``INTERFACE.md``);
+a parameter it does not list (a new one) is checked for name and type only. ``J[]``
+stands for every ``J[i]``; ``"n"`` as an upper bound is the number of loads (the
+``J[i]`` parameters of that FMU).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Mapping
+
+from harness.errors import ScenarioError
+from harness.fmu_files import model_description, near_names, settable_names
+from harness.naming import CONTROLLER_FMU, PLANT_FMU
+
+if TYPE_CHECKING:
+    from harness.scenarios import Scenario
+
+
+@dataclass(frozen=True)
+class Range:
+    """``lo <= value <= hi`` (``lo < value`` when ``lo_open``); None: unbounded;
+    ``hi = "n"``: the number of loads."""
+
+    lo: float | None = None
+    hi: float | str | None = None
+    lo_open: bool = False
+
+    def violation(self, value: float, n_loads: int) -> str:
+        """Why ``value`` is out of range ("" if it is not)."""
+        hi = n_loads if self.hi == "n" else self.hi
+        if self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo):
+            return f"must be {'>' if self.lo_open else '>='} {self.lo:g}" + (
+                f" and <= {hi:g}" if hi is not None else "")
+        if hi is not None and value > hi:
+            return f"must be <= {hi:g}" + (f" and >= {self.lo:g}" if self.lo is not None else "")
+        return ""
+
+
+POSITIVE = Range(0.0, lo_open=True)
+NON_NEGATIVE = Range(0.0)
+
+#: Ranges of the contract's parameters per FMU role (INTERFACE.md, the FMUs' readmes).
+RANGES: dict[str, dict[str, Range]] = {
+    "plant": {
+        "J_m": POSITIVE, "J[]": POSITIVE, "k": POSITIVE, "B": NON_NEGATIVE, "k_t": POSITIVE,
+        "tau_coulomb": NON_NEGATIVE, "b_visc": NON_NEGATIVE, "current_bandwidth": NON_NEGATIVE,
+        "current_noise": NON_NEGATIVE, "encoder_cpr": NON_NEGATIVE, "seed": NON_NEGATIVE,
+    },
+    "controller": {
+        "mode": Range(0, 2), "controlled_mass": Range(1, "n"), "control_law": Range(0, 1),
+        "observer": Range(0, 1), "trajectory": Range(0, 2), "excitation": Range(0, 1),
+        "J_m_nom": POSITIVE, "k_t_nom": POSITIVE, "J[]": POSITIVE, "g_dist": POSITIVE,
+        "g_lpf": POSITIVE, "f_init": POSITIVE, "i_max": POSITIVE, "sample_time": POSITIVE,
+        "k_hat_start": NON_NEGATIVE, "B_hat_start": NON_NEGATIVE,
+        "tau_coulomb_start": NON_NEGATIVE, "b_visc_start": NON_NEGATIVE,
+        "kp": NON_NEGATIVE, "ki": NON_NEGATIVE, "kd": NON_NEGATIVE,
+        "trajectory_time": NON_NEGATIVE, "trajectory_freq": NON_NEGATIVE,
+        "forcing_amplitude": NON_NEGATIVE, "encoder_cpr": NON_NEGATIVE, "seed": NON_NEGATIVE,
+    },
+}
+
+
+def _range(role: str, v: Any, n_loads: int) -> Range | None:
+    lo, hi = getattr(v, "min", None), getattr(v, "max", None)
+    if lo is not None or hi is not None:
+        return Range(float(lo) if lo is not None else None, float(hi) if hi is not None else None)
+    table = RANGES.get(role, {})
+    return table.get(v.name) or (table.get("J[]") if v.name.startswith("J[") else None)
+
+
+def _type_violation(v: Any, value: Any) -> str:
+    if v.type in ("Integer", "Enumeration"):
+        if isinstance(value, bool) or not float(value).is_integer():
+            return f"is an Integer parameter: {value!r} is not a whole number"
+    elif v.type == "Boolean":
+        if not isinstance(value, bool):
+            return f"is a Boolean parameter: give true or false, not {value!r}"
+    elif isinstance(value, bool):
+        return f"is a Real parameter: give a number, not {value!r}"
+    return ""
+
+
+def check_value(role: str, md: Any, name: str, value: Any, key: str, where: str) -> None:
+    """One start value against the model description ``md`` of the ``role`` FMU."""
+    settable = settable_names(md)
+    v = next((x for x in md.modelVariables if x.name == name), None)
+    if v is None or name not in settable:
+        what = ("no such variable" if v is None
+                else f"{name} is of causality {v.causality!r}, which takes no start value")
+        raise ScenarioError(f"{where}: {key}: {role} FMU {md.modelName!r}: {what} "
+                            f"({near_names(name, settable, 'settable name')})")
+    reason = _type_violation(v, value)
+    if not reason:
+        n_loads = sum(1 for x in md.modelVariables if x.name.startswith("J[")
+                      and x.causality == "parameter")
+        rng = _range(role, v, n_loads)
+        reason = rng.violation(float(value), n_loads) if rng is not None else ""
+        if reason:
+            reason = f"{value!r} is out of range: {reason}"
+    if reason:
+        raise ScenarioError(f"{where}: {key}: {reason}")
+
+
+def descriptions(scn: "Scenario", plant: str | Path | None = None,
+                 controller: str | Path | None = None) -> dict[str, Any]:
+    """The model descriptions of the scenario's FMUs (role -> description)."""
+    out = {"plant": model_description(plant or PLANT_FMU)}
+    if scn.closed_loop:
+        out["controller"] = model_description(controller or CONTROLLER_FMU)
+    return out
+
+
+def check_scenario(scn: "Scenario", mds: Mapping[str, Any]) -> None:
+    """Check ``scn`` (and every point of its sweep) against the model descriptions
+    ``mds`` (role -> description); raises :class:`ScenarioError`."""
+    where = scn.where()
+    for point in scn.sweep_points():
+        s = scn.with_overrides(point)
+        for role, values in (("plant", s.plant), ("controller", s.controller)):
+            if values and role not in mds:
+                raise ScenarioError(f"{where}: {role}: this scenario has no {role} FMU")
+            for name, value in values.items():
+                key = f"sweep {role}.{name}" if f"{role}.{name}" in point else f"{role}.{name}"
+                check_value(role, mds[role], name, value, key, where)
+    recorded = _check_signals(scn, mds)
+    for name in scn.own_tolerances:
+        if name not in recorded:
+            raise ScenarioError(f"{where}: tolerances.{name!r}: the scenario does not record "
+                                f"this signal ({near_names(name, sorted(recorded), 'signal')})")
+
+
+def _check_signals(scn: "Scenario", mds: Mapping[str, Any]) -> set[str]:
+    """The recorded signals, checked to exist; the inputs checked to be plant inputs."""
+    where = scn.where()
+    plant_inputs = [v.name for v in mds["plant"].modelVariables if v.causality == "input"]
+    for name in scn.inputs:
+        if name not in plant_inputs:
+            raise ScenarioError(f"{where}: inputs.{name}: the plant has no such input "
+                                f"({near_names(name, plant_inputs, 'input')})")
+    if scn.record is None:
+        return {f"{role}.{v.name}" for role, md in mds.items() for v in md.modelVariables
+                if v.causality == "output"}
+    for name in scn.record:
+        role, _, var = name.partition(".")
+        if role not in mds:
+            raise ScenarioError(f"{where}: record: {name!r}: this scenario has no {role} FMU")
+        names = [v.name for v in mds[role].modelVariables]
+        if var not in names:
+            raise ScenarioError(f"{where}: record: {name!r}: the {role} FMU has no such "
+                                f"variable ({near_names(var, names, 'variable')})")
+    return set(scn.record)

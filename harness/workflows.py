@@ -1,0 +1,189 @@
+"""What the CLI's commands do, as functions with typed arguments (the CLI parses, calls
+these, prints what they return and turns it into an exit code)."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from harness.comparison import ComparisonResult, compare_files
+from harness.errors import HarnessError
+from harness.naming import figure_path, point_label, report_path, trace_path
+from harness.scenarios import DEFAULT_TOLERANCE, Scenario, list_scenarios, load_scenario, parse_set
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PointRun:
+    """One run of a scenario (a sweep point, or ``{}``): its trace file, its traces and
+    the master's result (None for a sweep's points, which run in worker processes)."""
+
+    point: dict[str, Any]
+    path: Path
+    traces: dict[str, np.ndarray]
+    result: Any = None
+
+
+@dataclass(frozen=True)
+class FmuChoice:
+    """Which FMUs run, and how: ``plant``/``controller`` files (None: ``dist/``'s),
+    a progress bar, Dask ``workers`` for a sweep (None: one per core; 1: in this
+    process)."""
+
+    plant: str | None = None
+    controller: str | None = None
+    progress: bool = True
+    workers: int | None = None
+
+
+def run_points(scn: Scenario, out_dir: Path, fmus: FmuChoice = FmuChoice(),
+               as_reference: bool = False) -> list[PointRun]:
+    """Run a scenario, or every point of its sweep (on Dask), writing each trace to
+    :func:`harness.naming.trace_path` in ``out_dir`` (or, ``as_reference``, to the
+    scenario's reference files)."""
+    from harness.runner import run_scenario
+    from harness.sweep import run_sweep
+
+    if not scn.sweep:
+        out = scn.reference_path() if as_reference else trace_path(out_dir, scn.name)
+        run = run_scenario(scn, out, plant=fmus.plant, controller=fmus.controller,
+                           progress=fmus.progress)
+        return [PointRun({}, out, run.traces, run.result)]
+    if fmus.plant or fmus.controller:
+        raise HarnessError("a sweep runs dist/'s FMUs (--plant/--controller apply to single runs)")
+    target = scn.reference_path().parent if as_reference else out_dir
+    runs = run_sweep(scn, target, scheduler="sync" if fmus.workers == 1 else "processes",
+                     workers=fmus.workers)
+    out = []
+    for r in runs:
+        path = scn.reference_path(r.point) if as_reference else r.csv_path
+        if as_reference and r.csv_path != path:
+            r.csv_path.replace(path)
+        out.append(PointRun(r.point, path, r.traces))
+    log.info("sweep %s: %s", scn.name, ", ".join(point_label(r.point) for r in runs))
+    return out
+
+
+def run_and_check(scn: Scenario, out_dir: Path, fmus: FmuChoice, check: bool
+                  ) -> list[tuple[PointRun, ComparisonResult | None, Path]]:
+    """:func:`run_points`, and each point's comparison with its reference if ``check``."""
+    from harness.runner import check_reference
+
+    out = []
+    for run in run_points(scn, out_dir, fmus):
+        ref = scn.reference_path(run.point)
+        out.append((run, check_reference(scn, run.traces, ref) if check else None, ref))
+    return out
+
+
+def compare(run_csv: str | Path, reference_csv: str | Path, scenario: str | None = None,
+            overrides: Mapping[str, float] | None = None) -> ComparisonResult:
+    """A trace file against a reference file, with a scenario's tolerances (or the
+    defaults), the default tube's ``abs``/``rel``/``time`` replaced by ``overrides``."""
+    tols, default = {}, DEFAULT_TOLERANCE
+    if scenario:
+        scn = load_scenario(scenario)
+        tols, default = scn.tolerances, scn.default_tolerance
+    if overrides:
+        default = replace(default, **dict(overrides))
+    return compare_files(run_csv, reference_csv, tols, default)
+
+
+@dataclass
+class ReportOutcome:
+    """The reports, the Markdown file and the figures written."""
+
+    reports: list[Any]
+    markdown: Path
+    figures: dict[str, Path] = field(default_factory=dict)
+
+    @property
+    def failed(self) -> list[str]:
+        return [r.scenario.name for r in self.reports if not r.passed]
+
+
+def _traces_from_csv(scn: Scenario, out_dir: Path) -> list[tuple[dict, dict]]:
+    from harness.recording import read_trace_info
+
+    runs = []
+    for point in scn.sweep_points():
+        path = trace_path(out_dir, scn.name, point)
+        if not path.is_file():
+            raise HarnessError(f"{path} does not exist: run without --from-csv")
+        traces, partial = read_trace_info(path)
+        if partial:
+            raise HarnessError(f"{path} is a {partial}: run without --from-csv")
+        runs.append((point, traces))
+    return runs
+
+
+def report(names: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice(),
+           from_csv: bool = False, plots: bool = True) -> ReportOutcome:
+    """Run (or read, ``from_csv``) each scenario (default: every closed-loop one),
+    evaluate its metrics and targets, write ``report.md`` and one PNG per scenario."""
+    from harness.report import evaluate, to_markdown
+
+    scns = ([load_scenario(n) for n in names] if names
+            else [s for s in list_scenarios() if s.closed_loop])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    reports, figures = [], {}
+    for scn in scns:
+        runs = (_traces_from_csv(scn, out_dir) if from_csv
+                else [(r.point, r.traces) for r in run_points(scn, out_dir, fmus)])
+        reports.append(evaluate(scn, runs))
+        if plots:
+            from harness.plots import plot_scenario
+
+            figures[scn.name] = plot_scenario(scn, runs, figure_path(out_dir, scn.name))
+    md = report_path(out_dir)
+    md.write_text(to_markdown(reports, figures), encoding="utf-8")
+    return ReportOutcome(reports, md, figures)
+
+
+@dataclass
+class Identification:
+    """What the two off-line experiments identified (``values``: the controller's final
+    outputs by name), beside the plant's truth."""
+
+    scenario: Scenario
+    values: dict[str, float]
+    trace: Path
+
+    def lines(self) -> list[str]:
+        """The identification for a person, and the ``--set`` flags of a mode-2 run."""
+        from harness.kinds.base import plant_parameter
+
+        v, true = self.values, (lambda name: plant_parameter(self.scenario, name))
+        k = true("k")
+        return [
+            f"k_hat  = {v['k_hat']:.6g} +- {v['k_hat_ci']:.2g} N.m/rad   (plant: {k:.6g}, "
+            f"error {100 * (v['k_hat'] - k) / k:+.3f} %)",
+            f"B_hat  = {v['B_hat']:.3g} +- {v['B_hat_ci']:.2g} N.m.s/rad   (plant: "
+            f"{true('B'):.3g}; barely identifiable, NOTES.md)",
+            f"k_t    = {v['k_t_hat']:.6g} N.m/A      (plant: {true('k_t'):.6g})",
+            f"tau_c  = {v['tau_coulomb_hat']:.3g} N.m        (plant: {true('tau_coulomb'):.3g})",
+            f"b_visc = {v['b_visc_hat']:.3g} N.m.s/rad  (plant: {true('b_visc'):.3g})",
+            f"paper's Eq. 15, gamma-corrected: k = {v['k_hat_paper']:.6g} N.m/rad",
+            f"trace: {self.trace}",
+            "mode 2 with these: --set controller.mode=2 "
+            f"--set controller.k_hat_start={v['k_hat']!r} "
+            f"--set controller.B_hat_start={max(v['B_hat'], 0.0)!r} "
+            f"--set controller.k_t_nom={v['k_t_hat']!r} "
+            f"--set controller.tau_coulomb_start={max(v['tau_coulomb_hat'], 0.0)!r} "
+            f"--set controller.b_visc_start={max(v['b_visc_hat'], 0.0)!r}"]
+
+
+def identify(sets: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice()) -> Identification:
+    """Run the controller's mode 1 (``table2_identification`` without its sweep) on the
+    plant ``sets`` give (``--set`` items)."""
+    scn = load_scenario("table2_identification")
+    scn = replace(scn, name="identify", sweep={}).with_overrides(parse_set(sets))
+    (run,) = run_points(scn, out_dir, fmus)
+    tr = run.traces
+    values = {k.removeprefix("controller."): float(tr[k][-1]) for k in tr
+              if k.startswith("controller.")}
+    return Identification(scn, values, run.path)
