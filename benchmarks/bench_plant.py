@@ -1,35 +1,48 @@
-"""Cost per step of the plant: plain model, plant FMU through FMPy (ideal and realistic
-sensors), next to a pass-through PythonFMU FMU (one input copied to one output), which
-is the floor every PythonFMU FMU pays per step in FMPy.
+"""Cost per step of the plant, before and after, in one run: the plain model and the
+plant FMU through FMPy, each of the working tree and of a baseline revision (taken from
+git: the model file and the committed dist/FlexibleDrive.fmu), next to a pass-through
+PythonFMU FMU (one input copied to one output), the floor every PythonFMU FMU pays per
+step in FMPy.
 
-Run: ``python benchmarks/bench_plant.py [--steps N] [--repeat R]``.  Prints us/step
-(best of R runs) and the ratio to the pass-through FMU.
+Run: ``python benchmarks/bench_plant.py [--steps N] [--repeat R] [--baseline REV]``.
+Prints us/step (best of R runs, instantiation included) and the ratio to the
+pass-through FMU.  Each FMU runs in its own subprocess: PythonFMU FMUs share the host's
+``sys.modules``, so a baseline FMU in this process would run the working tree's modules.
 """
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import json
+import subprocess
 import sys
 import tempfile
 import textwrap
 import time
 from pathlib import Path
-from typing import Callable
-
-# the installed PythonFMU first (an FMU's own bundled copy would shadow it, NOTES.md)
-import pythonfmu.builder  # noqa: F401
-import fmpy
-import numpy as np
-from fmpy import read_model_description
-from fmpy.fmi2 import FMU2Slave
+from types import ModuleType
+from typing import Any, Callable
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel  # noqa: E402
 
 H = 1e-3
+#: the model before the load friction and the deterministic per-step path
+DEFAULT_BASELINE = "71d3024"
 REALISTIC = dict(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4,
                  current_bandwidth=2000.0, seed=1)
+LOAD_FRICTION = dict(tau_coulomb_load=(1e-4, 1e-4, 2e-4), b_visc_load=(1e-6, 1e-6, 1e-6),
+                     tau_load=(0.0, 0.0, 1e-4))
+#: cases: name -> (plain-model parameters, FMU parameters by FMI name, excitation)
+CASES: dict[str, tuple[dict[str, Any], dict[str, Any], str]] = {
+    "ideal": ({}, {}, "multisine"),
+    "realistic, reversing": (REALISTIC, REALISTIC, "multisine"),
+    "realistic, one way": (REALISTIC, REALISTIC, "one_way"),
+    "realistic, held by friction": (REALISTIC, REALISTIC, "held"),
+    "realistic + load friction": (
+        {**REALISTIC, **LOAD_FRICTION},
+        {**REALISTIC, **{f"{k}[{i + 1}]": v for k, vals in LOAD_FRICTION.items()
+                         for i, v in enumerate(vals)}}, "multisine"),
+}
 
 PASS_THROUGH = textwrap.dedent('''\
     from pythonfmu import Fmi2Causality, Fmi2Slave, Real
@@ -51,10 +64,19 @@ PASS_THROUGH = textwrap.dedent('''\
     ''')
 
 
-def excitation(N: int) -> tuple[np.ndarray, np.ndarray]:
-    """Multi-sine current (the motor reverses, friction sticks at times)."""
-    t = np.arange(N) * H
-    return 0.2 * np.sin(6.0 * t) + 0.05 * np.sin(17.0 * t) + 0.03 * np.sin(95.0 * t), 0 * t
+def excitation(kind: str, N: int) -> list[float]:
+    """Current command (A): ``multisine`` reverses the motor (friction events),
+    ``one_way`` drives it steadily forward, ``held`` stays below the motor's friction."""
+    import math
+
+    if kind == "multisine":
+        return [0.2 * math.sin(6.0 * k * H) + 0.05 * math.sin(17.0 * k * H)
+                + 0.03 * math.sin(95.0 * k * H) for k in range(N)]
+    if kind == "one_way":
+        return [0.05 + 0.01 * math.sin(3.0 * k * H) for k in range(N)]
+    if kind == "held":
+        return [0.5 * REALISTIC["tau_coulomb"] / 0.0406 * math.sin(2.0 * k * H) for k in range(N)]
+    raise ValueError(kind)
 
 
 def best_of(repeat: int, run: Callable[[], None]) -> float:
@@ -66,81 +88,149 @@ def best_of(repeat: int, run: Callable[[], None]) -> float:
     return min(times)
 
 
-def fmu_runner(unzipdir: str, name: str, params: dict, inputs: list[str],
-               outputs: list[str], N: int) -> Callable[[], None]:
-    """A closure that instantiates, initialises and steps the FMU N times, reading
-    ``outputs`` after every step (what a master does)."""
-    md = read_model_description(unzipdir)
-    var = {v.name: v for v in md.modelVariables}
-    u, d = excitation(N)
+def git_show(rev: str, path: str) -> bytes:
+    return subprocess.run(["git", "show", f"{rev}:{path}"], cwd=ROOT, check=True,
+                          capture_output=True).stdout
+
+
+def baseline_model(rev: str) -> ModuleType:
+    """The plain model file of revision ``rev``, imported under its own module name."""
+    with tempfile.NamedTemporaryFile("wb", suffix=".py", delete=False) as f:
+        f.write(git_show(rev, "plant_models/flexible_drive_model.py"))
+    spec = importlib.util.spec_from_file_location("baseline_flexible_drive_model", f.name)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def plain_runner(mod: ModuleType, params: dict[str, Any], kind: str, N: int
+                 ) -> Callable[[], None] | None:
+    try:
+        p = mod.DriveParameters(**params)
+    except TypeError:  # a parameter the revision does not have
+        return None
+    u = excitation(kind, N)
 
     def run() -> None:
-        s = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir,
-                      modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
-        s.instantiate()
-        s.setupExperiment(startTime=0.0)
-        s.enterInitializationMode()
-        for k, v in params.items():
-            (s.setInteger if var[k].type == "Integer" else s.setReal)([var[k].valueReference], [v])
-        s.exitInitializationMode()
-        vr_in = [var[n].valueReference for n in inputs]
-        vr_out = [var[n].valueReference for n in outputs]
+        m = mod.FlexibleDriveModel(p)
         for k in range(N):
-            s.setReal(vr_in, [float(u[k]), float(d[k])][:len(vr_in)])
-            s.doStep(k * H, H)
-            s.getReal(vr_out)
-        s.terminate()
-        s.freeInstance()
-
+            m.step(u[k], 0.0, H)
     return run
+
+
+def fmu_time(fmu: Path, params: dict[str, Any], kind: str, N: int, repeat: int,
+             outputs: list[str]) -> float | None:
+    """us/step of ``fmu`` in a fresh interpreter (this script with ``--fmu``)."""
+    res = subprocess.run([sys.executable, __file__, "--fmu", str(fmu), "--params",
+                          json.dumps(params), "--kind", kind, "--steps", str(N),
+                          "--repeat", str(repeat), "--outputs", json.dumps(outputs)],
+                         capture_output=True, text=True, cwd=tempfile.gettempdir())
+    if res.returncode != 0:
+        return None  # e.g. a parameter the baseline FMU does not have
+    return float(res.stdout.split()[-1])
+
+
+def run_fmu(fmu: str, params: dict[str, Any], kind: str, N: int, repeat: int,
+            outputs: list[str]) -> float:
+    """Instantiate, initialise and step ``fmu`` N times, reading ``outputs`` after every
+    step (what a master does); best of ``repeat``, seconds per step."""
+    import fmpy
+    from fmpy import read_model_description
+    from fmpy.fmi2 import FMU2Slave
+
+    with tempfile.TemporaryDirectory(prefix="bench_plant_") as tmp:
+        unzipdir = fmpy.extract(fmu, unzipdir=tmp)
+        md = read_model_description(unzipdir)
+        var = {v.name: v for v in md.modelVariables}
+        for name in params:
+            if name not in var:
+                raise SystemExit(f"{fmu} has no variable {name}")
+        u = excitation(kind, N)
+        inputs = [n for n in ("i_ref", "u") if n in var][:1]
+
+        def run() -> None:
+            s = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir,
+                          modelIdentifier=md.coSimulation.modelIdentifier, instanceName="b")
+            s.instantiate()
+            s.setupExperiment(startTime=0.0)
+            s.enterInitializationMode()
+            for k, v in params.items():
+                (s.setInteger if var[k].type == "Integer" else s.setReal)(
+                    [var[k].valueReference], [v])
+            s.exitInitializationMode()
+            vr_in = [var[n].valueReference for n in inputs]
+            vr_out = [var[n].valueReference for n in outputs]
+            for k in range(N):
+                s.setReal(vr_in, [u[k]])
+                s.doStep(k * H, H)
+                s.getReal(vr_out)
+            s.terminate()
+            s.freeInstance()
+
+        return best_of(repeat, run) / N
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=5000)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--baseline", default=DEFAULT_BASELINE,
+                    help=f"git revision to compare with (default {DEFAULT_BASELINE})")
+    ap.add_argument("--fmu", help=argparse.SUPPRESS)  # worker mode: time one FMU
+    ap.add_argument("--params", default="{}", help=argparse.SUPPRESS)
+    ap.add_argument("--kind", default="multisine", help=argparse.SUPPRESS)
+    ap.add_argument("--outputs", default="[]", help=argparse.SUPPRESS)
     args = ap.parse_args()
     N = args.steps
+    if args.fmu:
+        print(run_fmu(args.fmu, json.loads(args.params), args.kind, N, args.repeat,
+                      json.loads(args.outputs)))
+        return
 
+    # (not in worker mode: a baseline FMU must import its own bundled modules)
+    sys.path.insert(0, str(ROOT))
+    from plant_models import flexible_drive_model as current
+
+    base = baseline_model(args.baseline)
+    plant_out = ["i_a", "omega_m", "theta_m", "omega_m_true", "theta[1]", "theta[2]",
+                 "theta[3]", "omega[1]", "omega[2]", "omega[3]", "tau_ref"]
+    rows: list[tuple[str, float | None, float | None]] = []
     with tempfile.TemporaryDirectory(prefix="bench_plant_") as tmp:
         tmp = Path(tmp)
         script = tmp / "BenchPassThrough.py"
         script.write_text(PASS_THROUGH)
+        import pythonfmu.builder  # noqa: F401  (the installed PythonFMU, NOTES.md)
         from pythonfmu.builder import FmuBuilder
 
         saved = list(sys.path)
         pt_fmu = FmuBuilder.build_FMU(script, dest=tmp / "out")
         sys.path[:] = saved
-        pt_dir = fmpy.extract(str(pt_fmu), unzipdir=str(tmp / "pt"))
-        plant_dir = fmpy.extract(str(ROOT / "dist" / "FlexibleDrive.fmu"), unzipdir=str(tmp / "plant"))
+        base_fmu = tmp / "FlexibleDrive_baseline.fmu"
+        base_fmu.write_bytes(git_show(args.baseline, "dist/FlexibleDrive.fmu"))
+        floor = fmu_time(pt_fmu, {}, "multisine", N, args.repeat, ["y"])
+        rows.append(("pass-through FMU (fmpy)", None, floor))
+        for name, (params, fmu_params, kind) in CASES.items():
+            b, c = (plain_runner(mod, params, kind, N) for mod in (base, current))
+            rows.append((f"plain model, {name}", b and best_of(args.repeat, b) / N,
+                         best_of(args.repeat, c) / N))
+        for name, (params, fmu_params, kind) in CASES.items():
+            rows.append((f"plant FMU (fmpy), {name}",
+                         fmu_time(base_fmu, fmu_params, kind, N, args.repeat, plant_out),
+                         fmu_time(ROOT / "dist" / "FlexibleDrive.fmu", fmu_params, kind, N,
+                                  args.repeat, plant_out)))
 
-        plant_out = ["i_a", "omega_m", "theta_m", "omega_m_true", "theta[1]", "theta[2]",
-                     "theta[3]", "tau_ref"]
-        rows: list[tuple[str, float]] = []
-        u, d = excitation(N)
+    print(f"{N} steps of h = {H * 1e3:g} ms, best of {args.repeat} (instantiation included); "
+          f"before = {args.baseline}, after = the working tree and dist/")
+    print(f"{'case':44s} {'before':>8s} {'after':>8s} {'x floor':>8s} {'speed-up':>9s}")
 
-        def plain(p: DriveParameters) -> Callable[[], None]:
-            def run() -> None:
-                m = FlexibleDriveModel(p)
-                for k in range(N):
-                    m.step(float(u[k]), float(d[k]), H)
-            return run
+    def us(t: float | None) -> str:
+        return f"{t * 1e6:8.1f}" if t else "     n/a"
 
-        rows.append(("plain model, ideal", best_of(args.repeat, plain(DriveParameters()))))
-        rows.append(("plain model, realistic",
-                     best_of(args.repeat, plain(DriveParameters(**REALISTIC)))))
-        rows.append(("pass-through FMU (fmpy)", best_of(args.repeat, fmu_runner(
-            str(pt_dir), "pt", {}, ["u"], ["y"], N))))
-        rows.append(("plant FMU (fmpy), ideal", best_of(args.repeat, fmu_runner(
-            str(plant_dir), "ideal", {}, ["i_ref", "tau_ext"], plant_out, N))))
-        rows.append(("plant FMU (fmpy), realistic", best_of(args.repeat, fmu_runner(
-            str(plant_dir), "real", REALISTIC, ["i_ref", "tau_ext"], plant_out, N))))
-
-    base = dict(rows)["pass-through FMU (fmpy)"]
-    print(f"{N} steps of h = {H * 1e3:g} ms, best of {args.repeat} (instantiation included)")
-    print(f"{'case':32s} {'us/step':>9s} {'x pass-through':>15s}")
-    for name, t in rows:
-        print(f"{name:32s} {t / N * 1e6:9.1f} {t / base:15.2f}")
+    for name, before, after in rows:
+        ratio = f"{after / floor:8.2f}" if after and floor else "     n/a"
+        gain = f"{before / after:8.2f}x" if before and after else "      n/a"
+        print(f"{name:44s} {us(before)} {us(after)} {ratio} {gain}")
 
 
 if __name__ == "__main__":

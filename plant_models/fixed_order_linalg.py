@@ -34,16 +34,45 @@ def norm1(A: np.ndarray) -> float:
     return max(math.fsum(abs(float(v)) for v in col) for col in A.T)
 
 
+def balance(A: np.ndarray) -> np.ndarray:
+    """Powers of two ``d`` such that ``A[i, j] d[j] / d[i]`` has comparable row and
+    column norms (the idea of LAPACK's ``gebal``, without permutations).  Scaling by
+    powers of two is exact; the choice uses exact operations only (``frexp``)."""
+    B = np.abs(np.asarray(A, dtype=float))
+    n = B.shape[0]
+    np.fill_diagonal(B, 0.0)
+    d = np.ones(n)
+    for _ in range(20):  # sweeps; converges in a few
+        changed = False
+        for i in range(n):
+            c = math.fsum(B[:, i].tolist())
+            r = math.fsum(B[i, :].tolist())
+            if c == 0.0 or r == 0.0:
+                continue
+            e = math.frexp(r / c)[1] // 2  # f = 2^e brings c f and r / f together
+            f = math.ldexp(1.0, e)
+            if e != 0 and c * f + r / f < 0.95 * (c + r):
+                B[:, i] *= f
+                B[i, :] /= f
+                d[i] *= f
+                changed = True
+        if not changed:
+            break
+    return d
+
+
 def expm_fixed(A: np.ndarray) -> np.ndarray:
     """Matrix exponential by scaling and squaring of a degree-18 Taylor polynomial.
 
-    ``A`` is scaled by ``2^-s`` (exact) so that its 1-norm is at most 1, the
-    polynomial is evaluated by Horner's rule and squared ``s`` times, all with
-    :func:`matmul_fixed`.  No LAPACK solve (a Padé approximant would need one).
-    Rows of ``A`` that are exactly zero give rows of the identity exactly.
+    ``A`` is balanced (:func:`balance`) and scaled by ``2^-s`` (exact) so that its
+    1-norm is at most 1, the polynomial is evaluated by Horner's rule and squared ``s``
+    times, all with :func:`matmul_fixed`.  No LAPACK solve (a Padé approximant would
+    need one).  Rows of ``A`` that are exactly zero give rows of the identity exactly.
     """
     A = np.asarray(A, dtype=float)
     n = A.shape[0]
+    d = balance(A)
+    A = A * d[None, :] / d[:, None]
     nrm = norm1(A)
     s = 0
     if nrm > _THETA:
@@ -55,7 +84,7 @@ def expm_fixed(A: np.ndarray) -> np.ndarray:
         E = eye + matmul_fixed(X, E) / float(j)
     for _ in range(s):
         E = matmul_fixed(E, E)
-    return E
+    return E * d[:, None] / d[None, :]
 
 
 def zoh_fixed(A: np.ndarray, G: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:

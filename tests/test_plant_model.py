@@ -680,8 +680,8 @@ def test_fixed_order_expm_matches_scipy() -> None:
     """The BLAS-free discretisation against scipy's Pade-13 (LAPACK) on the plant's own
     augmented matrices, slip and stick, at a sub-step, a step and 50 ms; and the bare
     exponential on a random matrix of norm 30.  Against a 40-digit mpmath.expm (not a
-    test dependency) the BLAS-free one was off by 6e-16 of the largest entry at 1 ms
-    and 2.5e-14 at 50 ms, scipy's by 1.5e-16 and 9e-15."""
+    test dependency) the BLAS-free one was off by 2.3e-16 of the largest entry at 1 ms
+    and 1.9e-15 at 50 ms, scipy's by 1.5e-16 and 9e-15."""
     from scipy.linalg import expm
 
     from plant_models.fixed_order_linalg import expm_fixed, matmul_fixed
@@ -698,7 +698,7 @@ def test_fixed_order_expm_matches_scipy() -> None:
             if mask >> j & 1:
                 A[[j, p.n + 1 + j], :] = 0.0
                 G[[j, p.n + 1 + j], :] = 0.0
-        for h, tol in ((2e-5, 2e-15), (1e-3, 2e-15), (0.05, 1e-13)):
+        for h, tol in ((2e-5, 2e-15), (1e-3, 2e-15), (0.05, 4e-14)):
             Phi, Gam = model.discretisation(h, mask)
             aug = np.zeros((nx + nu, nx + nu))
             aug[:nx, :nx], aug[:nx, nx:] = A * h, G * h
