@@ -157,3 +157,129 @@ def test_external_torque_needs_the_input(tmp_path: Path) -> None:
     with pytest.raises(PlotError, match="no tau_ext input"):
         plot_scenario(scn, [({}, _trace(4))], tmp_path / "x.png")
 
+
+
+# ----------------------------------------------------- what the figures show (their data)
+def _draw(kind: str):
+    from harness.plots import draw_scenario
+
+    extra, build, _ = CASES[kind]
+    scn = _scenario(kind, **extra)
+    runs = build(scn)
+    return scn, runs, draw_scenario(scn, runs)
+
+
+def _lines(ax) -> dict[str, object]:
+    """The axis's lines by legend label."""
+    return {ln.get_label(): ln for ln in ax.get_lines()}
+
+
+def _same(line, x, y) -> None:
+    assert np.array_equal(np.asarray(line.get_xdata(), float), np.asarray(x, float))
+    assert np.allclose(np.asarray(line.get_ydata(), float), np.asarray(y, float), rtol=0, atol=1e-12)
+
+
+def _span(ax) -> tuple[float, float]:
+    """The y extent of the axis's one horizontal band (axhspan)."""
+    (patch,) = list(ax.patches)
+    if hasattr(patch, "get_height"):         # a Rectangle (matplotlib >= 3.9)
+        return float(patch.get_y()), float(patch.get_y() + patch.get_height())
+    ys = np.asarray(patch.get_xy())[:, 1]    # a Polygon (older matplotlib)
+    return float(np.min(ys)), float(np.max(ys))
+
+
+def test_setpoint_figure_shows_the_loads_reference_and_band() -> None:
+    _, runs, fig = _draw("setpoint")
+    tr = runs[0][1]
+    ctl = tr["controller.phase"] == 4
+    t = tr["time"][ctl] - tr["time"][ctl][0]
+    a, b, c = fig.axes[:3]
+    la = _lines(a)
+    for i in range(1, N + 1):               # (a) every load's true angle, in degrees
+        _same(la[f"load {i} (true)"], t, np.degrees(tr[f"plant.theta[{i}]"][ctl]))
+    _same(la["reference"], t, np.degrees(tr["controller.theta_ref_traj"][ctl]))
+    _same(la["load 2 estimate (fed back)"], t, np.degrees(tr["controller.theta_hat[2]"][ctl]))
+    # (b) the controlled load's true error to the set-point, inside the +-0.05 deg band
+    err = np.degrees(tr["plant.theta[2]"][ctl] - math.pi / 2)
+    line = _lines(b)["load 2 (true)"]
+    k0 = int(np.flatnonzero(np.abs(err) < 1.0)[0])
+    _same(line, t[k0:], err[k0:])
+    assert _span(b) == pytest.approx((-0.05, 0.05))
+    lo, hi = b.get_ylim()
+    tail = np.max(np.abs(err[k0:][(len(err) - k0) // 2:]))
+    assert lo == pytest.approx(-1.5 * max(0.05, tail)) and hi == pytest.approx(1.6 * 1.5 * max(0.05, tail))
+    assert set(_lines(c)) >= {"load 1 (true)", "load 3 (true)"} and "load 2 (true)" not in _lines(c)
+
+
+def test_tracking_figure_shows_the_error_and_its_limits() -> None:
+    _, runs, fig = _draw("tracking")
+    tr = runs[0][1]
+    ctl = tr["controller.phase"] == 4
+    t = tr["time"][ctl] - tr["time"][ctl][0]
+    a, b = fig.axes[:2]
+    _same(_lines(a)["reference"], t, np.degrees(tr["controller.theta_ref_traj"][ctl]))
+    e = np.degrees(tr["plant.theta[3]"][ctl] - tr["controller.theta_ref_traj"][ctl])
+    _same(_lines(b)["true - reference"], t, e)
+    lim = 1.5 * max(0.05, np.max(np.abs(e)))
+    assert b.get_ylim() == pytest.approx((-lim, lim))
+    assert f"RMS {np.sqrt(np.mean(np.radians(e) ** 2)) * 180 / math.pi:.3g} deg" in b.get_title()
+
+
+def test_identification_figure_shows_each_run_and_the_paper() -> None:
+    _, runs, fig = _draw("identification")
+    ax_k, ax_b = fig.axes[:2]
+    k = [tr["controller.k_hat"][-1] for _, tr in runs]
+    ci = [tr["controller.k_hat_ci"][-1] for _, tr in runs]
+    (bars,) = ax_k.containers                      # the errorbar: points and their CI
+    _same(bars.lines[0], [1, 2, 3], k)
+    segs = bars.lines[2][0].get_segments()
+    assert [s[1, 1] - s[0, 1] for s in segs] == pytest.approx([2 * c for c in ci])
+    paper = [ln for ln in ax_k.get_lines() if ln.get_label().startswith("paper Table 2")][0]
+    _same(paper, [1, 2, 3, 4, 5], [0.1579, 0.1533, 0.1645, 0.1511, 0.1562])
+    true = _lines(ax_k)["plant's true k"]
+    assert set(np.asarray(true.get_ydata(), float)) == {0.1627}
+
+
+def test_rigid_motion_figure_has_a_row_per_frequency_with_the_loads() -> None:
+    _, runs, fig = _draw("rigid_motion")
+    assert len(fig.axes) == 2 * len(runs)
+    for row, (point, tr) in enumerate(runs):
+        a = fig.axes[2 * row]
+        m = tr["controller.phase"] == 2
+        for i in range(1, N + 1):
+            _same(_lines(a)[f"load {i} (true)"], tr["time"][m], np.degrees(tr[f"plant.theta[{i}]"][m]))
+        assert f"f_init = {point['controller.f_init']:g} rad/s" in a.get_title()
+
+
+def test_flexible_estimation_figure_shows_each_observers_error() -> None:
+    _, runs, fig = _draw("flexible_estimation")
+    tr = runs[0][1]
+    m = tr["controller.phase"] == 5
+    t = tr["time"]
+    w0 = t[m][0] + 1.0
+    w = (t >= w0 - 1e-12) & (t <= w0 + 4.0 + 1e-12) & m
+    for i in range(1, N + 1):
+        lines = _lines(fig.axes[i])
+        for obs, label in (("kalman", "Kalman observer"), ("recursive", "recursive observer (Eq. 20)")):
+            e = tr[f"plant.theta[{i}]"] - tr[f"controller.theta_hat_{obs}[{i}]"]
+            _same(lines[f"{label}: truth - estimate"], t[w], np.degrees(e[w]))
+
+
+def test_external_torque_figure_shows_the_true_step() -> None:
+    _, runs, fig = _draw("external_torque")
+    tr = runs[0][1]
+    ctl = tr["controller.phase"] == 4
+    t = tr["time"][ctl]
+    a = fig.axes[0]
+    _same(_lines(a)["true tau_ext"], t, np.where(t >= 4.5 - 1e-9, 2.0, 0.0))   # mN m
+    _same(_lines(a)["tau_ext_hat (estimate)"], t, 1e3 * tr["controller.tau_ext_hat"][ctl])
+
+
+def test_plant_figure_shows_each_load_against_the_motor_and_the_inputs() -> None:
+    _, runs, fig = _draw("plant")
+    tr = runs[0][1]
+    t = tr["time"]
+    d = _lines(fig.axes[1])
+    for i in range(1, N + 1):
+        _same(d[f"load {i} - motor"], t, np.degrees(tr[f"plant.theta[{i}]"] - tr["plant.theta_m"]))
+    _same(_lines(fig.axes[2])["i_ref (input)"], t, 0.03 * np.sin(t))
