@@ -3,7 +3,7 @@ mode, model-based feed-forward and friction compensation (Sec. 3.2, Eq. 21-22, F
 
 Why (NOTES.md "Control"): the loads are non-collocated and their modes have
 zeta ~ 5e-4, so a PID on ``theta_hat_i`` alone rings.  The command is a discrete state
-feedback on the observer's predicted state ``z = [x_{k+1}, xi, u_fb_prev]`` (``xi`` the
+feedback on the observer's predicted state ``z = [x_{k+1}, xi, v_prev]`` (``xi`` the
 integral of the controlled load's error), designed by :func:`design`:
 
 * **gains given** (any of ``kp``, ``ki``, ``kd`` non-zero): the PID part is exactly
@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
+from scipy.linalg import eigh, solve_discrete_are
 
 from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError
@@ -91,34 +91,63 @@ class ControlOptions:
     feedforward: bool = True
 
 
-def design(dm: DiscreteModel, j: int, K_pid: np.ndarray, Q: np.ndarray,
-           r_du: float) -> tuple[np.ndarray, np.ndarray]:
-    """Total feedback ``K`` (``u_fb = -K z``) for ``z = [x, xi, u_fb_prev]`` and the
-    closed loop's eigenvalues.  ``K_pid`` is a fixed part already closed; the LQR adds
-    ``K_v`` minimising ``sum z'Qz + u^2 + r_du (u - u_prev)^2`` with ``u = -(K_pid + K_v) z``."""
+def _augmented(dm: DiscreteModel, j: int) -> tuple[np.ndarray, np.ndarray]:
+    """``z+ = Pa z + Ga u`` for ``z = [x, xi, v_prev]``: the chain, the integral of load
+    ``j``'s error (``xi+ = xi + h e``) and the previous damping command (``v_prev+ = v``;
+    ``Ga``'s last entry is 1, as ``u = v`` in the LQR's own design)."""
     nc = dm.nc
-    nz = nc + 2
-    Pa = np.eye(nz)
+    Pa = np.eye(nc + 2)
     Pa[:nc, :nc] = dm.chain_phi
-    Pa[nc, j] = dm.h  # xi+ = xi + h (theta_j - ref)
-    Pa[nc + 1, nc + 1] = 0.0  # u_prev+ = u
-    Ga = np.zeros((nz, 1))
+    Pa[nc, j] = dm.h
+    Pa[nc + 1, nc + 1] = 0.0
+    Ga = np.zeros((nc + 2, 1))
     Ga[:nc, 0] = dm.chain_gam
     Ga[nc + 1, 0] = 1.0
-    A_cl = Pa - Ga @ K_pid[None, :]
-    # stage cost in [z; v]: Q + c_u c_u' + r_du c_du c_du', u = v - K_pid z
-    c_u = np.append(-K_pid, 1.0)
-    last = np.zeros(nz + 1)
-    last[nc + 1] = 1.0
-    c_du = c_u - last
-    W = np.zeros((nz + 1, nz + 1))
-    W[:nz, :nz] = Q
-    W += np.outer(c_u, c_u) + r_du * np.outer(c_du, c_du)
-    Qz, R, N = W[:nz, :nz], W[nz:, nz:], W[:nz, nz:]
-    P = solve_discrete_are(A_cl, Ga, Qz, R, s=N)
-    K_v = np.linalg.solve(R + Ga.T @ P @ Ga, Ga.T @ P @ A_cl + N.T).ravel()
-    K = K_pid + K_v
-    return K, np.linalg.eigvals(Pa - Ga @ K[None, :])
+    return Pa, Ga
+
+
+def lqr_rate(A: np.ndarray, G: np.ndarray, Q: np.ndarray, r_u: float, r_du: float) -> np.ndarray:
+    """Discrete LQR gain (``u = -K z``) minimising ``sum z'Qz + r_u u^2 + r_du (u - z[-1])^2``,
+    the last state being the previous command: the input-rate penalty rolls the
+    compensator off against the count noise."""
+    n = A.shape[0]
+    Qz = Q.copy()
+    Qz[n - 1, n - 1] += r_du
+    R = np.array([[r_u + r_du]])
+    N = np.zeros((n, 1))
+    N[n - 1, 0] = -r_du
+    P = solve_discrete_are(A, G, Qz, R, s=N)
+    return np.linalg.solve(R + G.T @ P @ G, G.T @ P @ A + N.T).ravel()
+
+
+def modal_damping(dm: DiscreteModel, w_energy: float, r_v: float, r_dv: float) -> np.ndarray:
+    """Damping feedback (``v = -K_v z``, ``z = [x, xi, v_prev]``) that sees only the
+    flexible modes: an LQR on the chain's flexible modal coordinates (``eta = Phi' M q``,
+    ``Phi`` M-orthonormal, the rigid mode dropped) weighing their energy.  With uniform
+    joint damping the modes decouple (``D`` is proportional to ``K``), so the rigid mode
+    and ``xi`` are the PID's alone: ``K_v`` has no gain on them."""
+    mod = dm.model
+    M, _, K = chain_matrices(mod.J_m, mod.J, mod.k, mod.B)
+    w2, Phi = eigh(K, M)
+    Pf = Phi[:, 1:]  # flexible mode shapes (the rigid mode, w = 0, first)
+    m, nf, nc = dm.m, Pf.shape[1], dm.nc
+    T = np.zeros((2 * nf, nc))
+    T[:nf, :m] = T[nf:, m:] = Pf.T @ M
+    Tinv = np.zeros((nc, 2 * nf))
+    Tinv[:m, :nf] = Tinv[m:, nf:] = Pf
+    A = np.zeros((2 * nf + 1, 2 * nf + 1))
+    A[:2 * nf, :2 * nf] = T @ dm.chain_phi @ Tinv
+    G = np.zeros((2 * nf + 1, 1))
+    G[:2 * nf, 0] = T @ dm.chain_gam
+    G[2 * nf, 0] = 1.0
+    Q = np.zeros_like(A)  # modal energy: spring w^2 eta^2, kinetic eta'^2
+    Q[:nf, :nf] = w_energy * np.diag(w2[1:])
+    Q[nf:2 * nf, nf:2 * nf] = w_energy * np.eye(nf)
+    Kf = lqr_rate(A, G, Q, r_v, r_dv)
+    K_v = np.zeros(nc + 2)
+    K_v[:nc] = Kf[:2 * nf] @ T
+    K_v[nc + 1] = Kf[2 * nf]
+    return K_v
 
 
 class DampedPid:
@@ -142,7 +171,7 @@ class DampedPid:
         self.j = cfg.control.controlled_mass  # index in [theta_m, theta_1..]
         self.ff = ChainFeedForward(mod)
         self.r = self.opt.smoothness if self.opt.smoothness is not None else 2 * mod.n + 2
-        K, self.closed_loop_eigs = self._design(dm)
+        self.K_pid, K, self.closed_loop_eigs = self._design(dm)
         nc = 2 * self.m
         self.K, self.Ki, self.Ku = K[:nc].copy(), float(K[nc]), float(K[nc + 1])
         c = cfg.control
@@ -154,26 +183,44 @@ class DampedPid:
         self.traj = make_reference(cfg, mod, start, self.r)
         self.xi = 0.0
         self.holding = False
-        self.u_hold = self.u_last = self.u_fb_last = 0.0
+        self.u_hold = self.u_last = self.v_last = 0.0
+        self.pid_given = c.gains_given
         self.tau_fric = 0.0
         self.theta_ref_now = float(self.traj.derivatives(start.t_first, 0)[0])
 
-    def _design(self, dm: DiscreteModel) -> tuple[np.ndarray, np.ndarray]:
+    def _design(self, dm: DiscreteModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(K_pid, K, closed-loop eigenvalues)`` (module docstring); refuses gains whose
+        closed loop is unstable even with the damping."""
         mod, w, c = self.model, self.opt.weights, self.cfg.control
         m, nc, j = self.m, 2 * self.m, self.j
-        M, _, Kmat = chain_matrices(mod.J_m, mod.J, mod.k, mod.B)
-        Q = np.zeros((nc + 2, nc + 2))
-        Q[:m, :m] = w.w_energy * Kmat
+        Pa, Ga = _augmented(dm, j)
         K_pid = np.zeros(nc + 2)
         if c.gains_given:
-            mass = np.diag(M)
-            Q[m:nc, m:nc] = w.w_energy * (M - np.outer(mass, mass) / mass.sum())
             K_pid[j], K_pid[m + j], K_pid[nc] = c.kp, c.kd, c.ki
+            K = K_pid + modal_damping(dm, w.w_energy, 1.0, w.r_du)
         else:
+            M, _, Kmat = chain_matrices(mod.J_m, mod.J, mod.k, mod.B)
+            Q = np.zeros((nc + 2, nc + 2))
+            Q[:m, :m] = w.w_energy * Kmat
             Q[m:nc, m:nc] = w.w_energy * M
             Q[j, j] += w.w_pos
             Q[nc, nc] = w.w_int
-        return design(dm, j, K_pid, Q, w.r_du)
+            K = lqr_rate(Pa, Ga, Q, 1.0, w.r_du)
+        # the closed loop: v_prev+ = v, the chain driven by u = -K z
+        Gc = Ga.copy()
+        Gc[nc + 1, 0] = 0.0
+        A_cl = Pa - Gc @ K[None, :]
+        A_cl[nc + 1, :] = -(K - K_pid)
+        if K[nc] == 0.0:  # ki = 0: xi feeds nothing, its eigenvalue 1 is not the loop's
+            keep = [i for i in range(nc + 2) if i != nc]
+            A_cl = A_cl[np.ix_(keep, keep)]
+        eigs = np.linalg.eigvals(A_cl)
+        rho = float(np.max(np.abs(eigs)))
+        if c.gains_given and rho >= 1.0:
+            raise ParameterError("kp", c.kp, f"with kp = {c.kp:g}, ki = {c.ki:g}, kd = {c.kd:g} "
+                                 f"the closed loop is unstable even with the modes damped "
+                                 f"(largest |eigenvalue| {rho:.6f} per step)")
+        return K_pid, K, eigs
 
     # ------------------------------------------------------------------ per step
     def reference(self, t: float) -> tuple[np.ndarray, float]:
@@ -189,6 +236,7 @@ class DampedPid:
     def step(self, t: float, est: ChainEstimates, s: Sample) -> float:
         """Command (A) for ``[t + h, t + 2h]`` from the estimates at ``t`` (s)."""
         h, mod, m = self.h, self.model, self.m
+        nc = 2 * m
         t1 = t + h
         x_ref0, _ = self.reference(t)
         x_ref1, _ = self.reference(t1)
@@ -210,14 +258,16 @@ class DampedPid:
             self.holding = False
         dx = est.x_next - x_ref1
         xi_new = self.xi + h * e
-        u_fb = -float(self.K @ dx) - self.Ki * xi_new - self.Ku * self.u_fb_last
+        u_fb = -float(self.K @ dx) - self.Ki * xi_new - self.Ku * self.v_last
         u = (tau_ff + self.tau_fric - est.d_motor - est.tau_ext) / mod.k_t + u_fb
         i_max = self.cfg.drive.i_max
         u_sat = min(max(u, -i_max), i_max)
         # Anti-windup: integrate only when not saturated (or when it unwinds).
         if u == u_sat or (u > i_max and e < 0) or (u < -i_max and e > 0):
             self.xi = xi_new
-        self.u_fb_last = u_fb + (u_sat - u)
+        # the LQR's part v (without the fixed PID) as the command's limit left it
+        pid = -float(self.K_pid[:nc] @ dx) - float(self.K_pid[nc]) * xi_new if self.pid_given else 0.0
+        self.v_last = u_fb - pid + (u_sat - u)
         self.u_last = u_sat
         return u_sat
 
@@ -229,11 +279,11 @@ class DampedPid:
     # ------------------------------------------------------------------ state
     def get_state(self) -> dict[str, Any]:
         return {"traj": self.traj.to_dict(), "xi": self.xi, "holding": self.holding,
-                "u_hold": self.u_hold, "u_last": self.u_last, "u_fb_last": self.u_fb_last,
+                "u_hold": self.u_hold, "u_last": self.u_last, "v_last": self.v_last,
                 "tau_fric": self.tau_fric, "theta_ref_now": self.theta_ref_now}
 
     def set_state(self, st: dict[str, Any]) -> None:
         self.traj = trajectory_from_dict(st["traj"])
-        for name in ("xi", "u_hold", "u_last", "u_fb_last", "tau_fric", "theta_ref_now"):
+        for name in ("xi", "u_hold", "u_last", "v_last", "tau_fric", "theta_ref_now"):
             setattr(self, name, float(st[name]))
         self.holding = bool(st["holding"])

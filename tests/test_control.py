@@ -19,7 +19,7 @@ import pytest
 
 from flexdrive_common.errors import ParameterError
 from sensorless.config import ControllerConfig
-from sensorless.damped_pid import DampedPid
+from sensorless.damped_pid import ControlOptions, DampedPid
 from sensorless.feedforward import ChainFeedForward
 from sensorless.kalman import KalmanChainObserver, KalmanTuning
 from sensorless.laws import ControlStart
@@ -311,3 +311,70 @@ def test_state_restore_with_custom_trajectory_is_bit_exact(trajectory: int) -> N
     plant.set_state(saved[1])
     second, _ = run(1000, saved[2])
     assert first == second
+
+
+# ------------------------------------------------------------------ gains (law 0)
+RIGID_J = 2.09e-5 + sum(DriveParameters().J)  # motor plus loads, kg m^2
+#: A rigid-body PID by pole placement, J s^3 + k_t (kd s^2 + kp s + ki) = J (s + 3)^3:
+#: the base the test varies one gain of at a time.
+WB = 3.0
+BASE_GAINS = dict(kp=3 * RIGID_J * WB ** 2 / 0.0406, ki=RIGID_J * WB ** 3 / 0.0406,
+                  kd=3 * RIGID_J * WB / 0.0406)
+
+
+def step_response(gains: dict, ref: float = 0.05, T: float = 6.0, tau_ext: float = 0.0
+                  ) -> tuple[float, float, float]:
+    """Law 0 with the given PID gains on load 3, a step of ``ref`` (rad) without
+    feed-forward (the PID alone moves the rigid body), ideal sensors and an exact model,
+    a constant torque ``tau_ext`` (N m) on the last load.  Returns (10-90 % rise time s,
+    overshoot as a share of the step, final error rad) of the TRUE angle."""
+    p = DriveParameters()
+    model = IdentifiedModel(J_m=p.J_m, J=p.J, k=p.k, B=p.B, k_t=p.k_t)
+    cfg = config(mode=2, controlled_mass=3, theta_ref=ref, encoder_cpr=0, **gains)
+    tuning = KalmanTuning(encoder_cpr=0)
+    dm = DiscreteModel(model, H, tuning.t_leak)
+    obs, meas = KalmanChainObserver(dm, tuning), Measurement(100.0, H)
+    law = DampedPid(cfg, dm, ControlStart(0.0, 0.0, 0.0, 0.0), ControlOptions(feedforward=False))
+    law.traj = SmoothMove(0.0, ref, 0.0, 0.0, law.r)
+    plant = FlexibleDriveModel(p)
+    y, u_prev, fr, th = plant.outputs, 0.0, 0.0, []
+    for _ in range(int(round(T / H))):
+        s = meas.step(y.i_a, y.omega_m)
+        u = law.step(s.t, obs.step(s, u_prev, fr), s)
+        fr = law.known_torque()
+        y = plant.step(u_prev, tau_ext, H)
+        u_prev = u
+        th.append(y.theta[2])
+    th = np.array(th)
+    rise = (np.argmax(th >= 0.9 * ref) - np.argmax(th >= 0.1 * ref)) * H
+    return float(rise), float((th.max() - ref) / ref), float(th[-1] - ref)
+
+
+def test_kp_ki_kd_do_what_their_names_say() -> None:
+    """kp, ki, kd (A/rad, A/(rad s), A s/rad) are the PID's gains on the controlled
+    load's estimated error, and the damping is designed around them: a larger kp rises
+    faster, a larger kd overshoots less (a smaller one more), ki removes the static error
+    that a load torque leaves without it."""
+    rise, over, final = step_response(BASE_GAINS)
+    assert abs(final) < 1e-3 * 0.05
+    assert step_response({**BASE_GAINS, "kp": 2 * BASE_GAINS["kp"]})[0] < 0.8 * rise
+    assert step_response({**BASE_GAINS, "kd": 1.5 * BASE_GAINS["kd"]})[1] < over
+    assert step_response({**BASE_GAINS, "kd": 0.7 * BASE_GAINS["kd"]})[1] > over
+    with_i = step_response(BASE_GAINS, tau_ext=1e-3)[2]
+    without_i = step_response({**BASE_GAINS, "ki": 0.0}, tau_ext=1e-3)[2]
+    assert abs(without_i) > 10 * abs(with_i), (with_i, without_i)
+
+
+def test_gains_in_use_are_reported_and_unstable_gains_refused() -> None:
+    """kp_used, ki_used, kd_used are the given gains; all three 0 gives the product's
+    tuning (non-zero gains reported); gains no damping can stabilise are a fault at the
+    start of control, not a runaway."""
+    ctrl = SensorlessController(config(mode=2, **BASE_GAINS))
+    out = ctrl.step(0.0, 0.0)
+    assert (out.kp_used, out.ki_used, out.kd_used) == tuple(BASE_GAINS[g] for g in ("kp", "ki", "kd"))
+    own = SensorlessController(config(mode=2)).step(0.0, 0.0)
+    assert own.kp_used > 0 and own.ki_used > 0 and own.kd_used > 0
+    bad = SensorlessController(config(mode=2, **{**BASE_GAINS, "kd": 4 * BASE_GAINS["kd"]}))
+    out = bad.step(0.0, 0.0)
+    assert out.fault and out.phase == 9 and out.i_ref == 0.0
+    assert any("control design" in m and "unstable" in m for m in bad.messages), bad.messages

@@ -523,3 +523,38 @@ def test_other_n_builds_validates_and_runs(make_slave, extract_fmu, tmp_path: Pa
     np.testing.assert_array_equal(data["controller.i_ref"][1:], fmu[:, ctrl.i_ref_col])
     np.testing.assert_array_equal(data["controller.theta_hat[2]"][1:],
                                   fmu[:, ctrl.out_names.index("theta_hat[2]")])
+
+
+# ---------------------------------------------------------------- the paper's law (Eq. 22)
+#: A rigid-body bandwidth of 4 rad/s at damping 0.7 for the rig's total inertia (the
+#: paper's step 6: gains chosen for the transient response), integral at a tenth.
+_J_TOTAL = 2.09e-5 + 2 * 5.15299e-4 + 6.192707e-4
+PAPER_GAINS = {"kp": _J_TOTAL * 16.0 / 0.0406, "kd": 2 * 0.7 * 4.0 * _J_TOTAL / 0.0406}
+PAPER_GAINS["ki"] = PAPER_GAINS["kp"] * 0.4
+
+
+def test_control_law_1_is_eq_22_on_the_fmus_own_estimate(make_slave, ctrl_dir: Path) -> None:
+    """With control_law = 1 the FMU's command is Eq. 22 on its own outputs: regressing
+    i_ref on e = theta_ref_traj - theta_hat[1], its integral (rectangle rule, h) and its
+    derivative (difference quotient through g_lpf/(s + g_lpf), exact) returns kp, ki, kd
+    within 3 %, over the samples before the command first saturates."""
+    params = {"mode": 2, "control_law": 1, "controlled_mass": 1, "observer": 1, **PAPER_GAINS}
+    ctrl = Controller(make_slave, ctrl_dir, name="eq22", params=params).init()
+    rows = fmu_loop(ctrl, 4000, DriveParameters(**REALISTIC))
+    col = ctrl.out_names.index
+    u = rows[:, col("i_ref")]
+    e = rows[:, col("theta_ref_traj")] - rows[:, col("theta_hat[1]")]
+    a = math.exp(-100.0 * H)  # g_lpf = 100 rad/s
+    d = np.zeros_like(e)
+    for k in range(1, len(e)):
+        d[k] = a * d[k - 1] + (1 - a) * (e[k] - e[k - 1]) / H
+    xi = np.cumsum(e) * H
+    sat = np.flatnonzero(np.abs(u) >= 2.0 - 1e-12)
+    n = sat[0] if len(sat) else len(u)
+    assert n > 1000, f"saturated after {n} samples: not enough to regress"
+    A = np.column_stack([e[:n], xi[:n], d[:n]])
+    got, *_ = np.linalg.lstsq(A, u[:n], rcond=None)
+    for name, value in zip(("kp", "ki", "kd"), got):
+        assert value == pytest.approx(PAPER_GAINS[name], rel=0.03), (name, value, PAPER_GAINS[name])
+    kp_used = ctrl.slave.getReal([ctrl.vars["kp_used"].valueReference])[0]
+    assert kp_used == PAPER_GAINS["kp"]
