@@ -31,6 +31,11 @@ def trace_path(out_dir: str | Path, name: str, point: Mapping[str, Any] | None =
     return Path(out_dir) / f"{point_stem(name, point or {})}.csv"
 
 
+def reference_name(name: str) -> str:
+    """The reference file's name when a scenario names none: ``<scenario>.csv``."""
+    return f"{name}.csv"
+
+
 def reference_path(reference: str | Path, point: Mapping[str, Any] | None = None) -> Path:
     """The reference file of a sweep ``point`` beside the scenario's ``reference``."""
     path = Path(reference)

@@ -78,7 +78,8 @@ def format_value(x: float | int) -> str:
 
 class CsvTraceWriter:
     """Write rows incrementally to :func:`partial_path` of ``path``, renamed to ``path``
-    when closed complete (a :class:`harness.observers.TraceSink`).
+    when closed complete (a :class:`harness.observers.TraceSink`): an older complete
+    trace at ``path`` stays until the new one replaces it.
 
     Args:
         path: the CSV file of the complete trace (its folder is created).
@@ -94,17 +95,11 @@ class CsvTraceWriter:
         self._last: float | None = None
         self.stop: Stop | None = None
 
-    @property
-    def location(self) -> Path:
-        """Where the trace is now: ``path`` once complete, else the partial file."""
-        return self.path if self.path.is_file() and not self.partial.is_file() else self.partial
-
     def begin(self, names: Sequence[str]) -> None:
         if not names or names[0] != "time":
             raise RecordingError(f"{self.path}: the first column must be 'time', got {names[:1]}")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.path.unlink(missing_ok=True)  # an older complete trace would mislead
             self._f = open(self.partial, "w", encoding="utf-8", newline="\n")
         except OSError as err:
             raise RecordingError(f"cannot write {self.partial}: {err}") from err

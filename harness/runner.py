@@ -119,7 +119,9 @@ def run_scenario(scn: Scenario, csv_path: str | Path | None = None, *,
                              record_every=scn.record_every)
     except BaseException as err:
         if writer is not None and writer.stop is not None:
-            err.add_note(f"partial trace: {writer.partial} ({writer.rows} rows)")
+            older = (f"; {writer.path} is an older complete trace" if writer.path.is_file()
+                     else "")
+            err.add_note(f"partial trace: {writer.partial} ({writer.rows} rows){older}")
         raise
     return ScenarioRun(scn, result, writer.path if writer else None, mem.arrays())
 

@@ -102,8 +102,8 @@ class Scenario:
 
     def reference_path(self, point: Mapping[str, Any] | None = None) -> Path:
         """``tests/reference/<reference>`` (of a sweep ``point``: beside it)."""
-        return naming.reference_path(naming.REFERENCE_DIR / (self.reference or f"{self.name}.csv"),
-                                     point)
+        return naming.reference_path(
+            naming.REFERENCE_DIR / (self.reference or naming.reference_name(self.name)), point)
 
     def where(self) -> str:
         """The file (or the name) errors cite."""
@@ -218,7 +218,7 @@ def parse_scenario(data: Mapping[str, Any], where: str, source: Path | None = No
         controller=start_values(data.get("controller", {}), "controller", where),
         inputs=_inputs(data, closed, where), record=_record(data.get("record"), where),
         record_every=record_every, kind=kind, sweep=_sweep(data.get("sweep", {}), where),
-        reference=string(data.get("reference", f"{name}.csv"), "reference", where),
+        reference=string(data.get("reference", naming.reference_name(name)), "reference", where),
         tolerances=tols, default_tolerance=default, own_tolerances=own,
         targets=targets(data.get("targets", {}), where, _KINDS[kind]),
         report=_report(data.get("report", {}), kind, where), source=source)

@@ -79,7 +79,9 @@ def test_closed_loop_timing_equals_the_contract_loop(loop: CoSimulation) -> None
     # the row of t_k shows the command applied over [t_k, t_{k+1}]
     assert np.array_equal(tr["controller.i_ref"], exp[:, 3])
     assert tr["controller.i_ref"][0] == 0.0 and tr["plant.theta_m"][1] == 0.0
-    assert 0.3 < tr["plant.theta_m"][-1] < 1.5   # and the PD does move the drive to 1 rad
+    # and the loop is not trivially at rest: the PD brings the motor to within half of
+    # its 1 rad set-point in 2 s
+    assert abs(tr["plant.theta_m"][-1] - 1.0) < 0.5
 
 
 def test_plant_alone_with_external_inputs(plant_only: CoSimulation) -> None:

@@ -75,14 +75,13 @@ def test_flushed_rows_survive_a_writer_that_never_closes(tmp_path: Path) -> None
 
 def test_a_stopped_trace_is_marked_and_keeps_its_rows(tmp_path: Path) -> None:
     path = tmp_path / "stopped.csv"
-    path.write_text('"time","x"\n0.0,9.0\n')        # an older complete trace: removed
+    path.write_text('"time","x"\n0.0,9.0\n')        # an older complete trace: kept
     w = CsvTraceWriter(path, flush_every=1000)
     w.begin(["time", "x"])
     for k in range(7):
         w.write([k * 1e-3, float(k)])
-    assert not path.exists()
     w.close(Stop(6, 0.006, 100, "controller FMU failed:\n  it said so"))
-    assert not path.exists() and w.partial == partial_path(path)
+    assert path.read_text() == '"time","x"\n0.0,9.0\n' and w.partial == partial_path(path)
     lines = w.partial.read_text().split("\n")
     assert lines[-2] == ("# partial trace: stopped at step 6 of 100 (t = 0.006 s), last row "
                          "t = 0.006 s: controller FMU failed: it said so") and lines[-1] == ""
