@@ -5,8 +5,8 @@ PythonFMU FMU (one input copied to one output), the floor every PythonFMU FMU pa
 step in FMPy.
 
 Run: ``python benchmarks/bench_plant.py [--steps N] [--repeat R] [--baseline REV]``.
-Prints us/step (best of R runs, instantiation included) and the ratio to the
-pass-through FMU.  Each FMU runs in its own subprocess: PythonFMU FMUs share the host's
+Prints us/step (best of R runs, before and after alternating, instantiation included),
+the ratio to the pass-through FMU and the speed-up.  Each FMU runs in its own subprocess: PythonFMU FMUs share the host's
 ``sys.modules``, so a baseline FMU in this process would run the working tree's modules.
 """
 from __future__ import annotations
@@ -127,8 +127,22 @@ def fmu_time(fmu: Path, params: dict[str, Any], kind: str, N: int, repeat: int,
                           "--repeat", str(repeat), "--outputs", json.dumps(outputs)],
                          capture_output=True, text=True, cwd=tempfile.gettempdir())
     if res.returncode != 0:
-        return None  # e.g. a parameter the baseline FMU does not have
+        if "has no variable" in res.stdout + res.stderr:
+            return None  # a parameter the baseline FMU does not have
+        raise RuntimeError(f"timing {fmu} failed:\n{res.stdout}{res.stderr}")
     return float(res.stdout.split()[-1])
+
+
+def interleaved(repeat: int, *runs: Callable[[], float | None]) -> list[float | None]:
+    """Best of ``repeat`` rounds of each run (seconds per step), the runs alternating
+    within each round so that a change in the machine's load hits them alike."""
+    best: list[float | None] = [None] * len(runs)
+    for _ in range(repeat):
+        for i, run in enumerate(runs):
+            t = run()
+            if t is not None:
+                best[i] = t if best[i] is None else min(best[i], t)
+    return best
 
 
 def run_fmu(fmu: str, params: dict[str, Any], kind: str, N: int, repeat: int,
@@ -211,14 +225,13 @@ def main() -> None:
         floor = fmu_time(pt_fmu, {}, "multisine", N, args.repeat, ["y"])
         rows.append(("pass-through FMU (fmpy)", None, floor))
         for name, (params, fmu_params, kind) in CASES.items():
-            b, c = (plain_runner(mod, params, kind, N) for mod in (base, current))
-            rows.append((f"plain model, {name}", b and best_of(args.repeat, b) / N,
-                         best_of(args.repeat, c) / N))
+            runs = [plain_runner(mod, params, kind, N) for mod in (base, current)]
+            rows.append((f"plain model, {name}", *interleaved(
+                args.repeat, *[(lambda r=r: r and best_of(1, r) / N) for r in runs])))
         for name, (params, fmu_params, kind) in CASES.items():
-            rows.append((f"plant FMU (fmpy), {name}",
-                         fmu_time(base_fmu, fmu_params, kind, N, args.repeat, plant_out),
-                         fmu_time(ROOT / "dist" / "FlexibleDrive.fmu", fmu_params, kind, N,
-                                  args.repeat, plant_out)))
+            rows.append((f"plant FMU (fmpy), {name}", *interleaved(
+                args.repeat, *[(lambda f=f: fmu_time(f, fmu_params, kind, N, 1, plant_out))
+                               for f in (base_fmu, ROOT / "dist" / "FlexibleDrive.fmu")])))
 
     print(f"{N} steps of h = {H * 1e3:g} ms, best of {args.repeat} (instantiation included); "
           f"before = {args.baseline}, after = the working tree and dist/")

@@ -87,55 +87,131 @@ def expm_fixed(A: np.ndarray) -> np.ndarray:
     return E * d[:, None] / d[None, :]
 
 
+def _expm_top(X: np.ndarray, r: int) -> np.ndarray:
+    """Top ``r`` rows of ``expm_fixed`` for an ``X`` whose rows from ``r`` on are zero.
+
+    Then ``e^X = [[T], [0, I]]``: the polynomial and the squarings need only ``T``, and
+    each product is an ``r x r`` by ``r x n`` one (the plant's augmented matrices are
+    9 x 15: about half the work of the full products).
+    """
+    n = X.shape[0]
+    top = X[:r]
+    nrm = max(norm1(top[:, :r]), norm1(top))
+    s = math.frexp(nrm / _THETA)[1] if nrm > _THETA else 0
+    top = top * math.ldexp(1.0, -s)
+    eye = np.eye(r, n)
+
+    def times_e(Y: np.ndarray, T: np.ndarray) -> np.ndarray:
+        """Y[:, :r] T + [0 | Y[:, r:]]: (rows of Y) times [[T], [0, I]]."""
+        P = matmul_fixed(Y[:, :r], T)
+        P[:, r:] += Y[:, r:]
+        return P
+
+    T = eye + top / float(_TAYLOR_DEGREE)
+    for j in range(_TAYLOR_DEGREE - 1, 0, -1):
+        T = eye + times_e(top, T) / float(j)
+    for _ in range(s):
+        T = times_e(T, T)
+    return T
+
+
 def zoh_fixed(A: np.ndarray, G: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation ``(Phi, Gamma)`` of ``x' = A x + G u`` over
-    ``h`` seconds, from one :func:`expm_fixed` of ``[[A, G], [0, 0]] h`` (no inverse
-    of ``A``, which is singular for a chain with a rigid-body mode)."""
+    ``h`` seconds, from the exponential of ``[[A, G], [0, 0]] h`` as in
+    :func:`expm_fixed` (no inverse of ``A``, which is singular for a chain with a
+    rigid-body mode)."""
     nx, nu = G.shape
     # Each input column is scaled by a power of two (exact) to a 1-norm below 1: the
-    # exponential of [[A h, G h D], [0, 0]] holds Gamma D, and the norm that sets the
-    # number of squarings is A's, not that of 1/J-sized input columns (measured against
-    # a 40-digit mpmath.expm: 1e-16 of the largest entry at 1 ms, 3e-14 at 50 ms).
+    # exponential of [[A h, G h D], [0, 0]] holds Gamma D; then the whole is balanced.
+    # The norm that sets the number of squarings is then the balanced A's, not that of
+    # 1/J-sized input columns or of k/J-sized velocity rows.
     Gh = G * h
-    scale = [math.ldexp(1.0, -math.frexp(norm1(Gh[:, c:c + 1]))[1]) if Gh[:, c].any() else 1.0
-             for c in range(nu)]
+    scale = np.array([math.ldexp(1.0, -math.frexp(norm1(Gh[:, c:c + 1]))[1])
+                      if Gh[:, c].any() else 1.0 for c in range(nu)])
     aug = np.zeros((nx + nu, nx + nu))
     aug[:nx, :nx] = A * h
-    aug[:nx, nx:] = Gh * np.array(scale)
-    E = expm_fixed(aug)
-    return E[:nx, :nx].copy(), E[:nx, nx:] / np.array(scale)
+    aug[:nx, nx:] = Gh * scale
+    d = balance(aug)
+    T = _expm_top(aug * d[None, :] / d[:, None], nx) * d[:nx, None] / d[None, :]
+    return T[:, :nx].copy(), T[:, nx:] / scale
+
+
+def zoh_double(Phi: np.ndarray, Gamma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ZOH map over twice the length: ``(Phi^2, Phi Gamma + Gamma)``."""
+    return matmul_fixed(Phi, Phi), matmul_fixed(Phi, Gamma) + Gamma
 
 
 AffineMap = Callable[[Sequence[float], Sequence[float]], list]
+#: one output of an affine map: (index into [x..., u...], coefficient; None for 1.0)
+Terms = list[list[tuple[int, "float | None"]]]
+
+
+def affine_terms(Phi: np.ndarray, Gamma: np.ndarray) -> Terms:
+    """The nonzero terms of ``Phi x + Gamma u`` row by row, in the order they are
+    summed; exact zeros are left out and a coefficient 1.0 is ``None`` (both exact)."""
+    terms = []
+    for r in range(Gamma.shape[0]):
+        row = []
+        for c, coef in enumerate([*Phi[r].tolist(), *Gamma[r].tolist()]):
+            if coef != 0.0:
+                row.append((c, None if coef == 1.0 else coef))
+        terms.append(row)
+    return terms
 
 
 def compile_affine(Phi: np.ndarray, Gamma: np.ndarray) -> AffineMap:
     """``f(x, u) -> Phi x + Gamma u`` as one generated Python function.
 
-    Each output is a single expression, summed left to right with the coefficients
-    as exact float literals (``repr`` round-trips); exact zeros are left out and
-    ``1.0 * x`` is written ``x`` (both exact).  For the plant's 8-9 states this is
-    about four times faster than building arrays and calling ``@``, and its bits
-    are the same on every CPU (CPython neither reorders nor fuses float operations).
+    Each output is a single expression over :func:`affine_terms`, summed left to right
+    with the coefficients as exact float literals (``repr`` round-trips).  For the
+    plant's 8-9 states this is faster than building arrays and calling ``@`` (1.3 us
+    a call), and its bits are the same on every CPU (CPython neither reorders nor
+    fuses float operations).  Compiling costs about 0.5 ms.
     """
-    nx, nu = Gamma.shape
-    xs = [f"x{c}" for c in range(Phi.shape[1])]
-    us = [f"u{c}" for c in range(nu)]
-    rows = []
-    for r in range(nx):
-        terms = []
-        for coef, name in zip([*Phi[r], *Gamma[r]], xs + us):
-            coef = float(coef)
-            if coef == 0.0:
-                continue
-            terms.append(name if coef == 1.0 else f"{coef!r} * {name}")
-        rows.append(" + ".join(terms) if terms else "0.0")
+    return _compile(affine_terms(Phi, Gamma), Phi.shape[1], Gamma.shape[1])
+
+
+def _compile(terms: Terms, nx: int, nu: int) -> AffineMap:
+    names = [f"x{c}" for c in range(nx)] + [f"u{c}" for c in range(nu)]
+    rows = [" + ".join(names[c] if coef is None else f"{coef!r} * {names[c]}"
+                       for c, coef in row) or "0.0" for row in terms]
     src = ["def affine(x, u):"]
-    if xs:
-        src.append(f"    {', '.join(xs)}, = x")
-    if us:
-        src.append(f"    {', '.join(us)}, = u")
+    if nx:
+        src.append(f"    {', '.join(names[:nx])}, = x")
+    if nu:
+        src.append(f"    {', '.join(names[nx:])}, = u")
     src.append("    return [" + ",\n            ".join(rows) + "]")
     namespace: dict = {}
     exec(compile("\n".join(src), "<compile_affine>", "exec"), namespace)  # noqa: S102
     return namespace["affine"]
+
+
+def lazy_affine(Phi: np.ndarray, Gamma: np.ndarray, install: Callable[[AffineMap], None],
+                compile_after: int = 16) -> AffineMap:
+    """``Phi x + Gamma u`` evaluated term by term (about 8 us a call, no compilation)
+    for its first ``compile_after`` calls, then compiled and handed to ``install``
+    (which puts it where the caller looks it up).  Same terms in the same order as
+    :func:`compile_affine`, so the same bits: for maps that are rarely used (the
+    plant's sub-step maps of rare friction regimes) compiling would cost more."""
+    terms = affine_terms(Phi, Gamma)
+    nx, nu = Phi.shape[1], Gamma.shape[1]
+    uses = 0
+
+    def affine(x: Sequence[float], u: Sequence[float]) -> list:
+        nonlocal uses
+        uses += 1
+        if uses > compile_after:
+            f = _compile(terms, nx, nu)
+            install(f)
+            return f(x, u)
+        v = (*x, *u)
+        out = []
+        for row in terms:
+            acc = None
+            for c, coef in row:
+                t = v[c] if coef is None else coef * v[c]
+                acc = t if acc is None else acc + t
+            out.append(0.0 if acc is None else acc)
+        return out
+
+    return affine

@@ -29,7 +29,8 @@ import numpy as np
 from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import (ParameterError, require_finite_input,
                                      require_non_negative, require_positive)
-from plant_models.fixed_order_linalg import AffineMap, compile_affine, zoh_fixed
+from plant_models.fixed_order_linalg import (AffineMap, compile_affine, lazy_affine, zoh_double,
+                                             zoh_fixed)
 
 #: Table 1 of the paper in SI units (NOTES.md: 10 mm lever arm for k and B).
 DEFAULT_J = (5.15299e-4, 5.15299e-4, 6.192707e-4)
@@ -174,7 +175,10 @@ class FlexibleDriveModel:
         #: (input column among the torques, body) of every friction body
         self._fric_cols = tuple((c, j) for c, j in enumerate(self._tb) if self._tc[j] > 0.0)
         self._A, self._G = self._continuous()
+        #: per step length: the maps by (blocks, mask), and per mask the sub-step
+        #: matrices over 1, 2, 4, ... sub-steps
         self._cache: dict[float, dict[tuple[int, int], AffineMap]] = {}
+        self._powers: dict[float, dict[int, list[tuple[np.ndarray, np.ndarray]]]] = {}
         self.reset()
 
     # ------------------------------------------------------------------ set-up
@@ -216,22 +220,31 @@ class FlexibleDriveModel:
                     G[r, :] = 0.0
         return zoh_fixed(A, G, length)
 
-    def _discretise(self, length: float, mask: int) -> AffineMap:
-        return compile_affine(*self.discretisation(length, mask))
-
     def _propagator(self, h: float, blocks: int, mask: int) -> AffineMap:
         """Map over ``blocks`` sub-steps of ``h / friction_substeps`` (all of ``h`` if
-        ``blocks`` is ``friction_substeps``), cached per step length."""
-        per_h = self._cache.get(h)
-        if per_h is None:
+        ``blocks`` is ``friction_substeps``, else a power of two), cached per step
+        length.  The whole step's maps are compiled at once; the sub-step maps are
+        doublings of one sub-step's (one exponential per regime), compiled once they
+        are used often (:func:`lazy_affine`)."""
+        maps = self._cache.get(h)
+        if maps is None:
             if len(self._cache) >= _CACHE_STEPS:  # variable steps: keep the cache bounded
+                del self._powers[next(iter(self._cache))]
                 self._cache.pop(next(iter(self._cache)))
-            per_h = self._cache[h] = {}
-        f = per_h.get((blocks, mask))
+            maps = self._cache[h] = {}
+            self._powers[h] = {}
+        key = (blocks, mask)
+        f = maps.get(key)
         if f is None:
             N = self.p.friction_substeps
-            f = per_h[(blocks, mask)] = self._discretise(
-                h if blocks == N else h / N * blocks, mask)
+            if blocks == N:
+                f = maps[key] = compile_affine(*self.discretisation(h, mask))
+            else:
+                powers = self._powers[h].setdefault(mask, [self.discretisation(h / N, mask)])
+                while len(powers) < blocks.bit_length():
+                    powers.append(zoh_double(*powers[-1]))
+                f = maps[key] = lazy_affine(*powers[blocks.bit_length() - 1],
+                                            lambda g: maps.__setitem__(key, g))
         return f
 
     def reset(self) -> None:

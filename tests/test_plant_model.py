@@ -715,6 +715,39 @@ def test_fixed_order_expm_matches_scipy() -> None:
     np.testing.assert_allclose(expm_fixed(Y), expm(Y), rtol=0, atol=1e-12 * np.abs(expm(Y)).max())
 
 
+def test_interpreted_and_compiled_maps_give_the_same_bits() -> None:
+    """A sub-step map is evaluated term by term for its first uses, then compiled: the
+    two must agree bit for bit (a trace must not depend on when compilation happens),
+    and both equal Phi x + Gamma u to rounding.  The doubled sub-step matrices agree
+    with a direct exponential over 32 sub-steps."""
+    from plant_models.fixed_order_linalg import compile_affine, lazy_affine, zoh_double
+
+    rng = np.random.default_rng(2)
+    Phi, Gam = rng.standard_normal((9, 9)), rng.standard_normal((9, 4))
+    Phi[2, :] = 0.0
+    Phi[2, 2] = 1.0  # a frozen row
+    Gam[2, :] = 0.0
+    Phi[5, 3] = Gam[7, 1] = 0.0
+    installed = []
+    lazy = lazy_affine(Phi, Gam, installed.append, compile_after=3)
+    fast = compile_affine(Phi, Gam)
+    for k in range(5):
+        x, u = rng.standard_normal(9).tolist(), rng.standard_normal(4).tolist()
+        a, b = lazy(x, u), fast(x, u)
+        assert a == b and all(type(v) is float for v in a)
+        np.testing.assert_allclose(a, Phi @ x + Gam @ u, rtol=1e-14, atol=1e-14)
+        assert a[2] == x[2]
+    assert len(installed) == 2  # compiled at the 4th and 5th call (the caller installs)
+    model = FlexibleDriveModel(DriveParameters(tau_coulomb=TC, current_bandwidth=2000.0))
+    P, G = model.discretisation(H / 50, 1)
+    for _ in range(5):
+        P, G = zoh_double(P, G)
+    P32, G32 = model.discretisation(H / 50 * 32, 1)
+    # five doublings, each a 9-term product: a few 1e-15 (measured 3.8e-15)
+    np.testing.assert_allclose(P, P32, rtol=0, atol=1e-14 * np.abs(P32).max())
+    np.testing.assert_allclose(G, G32, rtol=0, atol=1e-14 * np.abs(G32).max())
+
+
 DETERMINISM_SCRIPT = """
 import hashlib, sys
 import numpy as np
