@@ -90,11 +90,16 @@ static void append(char *buf, const char *fmt, ...)
     va_end(ap);
 }
 
-/* Hosts pass the message to printf-like code or print it as it is: it must hold no '%'. */
-static void no_percent(char *s)
+/* The FMI logger's message is a printf format: text with a '%' goes as an argument
+ * (hosts that print the message as it is then still print text without one right). */
+static void to_host(const fmi2CallbackFunctions *cb, fmi2String name, fmi2Status status,
+                    fmi2String category, const char *text)
 {
-    for (; *s; ++s)
-        if (*s == '%') *s = '#';
+    if (!cb || !cb->logger || !text) return;
+    if (strchr(text, '%'))
+        cb->logger(cb->componentEnvironment, name, status, category, "%s", text);
+    else
+        cb->logger(cb->componentEnvironment, name, status, category, text);
 }
 
 static void chomp(char *s)
@@ -271,20 +276,25 @@ static int ask(const char *python, const char *modules, struct answer *ans, char
 static int usable(const char *python, const struct config *cfg, struct answer *ans, char *why, size_t why_size)
 {
     if (!ask(python, cfg->modules, ans, why, why_size)) return 0;
+    /* name the interpreter itself where the candidate is another name for it */
+    char self[PATH_MAX + 4] = "";
+    if (ans->executable[0] && strcmp(ans->executable, python) != 0)
+        snprintf(self, sizeof self, "(%s) ", ans->executable);
     if (ans->major < cfg->min_major || (ans->major == cfg->min_major && ans->minor < cfg->min_minor)) {
-        snprintf(why, why_size, "is Python %d.%d.%d; the FMU needs Python %d.%d or newer", ans->major,
-                 ans->minor, ans->patch, cfg->min_major, cfg->min_minor);
+        snprintf(why, why_size, "%sis Python %d.%d.%d; the FMU needs Python %d.%d or newer", self,
+                 ans->major, ans->minor, ans->patch, cfg->min_major, cfg->min_minor);
         return 0;
     }
     if (ans->missing[0]) {
-        snprintf(why, why_size, "(%s) lacks %s: install them there (%s -m pip install numpy scipy)",
-                 ans->executable, ans->missing, ans->executable);
+        snprintf(why, why_size, "%slacks %s: install them there (%s -m pip install numpy scipy)",
+                 self, ans->missing, ans->executable[0] ? ans->executable : python);
         return 0;
     }
     if (!ans->libpython[0]) {
-        snprintf(why, why_size, "(%s) has no shared libpython: it was built without --enable-shared; "
-                 "use one that has it (Debian's python3 with libpython3-dev, or pyenv with "
-                 "PYTHON_CONFIGURE_OPTS=--enable-shared)", ans->executable);
+        snprintf(why, why_size, "%shas no shared libpython (it was built without --enable-shared, "
+                 "or its libpython%d.%d.so is not installed): use one that has it (Debian/Ubuntu: "
+                 "apt-get install libpython%d.%d; pyenv: PYTHON_CONFIGURE_OPTS=--enable-shared)",
+                 self, ans->major, ans->minor, ans->major, ans->minor);
         return 0;
     }
     if (!ans->executable[0]) {
@@ -459,12 +469,8 @@ static void prepare(const char *resource_uri)
 static void report(const fmi2CallbackFunctions *functions, fmi2String instance_name,
                    fmi2Status status, const char *category, const char *message)
 {
-    char text[MAX_TEXT + 128];
-    snprintf(text, sizeof text, "%s", message);
-    no_percent(text);
-    if (status != fmi2OK) fprintf(stderr, "FMU %s: %s\n", instance_name ? instance_name : "?", text);
-    if (functions && functions->logger)
-        functions->logger(functions->componentEnvironment, instance_name, status, category, text);
+    if (status != fmi2OK) fprintf(stderr, "FMU %s: %s\n", instance_name ? instance_name : "?", message);
+    to_host(functions, instance_name, status, category, message);
 }
 
 /* ------------------------------------------------------------------ instances */
@@ -484,13 +490,8 @@ static void filter_logger(fmi2ComponentEnvironment env, fmi2String name, fmi2Sta
                           fmi2String category, fmi2String message, ...)
 {
     const Instance *inst = env;
-    if (!inst || !inst->host || !inst->host->logger || !message) return;
-    if (status == fmi2OK && !inst->debug) return;
-    /* PythonFMU hands over plain text; the FMI logger takes a printf format */
-    if (strchr(message, '%'))
-        inst->host->logger(inst->host->componentEnvironment, name, status, category, "%s", message);
-    else
-        inst->host->logger(inst->host->componentEnvironment, name, status, category, message);
+    if (!inst || (status == fmi2OK && !inst->debug)) return;
+    to_host(inst->host, name, status, category, message); /* PythonFMU hands over plain text */
 }
 
 /* ------------------------------------------------------------------ the FMI functions */

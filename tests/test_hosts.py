@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import csv
 import importlib.metadata
+import json
 import importlib.util
 import os
 import re
@@ -176,9 +177,22 @@ def fmpy_loop(dirs: dict[str, Path], plant_start: dict, ctrl_start: dict, steps:
     return np.array(rows)
 
 
+def in_child(job: dict, out: Path) -> np.ndarray:
+    """Run ``job`` (this file as a script, :func:`_child`) in a fresh Python process and
+    return its rows.  A fresh process, because a PythonFMU FMU shares the host's
+    ``sys.modules``: in this pytest process it would run the tree's ``plant_models`` or
+    ``sensorless`` that other tests imported, not the copy inside the FMU."""
+    proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), json.dumps({**job, "out": str(out)})],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and out.exists(), proc.stderr[-3000:]
+    return np.array(json.loads(out.read_text()), dtype=float)
+
+
 @pytest.fixture(scope="module")
-def fmpy_reference(fmus: dict[str, Path]) -> np.ndarray:
-    return fmpy_loop(fmus, REALISTIC, CONTROLLER, STEPS)
+def fmpy_reference(fmus: dict[str, Path], work: Path) -> np.ndarray:
+    return in_child({"kind": "fmpy", "dirs": {n: str(d) for n, d in fmus.items()},
+                     "plant": REALISTIC, "controller": CONTROLLER, "steps": STEPS},
+                    work / "fmpy_reference.json")
 
 
 def venv(path: Path, system_site_packages: bool) -> Path:
@@ -275,8 +289,8 @@ def test_missing_numpy_is_reported_not_a_crash(host: Path, work: Path, fmus: dic
     python = venv(work / "venv_bare", system_site_packages=False)
     proc = run_host(host, host_args(fmus, {}, {}, steps=10),
                     clean_env(["/usr/bin", "/bin"], FLEXDRIVE_PYTHON=str(python)))
-    _assert_loud_failure(proc, f"{python} from $FLEXDRIVE_PYTHON",
-                         "lacks numpy (ModuleNotFoundError: No module named 'numpy')",
+    _assert_loud_failure(proc, f"{python} from $FLEXDRIVE_PYTHON: lacks numpy "
+                         "(ModuleNotFoundError: No module named 'numpy')",
                          f"{python} -m pip install numpy scipy")
 
 
@@ -295,9 +309,10 @@ def test_no_interpreter_is_reported_not_a_crash(host: Path, work: Path) -> None:
 FAKE_ANSWERS = {
     # what a stand-in "python" prints -> what the loader must say about it
     "old": ("version=3.10.4\nexecutable=/fake/python\nlibpython=/fake/libpython3.10.so\n"
-            "missing=\ndone=1", "is Python 3.10.4; the FMU needs Python 3.11 or newer"),
+            "missing=\ndone=1", "(/fake/python) is Python 3.10.4; the FMU needs Python 3.11 or newer"),
     "static": ("version=3.11.2\nexecutable=/fake/python\nlibpython=\nmissing=\ndone=1",
-               "(/fake/python) has no shared libpython: it was built without --enable-shared"),
+               "(/fake/python) has no shared libpython (it was built without --enable-shared, "
+               "or its libpython3.11.so is not installed)"),
     "broken": ("Fatal Python error: init_fs_encoding\nexit 1",
                "did not answer (exit status 1: Fatal Python error: init_fs_encoding)"),
 }
@@ -359,9 +374,6 @@ def test_ecos_runs_the_ssp_like_the_harness(work: Path) -> None:
     mode 0, the identification's first experiment, on the ideal plant), 3 s, against
     the harness's master on the same FMUs: every printed value equals the harness's
     printed the same way (``%f``), every row."""
-    from harness.coupling import CoSimulation
-    from harness.recording import MemoryTrace
-
     proc = run_ecos(work, "ecos_ok", 3.0)
     assert proc.returncode == 0, proc.stderr[-3000:]
     with open(work / "ecos_ok" / "ClosedLoop.csv", newline="") as f:
@@ -372,15 +384,12 @@ def test_ecos_runs_the_ssp_like_the_harness(work: Path) -> None:
                "controller.i_ref": "SensorlessPID::i_ref[REAL]",
                "controller.theta_hat[3]": "SensorlessPID::theta_hat[3][REAL]",
                "controller.phase": "SensorlessPID::phase[INT]"}
-    trace = MemoryTrace()
-    with CoSimulation(DIST / "FlexibleDrive.fmu", DIST / "SensorlessPID.fmu") as sim:
-        sim.run(3.0, plant_start={}, controller_start={}, record=list(signals), sinks=[trace],
-                progress=False)
-    ours = trace.arrays()
-    assert [int(r[0]) for r in data] == list(range(len(ours["time"]))) == list(range(3001))
-    for name, column in signals.items():
+    ours = in_child({"kind": "harness", "signals": list(signals), "duration": 3.0},
+                    work / "harness_run.json")
+    assert [int(r[0]) for r in data] == list(range(len(ours))) == list(range(3001))
+    for k, (name, column) in enumerate(signals.items()):
         j = head.index(column)
-        printed = ["%d" % v if name.endswith("phase") else "%f" % v for v in ours[name]]
+        printed = ["%d" % v if name.endswith("phase") else "%f" % v for v in ours[:, k]]
         assert [r[j] for r in data] == printed, name
     theta3 = np.array([float(r[head.index(signals["plant.theta[3]"])]) for r in data])
     assert np.max(np.abs(theta3)) > 0.1  # the experiment moved the loads
@@ -546,3 +555,24 @@ def test_committed_fmus_validate(name: str) -> None:
     from fmpy.validation import validate_fmu
 
     assert validate_fmu(str(DIST / f"{name}.fmu")) == []
+
+
+def _child(job: dict) -> list[list[float]]:
+    """The child process's work (see :func:`in_child`)."""
+    if job["kind"] == "fmpy":
+        dirs = {n: Path(d) for n, d in job["dirs"].items()}
+        return fmpy_loop(dirs, job["plant"], job["controller"], job["steps"]).tolist()
+    from harness.coupling import CoSimulation
+    from harness.recording import MemoryTrace
+
+    trace = MemoryTrace()
+    with CoSimulation(DIST / "FlexibleDrive.fmu", DIST / "SensorlessPID.fmu") as sim:
+        sim.run(job["duration"], plant_start={}, controller_start={}, record=job["signals"],
+                sinks=[trace], progress=False)
+    arrays = trace.arrays()
+    return np.column_stack([np.asarray(arrays[s], dtype=float) for s in job["signals"]]).tolist()
+
+
+if __name__ == "__main__":  # the child of in_child
+    _job = json.loads(sys.argv[1])
+    Path(_job["out"]).write_text(json.dumps(_child(_job)))
