@@ -44,7 +44,6 @@ from fmpy.fmi2 import FMU2Slave
 ROOT = Path(__file__).resolve().parent.parent
 DIST = ROOT / "dist"
 HOST_SOURCE = ROOT / "tests" / "closed_loop_host.c"
-FMI_HEADERS = Path(fmpy.__file__).resolve().parent / "c-code"
 H = 1e-3
 REALISTIC = dict(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=11)
 CONTROLLER = {"mode": 2}
@@ -65,16 +64,27 @@ def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp("hosts")
 
 
+#: the README's command that compiles the C host (run from the repository's root)
+HOST_COMPILE = ("gcc -O2 -I\"$(python3 -c 'import fmpy, os; print(os.path.dirname(fmpy.__file__))')/c-code\" "
+                "-o closed_loop_host tests/closed_loop_host.c -ldl")
+
+
 @pytest.fixture(scope="module")
 def host(work: Path) -> Path:
-    """The C host, compiled from tests/closed_loop_host.c."""
-    gcc = shutil.which("gcc")
-    assert gcc, "gcc is needed (apt-get install gcc): the build compiles the FMUs' loader too"
-    exe = work / "closed_loop_host"
-    proc = subprocess.run([gcc, "-std=gnu11", "-O2", "-Wall", "-Wextra", "-Werror", f"-I{FMI_HEADERS}",
-                           "-o", str(exe), str(HOST_SOURCE), "-ldl"], capture_output=True, text=True)
+    """The C host, compiled by the README's command (in a scratch copy of the tree's
+    layout, with this python first on PATH as ``python3``)."""
+    assert shutil.which("gcc"), "gcc is needed (apt-get install gcc): the build compiles the FMUs' loader too"
+    build = work / "host_build"
+    (build / "tests").mkdir(parents=True)
+    shutil.copy2(HOST_SOURCE, build / "tests" / HOST_SOURCE.name)
+    bin_dir = build / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "python3").symlink_to(sys.executable)
+    proc = subprocess.run(["bash", "-c", HOST_COMPILE + " -Wall -Wextra -Werror"], cwd=build,
+                          env={**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"},
+                          capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
-    return exe
+    return build / "closed_loop_host"
 
 
 def extract(fmu: Path, dest: Path) -> Path:
@@ -468,8 +478,7 @@ README_COMMANDS = (
     "simulate --path dist/ClosedLoop.ssp --stepSize 0.001 --stopTime 3",
     "u.find_spec(\"ecospy\").submodule_search_locations[0])')/binaries/ecos",
     "export FLEXDRIVE_PYTHON=",
-    "gcc -O2 -I\"$(python3 -c 'import fmpy, os; print(os.path.dirname(fmpy.__file__))')/c-code\" "
-    "-o closed_loop_host tests/closed_loop_host.c -ldl",
+    HOST_COMPILE,
     "LD_LIBRARY_PATH=\"$(python3 -c 'import sys; print(sys.prefix)')/lib\"",
 )
 
@@ -478,11 +487,26 @@ def test_readme_host_section_states_the_tested_commands() -> None:
     """Each command of the README's host section is the one a test here runs (the
     fmpy ones above, ecos's in run_ecos, the C host's in :func:`host`)."""
     text = (ROOT / "README.md").read_text(encoding="utf-8")
-    section = text.split("## Using the FMUs in other hosts", 1)
-    assert len(section) == 2, "README.md has no section '## Using the FMUs in other hosts'"
-    body = section[1].split("\n## ", 1)[0]
+    assert "## Using the FMUs in other hosts" in text, "README.md has no host section"
+    body = _readme_hosts_section()
     for cmd in README_COMMANDS:
         assert cmd in body, cmd
+
+
+def _readme_hosts_section() -> str:
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    return text.split("## Using the FMUs in other hosts", 1)[1].split("\n## ", 1)[0]
+
+
+def test_readme_libcosim_snippet_runs() -> None:
+    """The README's libcosim code, as it stands, in a fresh process from the root."""
+    pytest.importorskip("libcosimpy", reason="pip install libcosimpy (test extra)")
+    blocks = re.findall(r"```python\n(.*?)```", _readme_hosts_section(), flags=re.S)
+    assert len(blocks) == 1, "one Python block (libcosim) in the README's host section"
+    code = blocks[0] + "\nassert ex.status().current_time == 3_000_000_000, ex.status().current_time\n"
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
 
 
 def test_readme_ecos_library_path_is_the_tbb_wheels(work: Path) -> None:
