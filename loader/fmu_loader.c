@@ -36,6 +36,7 @@
 #include <errno.h>
 #include <fcntl.h>
 #include <limits.h>
+#include <link.h>
 #include <pthread.h>
 #include <spawn.h>
 #include <stdarg.h>
@@ -376,13 +377,54 @@ static int start_python(const struct answer *ans)
     return 1;
 }
 
+/* dl_iterate_phdr callback: the first loaded libpython3*.so* (its path into `data`). */
+static int find_libpython(struct dl_phdr_info *info, size_t size, void *data)
+{
+    (void)size;
+    const char *name = info->dlpi_name;
+    const char *base = name ? strrchr(name, '/') : NULL;
+    base = base ? base + 1 : name;
+    if (base && strncmp(base, "libpython3", 10) == 0 && strstr(base, ".so")) {
+        snprintf((char *)data, PATH_MAX, "%s", name);
+        return 1;
+    }
+    return 0;
+}
+
+/* Py_IsInitialized of a Python already in the process, or NULL; `where` gets the file
+ * that holds it.  A Python host exports the C API globally (its executable or its
+ * libpython); a libpython some host loaded RTLD_LOCAL is promoted to the global scope
+ * (PythonFMU's binary and Python's extension modules look the API up there), so that a
+ * second libpython is never loaded beside it. */
+static IsInitializedFn *python_in_process(char *where, size_t size)
+{
+    where[0] = '\0';
+    void *f = dlsym(RTLD_DEFAULT, "Py_IsInitialized");
+    if (!f) {
+        char path[PATH_MAX] = "";
+        dl_iterate_phdr(find_libpython, path);
+        void *lib = path[0] ? dlopen(path, RTLD_NOW | RTLD_NOLOAD | RTLD_GLOBAL) : NULL;
+        f = lib ? dlsym(lib, "Py_IsInitialized") : NULL;
+    }
+    Dl_info info;
+    if (f && dladdr(f, &info) && info.dli_fname) snprintf(where, size, "%s", info.dli_fname);
+    return (IsInitializedFn *)f;
+}
+
+static int same_file(const char *a, const char *b)
+{
+    char ra[PATH_MAX], rb[PATH_MAX];
+    return realpath(a, ra) && realpath(b, rb) && strcmp(ra, rb) == 0;
+}
+
 /* Find and start a Python unless the host has one; then open PythonFMU's binary.
  * Called once, under prepare_lock.  Sets `state`, and `failure` when it fails. */
 static void prepare(const char *resource_uri)
 {
     failure[0] = '\0';
     chosen[0] = '\0';
-    IsInitializedFn *in_process = (IsInitializedFn *)dlsym(RTLD_DEFAULT, "Py_IsInitialized");
+    char loaded[PATH_MAX];
+    IsInitializedFn *in_process = python_in_process(loaded, sizeof loaded);
     if (in_process && in_process()) {
         snprintf(chosen, sizeof chosen, "the host's own Python interpreter");
     } else {
@@ -428,6 +470,15 @@ static void prepare(const char *resource_uri)
                      cfg.min_major, cfg.min_minor, cfg.modules, failure, PYTHON_VARIABLE,
                      PYTHON_VARIABLE);
             snprintf(failure, sizeof failure, "%s", head);
+            state = FAILED;
+            return;
+        }
+        if (in_process && !same_file(loaded, ans.libpython)) {
+            /* a libpython nobody started is in the process: a second one would clash */
+            snprintf(failure, sizeof failure,
+                     "the process already holds a Python library that is not started (%s), and "
+                     "the interpreter found, %s, has another one.\nFix: set %s to the python of %s.",
+                     loaded, chosen, PYTHON_VARIABLE, loaded);
             state = FAILED;
             return;
         }

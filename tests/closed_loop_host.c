@@ -10,6 +10,9 @@
  *                                    are read at t_k before any input is set)
  *         out:{a|b}:{r|i}:VR         printed in every row
  *         log                        instantiate with loggingOn
+ *         python:LIB                 dlopen LIB (a libpython) RTLD_LOCAL before the FMUs
+ *         python-start               and start it (Py_InitializeEx(0), GIL released):
+ *                                    a Python host whose Python is not global
  * Prints one row per time t_0 .. t_STEPS: t and the out values, each with %.17g.
  * Exit status: 0 done; 3 an instantiation returned NULL; 4 a call returned neither
  * fmi2OK nor fmi2Warning (the status and the time go to stderr); 2 usage.
@@ -121,7 +124,8 @@ int main(int argc, char **argv)
     const char *dirs[2] = {argv[3], argv[6]}, *ids[2] = {argv[4], argv[7]}, *guids[2] = {argv[5], argv[8]};
     Item sets[MAX_ITEMS], outs[MAX_ITEMS];
     Link links[MAX_ITEMS];
-    int n_sets = 0, n_outs = 0, n_links = 0, log_on = 0;
+    int n_sets = 0, n_outs = 0, n_links = 0, log_on = 0, python_start = 0;
+    const char *python_lib = NULL;
     for (int i = 9; i < argc; ++i) {
         char a = 0, b = 0, t = 0;
         unsigned vr = 0, vr2 = 0;
@@ -134,9 +138,26 @@ int main(int argc, char **argv)
             outs[n_outs++] = (Item){a == 'b', t, vr, 0};
         else if (strcmp(argv[i], "log") == 0)
             log_on = 1;
+        else if (strncmp(argv[i], "python:", 7) == 0)
+            python_lib = argv[i] + 7;
+        else if (strcmp(argv[i], "python-start") == 0)
+            python_start = 1;
         else {
             fprintf(stderr, "bad item %s\n", argv[i]);
             return 2;
+        }
+    }
+    if (python_lib) {
+        void *py = dlopen(python_lib, RTLD_NOW | RTLD_LOCAL);
+        if (!py) {
+            fprintf(stderr, "dlopen %s: %s\n", python_lib, dlerror());
+            return 2;
+        }
+        if (python_start) {
+            void (*initialize)(int) = (void (*)(int))need(py, "Py_InitializeEx");
+            void *(*save_thread)(void) = (void *(*)(void))need(py, "PyEval_SaveThread");
+            initialize(0);
+            save_thread();
         }
     }
     for (int k = 0; k < 2; ++k) load(&fmu[k], dirs[k], ids[k]);

@@ -281,6 +281,53 @@ def test_c_host_in_a_venv_named_by_flexdrive_python(host: Path, work: Path, fmus
     np.testing.assert_array_equal(parse_rows(out), fmpy_reference[:101])
 
 
+def own_libpython() -> Path:
+    """This python's shared libpython."""
+    import sysconfig
+
+    lib = Path(sysconfig.get_config_var("LIBDIR")) / sysconfig.get_config_var("INSTSONAME")
+    assert lib.exists(), f"{sys.executable} has no shared libpython at {lib}"
+    return lib
+
+
+def test_python_host_with_a_private_libpython_only_forwards(host: Path, fmus: dict[str, Path],
+                                                            fmpy_reference: np.ndarray) -> None:
+    """A host that runs Python from a libpython it opened RTLD_LOCAL (invisible to
+    dlsym(RTLD_DEFAULT)): the loader finds it among the loaded objects, makes it global
+    and uses it as it is, starting no other."""
+    proc = run_host(host, [*host_args(fmus, REALISTIC, CONTROLLER, steps=100),
+                           f"python:{own_libpython()}", "python-start"],
+                    clean_env([python_dir(), "/usr/bin", "/bin"]), log=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stderr.count("Python: the host's own Python interpreter") == 2, proc.stderr[-2000:]
+    np.testing.assert_array_equal(parse_rows(proc.stdout), fmpy_reference[:101])
+
+
+def test_a_loaded_libpython_not_started_is_the_one_started(host: Path, fmus: dict[str, Path],
+                                                           fmpy_reference: np.ndarray) -> None:
+    proc = run_host(host, [*host_args(fmus, REALISTIC, CONTROLLER, steps=100), f"python:{own_libpython()}"],
+                    clean_env([python_dir(), "/usr/bin", "/bin"]), log=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "[FlexibleDrive 0 logAll] Python: " in proc.stderr and "(from resources/" in proc.stderr
+    np.testing.assert_array_equal(parse_rows(proc.stdout), fmpy_reference[:101])
+
+
+def test_another_loaded_libpython_is_refused_not_doubled(host: Path, fmus: dict[str, Path]) -> None:
+    """A libpython nobody started, other than the chosen interpreter's: loading the
+    chosen one beside it would bind PythonFMU to either; refused with the fix."""
+    mine = own_libpython().resolve()
+    others = [p for pattern in ("/usr/lib/x86_64-linux-gnu/libpython3.*.so.1.0",
+                                "/root/.pyenv/versions/3.*/lib/libpython3.*.so.1.0")
+              for p in sorted(Path("/").glob(pattern.lstrip("/"))) if p.resolve() != mine]
+    if not others:
+        pytest.skip("no second shared libpython on this machine")
+    proc = run_host(host, [*host_args(fmus, {}, {}, steps=10), f"python:{others[0]}"],
+                    clean_env([python_dir(), "/usr/bin", "/bin"]))
+    assert proc.returncode == 3, (proc.returncode, proc.stderr[-3000:])
+    assert "the process already holds a Python library that is not started" in proc.stderr
+    assert f"Fix: set FLEXDRIVE_PYTHON to the python of {others[0]}" in proc.stderr
+
+
 # ---------------------------------------------------------------- loud failures
 def _assert_loud_failure(proc: subprocess.CompletedProcess, *needles: str) -> None:
     """fmi2Instantiate returned NULL (the host exits 3 after fmi2FreeInstance(NULL)),
