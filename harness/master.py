@@ -129,9 +129,11 @@ class CoSimulation:
             controller_start: Mapping[str, Any] | None = None,
             inputs: Inputs | None = None, record: Sequence[str] | None = None,
             sinks: Sequence[TraceSink] = (), progress: bool = True,
-            start_time: float = 0.0, record_every: int = 1) -> RunResult:
+            start_time: float = 0.0, record_every: int = 1,
+            observers: Sequence[Observer] = ()) -> RunResult:
         """Run ``duration`` s on steps of ``step`` s, recording ``record`` (default
-        :meth:`default_signals`) every ``record_every`` steps into ``sinks``.
+        :meth:`default_signals`) every ``record_every`` steps into ``sinks``; further
+        ``observers`` (:mod:`harness.observers`) watch the run too.
 
         ``inputs``: plant input name (``tau_ext``; ``i_ref`` without a controller) ->
         function of ``t_k``. ``progress``: a tqdm bar for runs longer than 1.5 s.
@@ -141,17 +143,19 @@ class CoSimulation:
             raise HarnessError(f"record_every must be a whole number >= 1, got {record_every!r}")
         recorder = Recorder(record if record is not None else self.default_signals(), sinks,
                             int(record_every))
-        observers: list[Observer] = [recorder]
+        watching: list[Observer] = [recorder, *observers]
         if progress:
-            observers.append(Progress("+".join(u.md.modelName for u in self.units)))
+            watching.append(Progress("+".join(u.md.modelName for u in self.units)))
         res = self.execute(steps_of(duration, step), step, {"plant": plant_start,
-                           "controller": controller_start}, inputs or {}, observers, start_time)
+                           "controller": controller_start}, inputs or {}, watching, start_time)
         res.names, res.rows = recorder.header, recorder.rows
         return res
 
     def execute(self, n_steps: int, step: float, starts: Mapping[str, Mapping[str, Any] | None],
                 inputs: Inputs, observers: Sequence[Observer], start_time: float = 0.0) -> RunResult:
-        """The stepping algorithm of the module docstring, ``n_steps`` steps."""
+        """The stepping algorithm of the module docstring, ``n_steps`` steps, watched by
+        ``observers`` (the result's ``names`` and ``rows`` are left to the recorder's
+        owner: :meth:`run` fills them)."""
         ext = self._external_inputs(inputs)
         if self.controller is None and starts.get("controller"):
             raise StartValueError("controller start values given, but this run has no controller")

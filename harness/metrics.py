@@ -16,7 +16,7 @@ from flexdrive_common.errors import FlexDriveError
 
 Trace = Mapping[str, np.ndarray]
 
-#: Controller phase in which the loop controls the loads (fmu_src.sensorless_supervisor).
+#: Controller phase in which the loop controls the loads (INTERFACE.md: `phase` 4, control).
 CONTROL_PHASE = 4
 
 

@@ -174,6 +174,10 @@ def _record(value: Any, where: str) -> tuple[str, ...] | None:
 def _sweep(value: Any, where: str) -> dict[str, tuple[Any, ...]]:
     sweep = {}
     for key, values in table(value, "sweep", where).items():
+        if key not in ("duration", "step", "seed") and key.partition(".")[0] not in (
+                "plant", "controller") or key.endswith("."):
+            raise ScenarioError(f"{where}: sweep.{key}: unknown key (use plant.NAME, "
+                                "controller.NAME, duration, step or seed)")
         if not isinstance(values, list) or not values:
             raise ScenarioError(f"{where}: sweep.{key}: must be a non-empty list")
         sweep[key] = tuple(values)

@@ -257,3 +257,36 @@ def test_runs_the_projects_controller(fmu_cache: Path) -> None:
                  record=["plant.theta[3]", "controller.theta_hat[3]", "controller.phase"])
     assert len(tr["time"]) == 301 and np.all(np.isfinite(tr["controller.theta_hat[3]"]))
     assert set(np.unique(tr["controller.phase"])) <= {0.0, 4.0}
+
+
+class _Watcher:
+    """An observer that notes what the master tells it."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple] = []
+
+    def setup(self, sim) -> None:
+        self.calls.append(("setup",))
+
+    def bind(self, n_steps: int) -> None:
+        self.calls.append(("bind", n_steps))
+
+    def observe(self, k: int, t: float) -> None:
+        self.calls.append(("observe", k, t))
+
+    def end(self, stop) -> None:
+        self.calls.append(("end", stop))
+
+
+def test_observers_see_every_step_and_how_the_run_ended(loop: CoSimulation) -> None:
+    ok = _Watcher()
+    loop.run(0.01, observers=[ok], progress=False, record=["plant.theta_m"])
+    assert ok.calls == ([("setup",), ("bind", 10)] + [("observe", k, k * H) for k in range(11)]
+                        + [("end", None)])
+    bad = _Watcher()
+    with pytest.raises(CoSimulationError):
+        loop.run(1.0, observers=[bad], controller_start={"fail_time": 0.005}, progress=False)
+    stop = bad.calls[-1][1]
+    assert [c[1] for c in bad.calls if c[0] == "observe"] == list(range(6))   # t_0 .. t_5
+    assert (stop.step, stop.time, stop.n_steps) == (5, 0.005, 1000)
+    assert "controller FMU failed at step 5" in stop.reason and "refusing the step" in stop.reason

@@ -208,6 +208,9 @@ BAD_FILES = [
     ("unknown kind", {"top": 'kind = "setpiont"'}, "kind", "'setpiont' is not one of"),
     ("unknown profile", {"tol": 'profile = "closed"'}, "tolerances.profile",
      "'closed' is not a profile"),
+    ("unknown sweep key", {"sweep": "gain = [1, 2]"}, "sweep.gain", "unknown key"),
+    ("sweep of an unknown parameter", {"sweep": '"plant.kk" = [1.0, 2.0]'}, "sweep plant.kk",
+     "no such variable"),
 ]
 
 
