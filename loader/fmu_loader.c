@@ -7,8 +7,9 @@
  * not Python (a C program, FMI Library, ecos, a Modelica tool) cannot load it.  This
  * library can: on the first fmi2Instantiate it
  *
- *   1. looks for the Python C API in the process (dlsym(RTLD_DEFAULT, "Py_IsInitialized"));
- *      in a Python host (fmpy, libcosimpy) it is there and initialised: go to 5;
+ *   1. looks for the Python C API in the process (dlsym(RTLD_DEFAULT, "Py_IsInitialized"),
+ *      else a loaded libpython3*.so, made global); in a Python host (fmpy, libcosimpy) it
+ *      is there and initialised: go to 5;
  *   2. picks an interpreter: $FLEXDRIVE_PYTHON if set (and then only that one), else the
  *      python named in resources/flexdrive_python.txt (the one that built the FMU),
  *      then `python3` on PATH;
