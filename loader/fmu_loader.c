@@ -178,9 +178,11 @@ static void read_config(const char *resources, struct config *cfg)
 }
 
 /* ------------------------------------------------------------------ asking a python */
-/* Run by the candidate interpreter: one "key=value" line each (argv: the modules). */
+/* Run by the candidate interpreter: one "key=value" line each (argv: the modules).
+ * Packages are imported (a numpy built for another Python fails there), submodules only
+ * found: importing scipy.stats and the like would double the host's start-up time. */
 static const char QUERY[] =
-    "import importlib, os, sys, sysconfig\n"
+    "import importlib, importlib.util, os, sys, sysconfig\n"
     "if sys.path and sys.path[0] in ('', os.getcwd()):\n"
     "    del sys.path[0]\n"
     "print('executable=' + (sys.executable or ''))\n"
@@ -194,7 +196,9 @@ static const char QUERY[] =
     "missing = []\n"
     "for m in sys.argv[1:]:\n"
     "    try:\n"
-    "        importlib.import_module(m)\n"
+    "        importlib.import_module(m.split('.')[0])\n"
+    "        if '.' in m and importlib.util.find_spec(m) is None:\n"
+    "            raise ModuleNotFoundError('No module named %r' % m)\n"
     "    except Exception as e:\n"
     "        missing.append('%s (%s: %s)' % (m, type(e).__name__, str(e).splitlines()[0] if str(e) else ''))\n"
     "print('missing=' + '; '.join(missing))\n"

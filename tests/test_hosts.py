@@ -363,6 +363,19 @@ def test_no_interpreter_is_reported_not_a_crash(host: Path, work: Path) -> None:
                          "python3 from PATH: cannot be run (No such file or directory)")
 
 
+def test_a_missing_submodule_is_named(host: Path, work: Path) -> None:
+    """The modules the build lists are checked one by one (submodules found, not
+    imported): one the interpreter lacks is named."""
+    dirs = {n: extract(DIST / f"{n}.fmu", work / "submodule" / n) for n in NAMES}
+    f = dirs["FlexibleDrive"] / "resources" / "flexdrive_python.txt"
+    text = f.read_text()
+    assert "\nmodules numpy" in text
+    f.write_text(text.replace("\nmodules ", "\nmodules scipy.no_such_module "))
+    proc = run_host(host, host_args(dirs, {}, {}, steps=10), clean_env([python_dir(), "/usr/bin", "/bin"]))
+    _assert_loud_failure(proc, "lacks scipy.no_such_module (ModuleNotFoundError: No module named "
+                               "'scipy.no_such_module')")
+
+
 FAKE_ANSWERS = {
     # what a stand-in "python" prints -> what the loader must say about it
     "old": ("version=3.10.4\nexecutable=/fake/python\nlibpython=/fake/libpython3.10.so\n"
