@@ -81,6 +81,13 @@ static void load(Fmu *f, const char *dir, const char *id)
         fprintf(stderr, "dlopen %s: %s\n", path, dlerror());
         exit(2);
     }
+    /* asked before any instantiation, as FMI Library does: no Python needed for them */
+    fmi2GetVersionTYPE *version = need(f->lib, "fmi2GetVersion");
+    fmi2GetTypesPlatformTYPE *platform = need(f->lib, "fmi2GetTypesPlatform");
+    if (strcmp(version(), fmi2Version) != 0 || strcmp(platform(), fmi2TypesPlatform) != 0) {
+        fprintf(stderr, "%s: fmi2GetVersion %s, fmi2GetTypesPlatform %s\n", path, version(), platform());
+        exit(2);
+    }
     f->instantiate = need(f->lib, "fmi2Instantiate");
     f->free_instance = need(f->lib, "fmi2FreeInstance");
     f->setup = need(f->lib, "fmi2SetupExperiment");
