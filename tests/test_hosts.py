@@ -660,3 +660,22 @@ def _child(job: dict) -> list[list[float]]:
 if __name__ == "__main__":  # the child of in_child
     _job = json.loads(sys.argv[1])
     Path(_job["out"]).write_text(json.dumps(_child(_job)))
+
+
+def test_markdown_subset() -> None:
+    """The readmes' Markdown constructs, converted, with the text escaped."""
+    from harness.fmu_docs import markdown_to_html
+
+    md = ("# Title\n\nA *word*, **bold**, `a<b & c*d*` and [a link](x.md).\n\n"
+          "- one\n  continued\n- two\n\n1. first\n2. second\n\n"
+          "| a | b |\n|---|---|\n| `x` | 1 < 2 |\n\n    M q'' + K q = T\n    next line\n\n"
+          "```\nfenced <code>\n```\n")
+    out = markdown_to_html(md, heading_offset=1)
+    assert "<h2>Title</h2>" in out
+    assert ("<p>A <em>word</em>, <strong>bold</strong>, <code>a&lt;b &amp; c*d*</code> and "
+            '<a href="x.md">a link</a>.</p>') in out
+    assert "<ul><li>one continued</li><li>two</li></ul>" in out
+    assert "<ol><li>first</li><li>second</li></ol>" in out
+    assert "<tr><th>a</th><th>b</th></tr>\n<tr><td><code>x</code></td><td>1 &lt; 2</td></tr>" in out
+    assert "<pre>M q'' + K q = T\nnext line</pre>" in out
+    assert "<pre>fenced &lt;code&gt;</pre>" in out
