@@ -59,6 +59,8 @@ _INTEGERS = (
                    "theta_ref (Fig. 10b)"),
     ("excitation", "experiment 2's input: 0 the paper's sine at f_init, 1 a multi-sine on "
                    "multiples of f_init below the first resonance"),
+    ("fail_safe", "1: the controller checks that its model fits the plant and stops itself "
+                  "(fault, i_ref 0) where it does not; 0: never (to measure a law as it is)"),
 )
 #: Real outputs beyond the per-load arrays: (name, unit, description).
 _OUTPUTS = (

@@ -162,6 +162,8 @@ class ControlConfig:
             amplitude ``theta_ref`` at ``trajectory_freq`` (Fig. 10b).
         trajectory_time: duration of the smooth move (s), or the sine's fade-in.
         trajectory_freq: angular frequency of the sine (rad/s).
+        fail_safe: 1 the controller checks that its model fits and stops itself where it
+            does not (:mod:`sensorless.monitor`); 0 never (to measure a law as it is).
     """
 
     control_law: int = LAW_PRODUCT
@@ -173,8 +175,10 @@ class ControlConfig:
     trajectory: int = TRAJ_MOVE
     trajectory_time: float = 2.0
     trajectory_freq: float = 2.0
+    fail_safe: int = 1
 
     def __post_init__(self) -> None:
+        _choice("fail_safe", self.fail_safe, {0: "off", 1: "on"})
         _choice("control_law", self.control_law, {LAW_PRODUCT: "the product's",
                                                   LAW_PAPER: "Eq. 22 as printed"})
         if not math.isfinite(self.theta_ref):

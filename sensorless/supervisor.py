@@ -16,6 +16,7 @@ the controller has stopped itself (``out.fault``, command 0 from then on, the re
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable
 
@@ -31,6 +32,7 @@ from sensorless.kalman import KalmanTuning
 from sensorless.laws import ControlLaw, ControlStart, ForcingTest, PaperPid
 from sensorless.measurement import Measurement, Sample
 from sensorless.model import DiscreteModel, IdentifiedModel
+from sensorless.monitor import FaultDetected, Monitor, check_identification
 from sensorless.observers import ObserverBank
 
 PHASES: dict[int, str] = {
@@ -94,6 +96,7 @@ class SensorlessController:
         self.model: IdentifiedModel | None = None
         self.observers: ObserverBank | None = None
         self.law: ControlLaw | None = None
+        self.monitor: Monitor | None = None
         self.start: ControlStart | None = None
         self.t_now = 0.0  # time of the sample being processed (s): t = k h
         self.t_phase = 0.0  # when the phase began (s)
@@ -152,6 +155,8 @@ class SensorlessController:
         self.dm = DiscreteModel(model, self.h, tuning.t_leak)
         self.measure.set_actuator(model.J_m, model.k_t, model.friction)
         self.observers = ObserverBank(cfg, self.dm, tuning, theta0)
+        self.monitor = (Monitor(model, cfg.drive.i_max, self.h, cfg.drive.count,
+                                at_rest_checks=not testing) if cfg.control.fail_safe else None)
 
     def _make_law(self, start: ControlStart) -> ControlLaw:
         cfg = self.cfg
@@ -167,6 +172,8 @@ class SensorlessController:
         self.chain = fit_chain(exp.records(), exp.windows, exp.lines_w, cfg.drive, self.actuator,
                                cfg.measurement.g_dist, exp.multisine)
         model = identify(self.actuator, self.chain, cfg.drive, cfg.identification.k_source)
+        if cfg.control.fail_safe:
+            check_identification(self.chain, model, cfg.identification.top_line)
         out = self.out
         out.k_hat_ci, out.B_hat_ci = self.chain.k_ci, self.chain.B_ci
         out.k_hat_paper = self.chain.k_hat_paper
@@ -182,7 +189,7 @@ class SensorlessController:
         """Stop: command 0 from now on, phase 9, ``out.fault``; says which check failed."""
         self.messages.append(f"fault at t = {self.t_now:.3f} s: {check}: {detail}; "
                              "the controller has stopped itself (i_ref = 0 from now on)")
-        self.exp = self.observers = self.law = None
+        self.exp = self.observers = self.law = self.monitor = None
         self.out.fault = True
         self._set_phase(P_FAULT)
 
@@ -200,6 +207,9 @@ class SensorlessController:
             P_CONTROL: self._step_control, P_FORCING: self._step_control}
         try:
             u = handlers[self.phase](s) if self.phase in handlers else 0.0
+        except FaultDetected as err:
+            self.fault(err.check, err.detail)
+            u = 0.0
         except (FlexDriveError, np.linalg.LinAlgError, ValueError) as err:
             # an identification outside physical sense, or a model no law can be
             # designed for (the Riccati equations have no solution)
@@ -255,6 +265,10 @@ class SensorlessController:
         u = self.law.step(s.t, est, s)
         self.tau_known = self.law.known_torque()
         out.theta_ref_traj = self.law.theta_ref_now
+        if self.monitor is not None:
+            t_rest = getattr(getattr(self.law, "traj", None), "t_end", math.inf)
+            self.monitor.step(s.t, u, s.theta_m, s.omega_m, self.law.theta_ref_now, t_rest,
+                              obs.kalman.innovation)
         return u
 
     # ------------------------------------------------------------------ state
@@ -271,6 +285,7 @@ class SensorlessController:
             "exp": self.exp.get_state() if self.exp else None,
             "observers": self.observers.get_state() if self.observers else None,
             "law": self.law.get_state() if self.law else None,
+            "monitor": self.monitor.get_state() if self.monitor else None,
         }
 
     def set_state(self, st: dict[str, Any]) -> None:
@@ -282,7 +297,7 @@ class SensorlessController:
         self.chain = ChainEstimate.from_dict(st["chain"]) if st["chain"] else None
         self.model = IdentifiedModel.from_dict(st["model"]) if st["model"] else None
         self.measure = Measurement(cfg.measurement.g_dist, self.h)
-        self.exp = self.observers = self.law = self.start = None
+        self.exp = self.observers = self.law = self.start = self.monitor = None
         if self.phase == P_EXP1:
             self.exp = ActuatorExperiment(cfg.drive)
         elif self.phase == P_EXP2:
@@ -292,7 +307,10 @@ class SensorlessController:
             if st["start"] is not None:
                 self.start = ControlStart(**st["start"])
                 self.law = self._make_law(self.start)
-        for block, key in ((self.exp, "exp"), (self.observers, "observers"), (self.law, "law")):
+        if st["monitor"] is None:
+            self.monitor = None
+        for block, key in ((self.exp, "exp"), (self.observers, "observers"), (self.law, "law"),
+                           (self.monitor, "monitor")):
             if block is not None:
                 block.set_state(st[key])
         self.measure.set_state(st["measure"])

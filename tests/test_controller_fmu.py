@@ -538,7 +538,8 @@ def test_control_law_1_is_eq_22_on_the_fmus_own_estimate(make_slave, ctrl_dir: P
     i_ref on e = theta_ref_traj - theta_hat[1], its integral (rectangle rule, h) and its
     derivative (difference quotient through g_lpf/(s + g_lpf), exact) returns kp, ki, kd
     within 3 %, over the samples before the command first saturates."""
-    params = {"mode": 2, "control_law": 1, "controlled_mass": 1, "observer": 1, **PAPER_GAINS}
+    params = {"mode": 2, "control_law": 1, "controlled_mass": 1, "observer": 1, "fail_safe": 0,
+              **PAPER_GAINS}
     ctrl = Controller(make_slave, ctrl_dir, name="eq22", params=params).init()
     rows = fmu_loop(ctrl, 4000, DriveParameters(**REALISTIC))
     col = ctrl.out_names.index
