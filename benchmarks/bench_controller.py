@@ -19,8 +19,8 @@ import pythonfmu.builder  # noqa: F401  (the installed PythonFMU first, NOTES.md
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from fmu_src.sensorless_config import ControllerConfig  # noqa: E402
-from fmu_src.sensorless_supervisor import PHASES, SensorlessController  # noqa: E402
+from sensorless.config import ControllerConfig  # noqa: E402
+from sensorless.supervisor import PHASES, SensorlessController  # noqa: E402
 from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel  # noqa: E402
 
 H = 1e-3
@@ -49,8 +49,9 @@ def plain(cfg: ControllerConfig, seconds: float) -> tuple[dict[int, list[float]]
 
 def main() -> None:
     print("plain controller in a closed loop with the plain plant (realistic sensors)")
-    for label, cfg, T in (("mode 0, set-point", ControllerConfig(mode=0), 44.0),
-                          ("mode 0, Fig. 7 forcing", ControllerConfig(mode=0, forcing_amplitude=0.05), 40.0)):
+    for label, par, T in (("mode 0, set-point", {"mode": 0}, 44.0),
+                          ("mode 0, Fig. 7 forcing", {"mode": 0, "forcing_amplitude": 0.05}, 40.0)):
+        cfg = ControllerConfig.from_parameters(par)
         per_phase, slowest, plant_us = plain(cfg, T)
         print(f"  {label}: plant {1e6 * plant_us:.1f} us/step; slowest controller step "
               f"{1e3 * slowest:.0f} ms (the identification at the end of experiment 2)")

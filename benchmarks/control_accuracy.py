@@ -1,5 +1,6 @@
 """Accuracy of the Kalman observer and the estimation-based controller on the plant's
-TRUE angles (plain Python closed loop, one-step delay).  Prints tables; no asserts.
+TRUE angles (plain Python closed loop, one-step delay; the loop is
+``tests/plain_loops.py``'s).  Prints tables; no asserts.
 
     python benchmarks/control_accuracy.py [--quick]
 """
@@ -7,20 +8,26 @@ from __future__ import annotations
 
 import argparse
 import math
-import time
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
-from flexdrive_common.chain import modal_frequencies
-from fmu_src.sensorless_config import ControllerConfig
-from fmu_src.sensorless_control import (ChainFeedForward, ControlOptions, EstimationController,
-                                        MultiMove, SineTrajectory)
-from fmu_src.sensorless_kalman import KalmanChainObserver, KalmanTuning
-from fmu_src.sensorless_model import IdentifiedModel
-from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
 
-H = 1e-3
+from flexdrive_common.chain import modal_frequencies  # noqa: E402
+from plain_loops import H, control_loop, perturbed_model  # noqa: E402
+from sensorless.config import ControllerConfig  # noqa: E402
+from sensorless.damped_pid import ControlOptions  # noqa: E402
+from sensorless.feedforward import ChainFeedForward  # noqa: E402
+from sensorless.kalman import KalmanTuning  # noqa: E402
+from sensorless.model import IdentifiedModel  # noqa: E402
+from sensorless.trajectories import MultiMove, SineTrajectory  # noqa: E402
+from plant_models.flexible_drive_model import DriveParameters  # noqa: E402
+
 REALISTIC = DriveParameters(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=3)
 PLANTS = {
     "realistic": {},
@@ -34,32 +41,9 @@ PLANTS = {
 }
 
 
-def identified(p: DriveParameters) -> IdentifiedModel:
-    return IdentifiedModel(J_m=2.09e-5, J=p.J, k=p.k * 1.005, B=0.0, k_t=p.k_t * 0.995,
-                           tau_coulomb=0.8 * p.tau_coulomb, b_visc=1.2 * p.b_visc)
-
-
-def closed_loop(p, model, cfg, T, tau_ext=lambda t: 0.0, trajectory=None):
-    plant = FlexibleDriveModel(p)
-    obs = KalmanChainObserver(model, H, KalmanTuning(encoder_cpr=p.encoder_cpr))
-    ctrl = EstimationController(cfg, model, ControlOptions(encoder_cpr=p.encoder_cpr))
-    if trajectory is not None:
-        ctrl.set_trajectory(trajectory)
-    y, u_prev, fr_prev = plant.outputs, 0.0, 0.0
-    th, te = [], []
-    t_ctrl = 0.0
-    for k in range(int(round(T / H))):
-        t = k * H
-        c0 = time.perf_counter()
-        est = obs.step(u_prev, y.i_a, y.omega_m, fr_prev)
-        u = ctrl.step(t, est)
-        fr = ctrl.observer_known_torque()
-        t_ctrl += time.perf_counter() - c0
-        y = plant.step(u_prev, tau_ext(t), H)
-        u_prev, fr_prev = u, fr
-        th.append(np.r_[y.theta_m, y.theta])
-        te.append(est.tau_ext)
-    return np.array(th), np.array(te), ctrl, t_ctrl / max(1, int(round(T / H)))
+def config(**par) -> ControllerConfig:
+    """The controller's configuration from flat FMU parameter names."""
+    return ControllerConfig.from_parameters(par)
 
 
 def setpoints(quick: bool) -> None:
@@ -73,22 +57,24 @@ def setpoints(quick: bool) -> None:
             continue
         p = replace(REALISTIC, **kw)
         for j in (1, 2, 3):
-            cfg = ControllerConfig(controlled_mass=j, theta_ref=ref, trajectory_time=2.0)
-            th, _, ctrl, c = closed_loop(p, identified(p), cfg, 8.0)
-            cost.append(c)
+            cfg = config(controlled_mass=j, theta_ref=ref, trajectory_time=2.0,
+                         encoder_cpr=p.encoder_cpr)
+            run = control_loop(p, perturbed_model(p), cfg, 8.0)
+            th = run.theta
+            cost.append(run.cost)
             out = np.nonzero(np.abs(th[:, j] - ref) > math.radians(0.05))[0]
             settle = (out[-1] + 2) * H if len(out) else 0.0
             ov = max(0.0, float(np.max(th[:, j] - ref)))
             print(f"{name:18s} {j:4d} {math.degrees(th[-1, j] - ref):9.4f} "
                   f"{math.degrees(np.ptp(th[-1000:, 1:], axis=0).max()):8.4f} {settle:8.3f} "
                   f"{math.degrees(ov):13.4f} {math.degrees(np.ptp(th[-1000:, 0])):9.4f}")
-    print(f"observer + controller cost: {1e6 * float(np.mean(cost)):.1f} us/step")
+    print(f"measurement + observer + controller cost: {1e6 * float(np.mean(cost)):.1f} us/step")
 
 
 def tracking() -> None:
     print("\nTracking of load 3 (realistic plant), error of the true angle vs the reference")
     p = REALISTIC
-    model = identified(p)
+    model = perturbed_model(p)
     ff = ChainFeedForward(model)
     trajs = {
         "multi-segment (57,-29,46 deg)": MultiMove(0.0, [(0.5, 1.5, 1.0), (2.5, 1.0, -0.5),
@@ -98,21 +84,13 @@ def tracking() -> None:
     }
     print(f"{'trajectory':32s} {'ff':>3s} {'RMS deg':>8s} {'peak deg':>9s}")
     for name, tr in trajs.items():
+        # the reference state of load 3 at t_{k+1}, where run.theta[k] is taken
+        ref = np.array([ff(tr.derivatives((k + 1) * H, ff.n_derivs - 1))[0][3]
+                        for k in range(6000)])
         for use_ff in (True, False):
-            plant = FlexibleDriveModel(p)
-            obs = KalmanChainObserver(model, H, KalmanTuning(encoder_cpr=8000))
-            ctrl = EstimationController(ControllerConfig(controlled_mass=3), model,
-                                        ControlOptions(feedforward=use_ff))
-            ctrl.set_trajectory(tr)
-            y, u_prev, fr_prev, e = plant.outputs, 0.0, 0.0, []
-            for k in range(6000):
-                est = obs.step(u_prev, y.i_a, y.omega_m, fr_prev)
-                u = ctrl.step(k * H, est)
-                fr_prev = ctrl.observer_known_torque()
-                y = plant.step(u_prev, 0.0, H)
-                u_prev = u
-                e.append(y.theta[2] - ff(tr.derivatives((k + 1) * H, ff.n_derivs - 1))[0][3])
-            e = np.degrees(np.array(e[500:]))
+            run = control_loop(p, model, config(controlled_mass=3), 6.0, trajectory=tr,
+                               options=ControlOptions(feedforward=use_ff))
+            e = np.degrees(run.theta[500:, 3] - ref[500:])
             print(f"{name:32s} {'on' if use_ff else 'off':>3s} {np.sqrt(np.mean(e ** 2)):8.4f} "
                   f"{np.abs(e).max():9.4f}")
 
@@ -124,20 +102,19 @@ def observer_rms() -> None:
                             tau_coulomb=0.9 * p.tau_coulomb)
     ws = [2.0, 5.0, 10.0, *modal_frequencies(p.J_m, p.J, p.k), 25.0, 50.0, 120.0]
     ph = np.random.default_rng(1).uniform(0, 2 * np.pi, len(ws))
+
+    def current(t: float) -> float:
+        return 0.1 + 0.005 * sum(math.sin(w * t + f) for w, f in zip(ws, ph))
+
+    def friction(s) -> float:  # the identified Coulomb friction at the measured speed
+        return -model.tau_coulomb * math.copysign(1.0, s.omega_m) if s.omega_m else 0.0
+
     for label, tun in (("for_estimation", KalmanTuning.for_estimation(8000)),
                        ("closed-loop default", KalmanTuning(encoder_cpr=8000))):
-        plant = FlexibleDriveModel(p)
-        obs = KalmanChainObserver(model, H, tun)
-        y, u_prev, err, tru = plant.outputs, 0.0, [], []
-        for k in range(6000):
-            u_next = 0.1 + 0.005 * sum(math.sin(w * (k + 1) * H + f) for w, f in zip(ws, ph))
-            fr = -model.tau_coulomb * math.copysign(1.0, y.omega_m) if y.omega_m else 0.0
-            est = obs.step(u_prev, y.i_a, y.omega_m, fr)
-            err.append(est.theta - np.r_[y.theta_m, y.theta])
-            tru.append(np.r_[y.theta_m, y.theta])
-            y = plant.step(u_prev, 0.0, H)
-            u_prev = u_next
-        err, tru = np.array(err)[1000:], np.array(tru)[1000:]
+        run = control_loop(p, model, config(), 6.0, t_start=math.inf, pre_current=current,
+                           pre_known_torque=friction, tuning=tun)
+        err = (run.theta_hat - run.theta_sampled)[1000:]
+        tru = run.theta_sampled[1000:]
         rms = np.degrees(np.sqrt((err ** 2).mean(axis=0)))
         defl = np.degrees((tru[:, 1:] - tru[:, :1]).std(axis=0))
         print(f"  {label:20s} RMS deg motor {rms[0]:.4f}, loads "
@@ -149,9 +126,11 @@ def external_torque() -> None:
     print("\nExternal torque step on load 3 at t = 4 s (realistic, holding 90 deg on load 3)")
     p = REALISTIC
     for tau in (0.002, 0.005, 0.01):
-        cfg = ControllerConfig(controlled_mass=3, theta_ref=math.pi / 2, trajectory_time=2.0)
-        th, te, _, _ = closed_loop(p, identified(p), cfg, 9.0,
-                                   tau_ext=lambda t, tau=tau: tau if t >= 4.0 else 0.0)
+        cfg = config(controlled_mass=3, theta_ref=math.pi / 2, trajectory_time=2.0,
+                     encoder_cpr=p.encoder_cpr)
+        run = control_loop(p, perturbed_model(p), cfg, 9.0,
+                           tau_ext=lambda t, tau=tau: tau if t >= 4.0 else 0.0)
+        th, te = run.theta, run.tau_ext_hat
         before, after = te[3000:3990].mean(), te[-1000:].mean()
         print(f"  tau_ext {1e3 * tau:5.1f} mN m: tau_ext_hat before {1e3 * before:7.3f}, "
               f"last 1 s {1e3 * after:7.3f} mN m; load 3 err "
