@@ -24,10 +24,17 @@ def _reference(scn, point) -> Path:
 
 
 def _run_all(scn_point):
+    """One point's traces, or the error that stopped it (as text: one scenario's failure
+    fails its own tests, not every test of the session)."""
+    from flexdrive_common.errors import FlexDriveError
+    from harness.errors import describe
     from harness.runner import run_scenario
 
     scn, point = scn_point
-    return run_scenario(scn.with_overrides(point), None, progress=False).traces
+    try:
+        return run_scenario(scn.with_overrides(point), None, progress=False).traces
+    except FlexDriveError as err:
+        return describe(err)
 
 
 @pytest.fixture(scope="session")
@@ -44,10 +51,19 @@ def scenario_runs() -> dict[str, list[tuple[dict, dict]]]:
     return out
 
 
+def _runs(scenario_runs, name: str) -> list[tuple[dict, dict]]:
+    """The scenario's runs; a run that failed fails the test with its reason."""
+    runs = scenario_runs[name]
+    for point, tr in runs:
+        if isinstance(tr, str):
+            pytest.fail(f"{name} {point} did not run: {tr}")
+    return runs
+
+
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_scenario_matches_its_reference(name: str, scenario_runs) -> None:
     scn = SCENARIOS[name]
-    for point, traces in scenario_runs[name]:
+    for point, traces in _runs(scenario_runs, name):
         res = check_reference(scn, traces, _reference(scn, point))
         assert res.passed, f"{name} {point}: " + res.summary()
 
@@ -68,7 +84,7 @@ def test_scenario_targets_hold(name: str, scenario_runs) -> None:
     """The issue's targets, in the scenario files: k_hat within 2 %, the controlled
     load's true angle within 0.05 deg of the set-point, every load still (p2p <= 0.05
     deg over the last second), tracking RMS, tau_ext estimate."""
-    report = evaluate(SCENARIOS[name], scenario_runs[name])
+    report = evaluate(SCENARIOS[name], _runs(scenario_runs, name))
     failed = [f"{r.metric} = {r.value:.4g} (target {r.target})" for r in report.rows
               if r.passed is False]
     assert not failed, f"{name}: " + "; ".join(failed)
@@ -78,7 +94,7 @@ def test_reference_catches_a_half_percent_offset(scenario_runs) -> None:
     """The closed-loop tubes are wide enough for CPU-to-CPU rounding but not for a
     regression: 0.5 % more move on the controlled load leaves its tube."""
     scn = SCENARIOS["setpoint_load3"]
-    (point, traces), = scenario_runs["setpoint_load3"]
+    (point, traces), = _runs(scenario_runs, "setpoint_load3")
     bad = dict(traces)
     bad["plant.theta[3]"] = traces["plant.theta[3]"] * 1.005
     res = check_reference(scn, bad, _reference(scn, point))

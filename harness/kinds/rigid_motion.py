@@ -5,10 +5,11 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 
 from harness import metrics as M
 from harness.figures import Ctx, color, deg, style
-from harness.kinds.base import Kind, Row, Runs, controller_value, kind_option, n_loads
+from harness.kinds.base import Kind, Row, Runs, Trace, controller_value, kind_option, n_loads
 
 if TYPE_CHECKING:
     from harness.scenarios import Scenario
@@ -19,6 +20,27 @@ RIGID_VALID_PCT = 10.0
 PAPER_VALID_BELOW = 4.0
 
 
+def rigid_motion_fitted(trace: Trace, phase: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """The rigid-motion estimate of Eq. (10) with its integration constants fitted.
+
+    The FMU's ``theta_hat_rigid`` runs on line with ``c1 = c2 = 0``; any constant bias
+    of ``tau_ref_hat`` (friction left over, N m) then grows as ``t^2``.  As in the
+    identification, ``c1 t + c2`` and a constant-torque term ``c0 t^2`` are fitted by
+    least squares to the motor angle over the experiment (the joint deflection the
+    motor angle adds averages out).  Returns the experiment's mask and the estimate
+    (rad).
+    """
+    m = M.signal(trace, "controller.phase") == phase
+    if not m.any():
+        raise M.MetricError(f"phase {phase} is not in the trace")
+    t = M.signal(trace, "time")[m]
+    raw = M.signal(trace, "controller.theta_hat_rigid")[m]
+    tt = t - t[0]
+    A = np.column_stack([np.ones_like(tt), tt, tt ** 2])
+    c, *_ = np.linalg.lstsq(A, M.signal(trace, "plant.theta_m")[m] - raw, rcond=None)
+    return m, raw + A @ c
+
+
 def rows(scn: "Scenario", runs: Runs) -> list[Row]:
     """Per excitation frequency: the worst load's RMS error of Eq. 10 (rad and % of the
     sine's RMS, ``sine_amplitude / sqrt 2``) and the chain's flexing."""
@@ -26,7 +48,7 @@ def rows(scn: "Scenario", runs: Runs) -> list[Row]:
     for point, tr in runs:
         sine_rms = kind_option(scn, "sine_amplitude", point) / math.sqrt(2.0)
         f = controller_value(scn, "f_init", 1.0, point)
-        m, th = M.rigid_motion_fitted(tr)
+        m, th = rigid_motion_fitted(tr)
         n = n_loads(tr)
         worst = max(M.rms(th - M.signal(tr, f"plant.theta[{i}]")[m]) for i in range(1, n + 1))
         flex = M.rms(M.signal(tr, "plant.theta_m")[m] - M.signal(tr, f"plant.theta[{n}]")[m])
@@ -46,7 +68,7 @@ def plot(ctx: Ctx, runs: Runs, fig: Any) -> None:
         f = controller_value(ctx.scn, "f_init", 1.0, point)
         ctx.phase_mask(tr, 2, "experiment 2, the rigid-motion experiment")
         ctx.sig(tr, "controller.theta_hat_rigid")
-        m, est = M.rigid_motion_fitted(tr)  # Eq. 10 with c1, c2 fitted
+        m, est = rigid_motion_fitted(tr)  # Eq. 10 with c1, c2 fitted
         n = ctx.n_loads(tr)
         t = ctx.sig(tr, "time")[m]
         a, b = axes[row]

@@ -3,13 +3,14 @@ settling, overshoot, both observers' errors; the figure magnifies the end of the
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
 from harness import metrics as M
 from harness.figures import (BAND_DEG, SMOOTH, Ctx, color, deg, first_run, moving_mean, style)
-from harness.kinds.base import (K_METRICS, Kind, Row, Runs, controlled_load, Trace, k_rows,
+from harness.kinds.base import (K_METRICS, Kind, Row, Runs, Trace, controlled_load, k_rows,
                                 n_loads, set_point)
 
 if TYPE_CHECKING:
@@ -20,6 +21,52 @@ PAPER_FINAL_ERROR_DEG = {1: 0.1, 2: 0.15}
 #: Metrics a sweep reports as the worst over its runs (what targets check).
 WORST_OF_RUNS = ("k_hat_abs_error_pct", "final_error_deg", "residual_p2p_deg",
                  "settling_time", "overshoot_pct")
+
+
+@dataclass(frozen=True)
+class SetpointMetrics:
+    """How a set-point move ended, on the plant's true angles."""
+
+    final_error_deg: float
+    residual_p2p_deg: tuple[float, ...]
+    settling_time: float
+    overshoot_pct: float
+
+
+def setpoint_metrics(trace: Trace, load: int, n: int, theta_ref: float,
+                     band_deg: float = 0.05, last: float = 1.0) -> SetpointMetrics:
+    """Final error, residual vibration, settling time and overshoot of a set-point run.
+
+    Args:
+        load: the controlled load (1..n).
+        theta_ref: its set-point (rad).
+        band_deg: settling band around the set-point (deg).
+        last: length of the final window for the error and the peak-to-peak (s).
+    """
+    t = M.signal(trace, "time")
+    t_start = M.control_start(trace)
+    end = M.window(trace, t[-1] - last)
+    th = M.signal(trace, f"plant.theta[{load}]")
+    final = math.degrees(float(np.mean(th[end])) - theta_ref)
+    p2p = tuple(math.degrees(float(np.ptp(M.signal(trace, f"plant.theta[{i}]")[end])))
+                for i in range(1, n + 1))
+    ctl = M.window(trace, t_start)
+    err = np.degrees(th[ctl] - theta_ref)
+    outside = np.flatnonzero(np.abs(err) > band_deg)
+    if outside.size == 0:
+        settle = 0.0
+    elif outside[-1] == err.size - 1:
+        settle = math.inf
+    else:
+        settle = float(t[ctl][outside[-1] + 1] - t_start)
+    start_angle = float(th[ctl][0])
+    move = theta_ref - start_angle
+    if abs(move) > 0:
+        over = float(np.max((th[ctl] - theta_ref) * math.copysign(1.0, move)))
+        overshoot = max(0.0, 100.0 * over / abs(move))
+    else:
+        overshoot = 0.0
+    return SetpointMetrics(final, p2p, settle, overshoot)
 
 
 def rows(scn: "Scenario", runs: Runs) -> list[Row]:
@@ -44,7 +91,7 @@ def _run_rows(scn: "Scenario", point: Mapping[str, Any], tr: Trace) -> list[Row]
     load = controlled_load(scn, point)
     n = n_loads(tr)
     ref = set_point(scn, point)
-    sp = M.setpoint_metrics(tr, load, n, ref)
+    sp = setpoint_metrics(tr, load, n, ref)
     t0 = M.control_start(tr)
     paper = PAPER_FINAL_ERROR_DEG.get(load)
     return [

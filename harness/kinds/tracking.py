@@ -9,10 +9,17 @@ import numpy as np
 
 from harness import metrics as M
 from harness.figures import (BAND_DEG, SMOOTH, Ctx, color, deg, first_run, moving_mean, style)
-from harness.kinds.base import K_METRICS, Kind, Row, Runs, controlled_load, k_rows
+from harness.kinds.base import K_METRICS, Kind, Row, Runs, Trace, controlled_load, k_rows
 
 if TYPE_CHECKING:
     from harness.scenarios import Scenario
+
+
+def tracking_errors(trace: Trace, load: int, t0: float, t1: float | None = None) -> tuple[float, float]:
+    """RMS and peak (deg) of the true angle of ``load`` minus the controller's reference."""
+    m = M.window(trace, t0, t1)
+    e = M.signal(trace, f"plant.theta[{load}]")[m] - M.signal(trace, "controller.theta_ref_traj")[m]
+    return math.degrees(M.rms(e)), math.degrees(float(np.max(np.abs(e))))
 
 
 def rows(scn: "Scenario", runs: Runs) -> list[Row]:
@@ -20,7 +27,7 @@ def rows(scn: "Scenario", runs: Runs) -> list[Row]:
     _, tr = runs[0]
     load = controlled_load(scn)
     t0 = M.control_start(tr)
-    rms, peak = M.tracking_errors(tr, load, t0)
+    rms, peak = tracking_errors(tr, load, t0)
     return [*k_rows(scn, tr),
             Row("tracking_rms_deg", rms, "deg", "shown, not quantified (Fig. 10)"),
             Row("tracking_peak_deg", peak, "deg", "shown, not quantified (Fig. 10)")]
