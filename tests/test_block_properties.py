@@ -243,19 +243,16 @@ def test_actuator_experiment_bounded_and_restores(data, i_max: float) -> None:
     k = data.draw(st.integers(0, len(seq)))
     samples = samples_of(Measurement(100.0, H), seq)
 
+    first = ActuatorExperiment(drive, **kw)
+    made = [first]
+
     def make() -> ActuatorExperiment:
-        return ActuatorExperiment(drive, **kw)
+        return made.pop() if made else ActuatorExperiment(drive, **kw)
 
-    holder: list[ActuatorExperiment] = []
-
-    def step(e: ActuatorExperiment, s: Sample) -> float:
-        holder[:] = [e]
-        return e.step(s)
-
-    u = restore_check(make, step, samples, k)
+    u = restore_check(make, lambda e, s: e.step(s), samples, k)
     assert_finite(u)
     assert_within(u, i_max)
-    rec = holder[0].records()
+    rec = first.records()
     assert len(rec.i_a) == len(rec.omega_m) == n_steps
     assert_finite([rec.i_a, rec.omega_m])
 
