@@ -223,12 +223,19 @@ def imported_modules(stage: Path) -> list[str]:
     checks that an interpreter imports them before it uses it."""
     bundled = {p.stem if p.is_file() else p.name for p in stage.iterdir()} | {"pythonfmu"}
     found: set[str] = set()
+
+    def visit(node: ast.AST) -> None:
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            return  # imports for type checkers only: not run
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            found.add(node.module)
+        for child in ast.iter_child_nodes(node):
+            visit(child)
+
     for path in sorted(stage.rglob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
-            if isinstance(node, ast.Import):
-                found.update(alias.name for alias in node.names)
-            elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
-                found.add(node.module)
+        visit(ast.parse(path.read_text(encoding="utf-8"), str(path)))
     return sorted(m for m in found if m.split(".")[0] not in bundled
                   and m.split(".")[0] not in sys.stdlib_module_names)
 

@@ -78,3 +78,23 @@ def test_a_changed_loader_source_gives_another_binary(tmp_path: Path, loader: by
     changed.write_text(text.replace("no usable Python interpreter", "no usable Python"))
     assert compile_loader(changed) != loader
     assert compile_loader() == loader
+
+
+def test_loader_checks_what_the_code_imports(tmp_path: Path) -> None:
+    """resources/flexdrive_python.txt lists the third-party modules the staged sources
+    import, wherever (in functions too), but not the standard library, the FMU's own
+    packages, relative imports or imports for type checkers only."""
+    from harness.build import imported_modules
+
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "a.py").write_text(
+        "from typing import TYPE_CHECKING\nimport numpy as np\nif TYPE_CHECKING:\n"
+        "    import matplotlib\nfrom . import b\nfrom pkg import c\n"
+        "def f():\n    from scipy.linalg import expm\n")
+    (tmp_path / "Model.py").write_text("import pkg.a, json\nimport Model\n")
+    assert imported_modules(tmp_path) == ["numpy", "scipy.linalg"]
+    for spec in SPECS:
+        with zipfile.ZipFile(DIST / spec.filename()) as zf:
+            text = zf.read("resources/flexdrive_python.txt").decode()
+        modules = next(ln for ln in text.splitlines() if ln.startswith("modules ")).split()[1:]
+        assert "numpy" in modules and any(m.startswith("scipy") for m in modules), modules
