@@ -163,7 +163,7 @@ def run_fmu(fmu: str, params: dict[str, Any], kind: str, N: int, repeat: int,
         u = excitation(kind, N)
         inputs = [n for n in ("i_ref", "u") if n in var][:1]
 
-        def run() -> None:
+        def run(N: int = N) -> None:
             s = FMU2Slave(guid=md.guid, unzipDirectory=unzipdir,
                           modelIdentifier=md.coSimulation.modelIdentifier, instanceName="b")
             s.instantiate()
@@ -182,6 +182,7 @@ def run_fmu(fmu: str, params: dict[str, Any], kind: str, N: int, repeat: int,
             s.terminate()
             s.freeInstance()
 
+        run(10)  # untimed: the first instance imports numpy, scipy, ... into the process
         return best_of(repeat, run) / N
 
 
