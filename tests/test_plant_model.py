@@ -394,6 +394,24 @@ def test_same_seed_same_trace_other_seed_other_trace() -> None:
     assert not np.array_equal(a["i_a"], c["i_a"])
 
 
+def test_noise_is_the_generators_sequence_one_draw_per_step() -> None:
+    """With the motor current 0, i_a is sigma times the seed's PCG64 normal draws taken
+    one at a time (the plant draws them in blocks: the same sequence), across block
+    boundaries and across a state saved and restored in the middle of a block."""
+    import json
+
+    sigma, seed = 2e-3, 21
+    gen = np.random.Generator(np.random.PCG64(seed))
+    expected = [sigma * gen.standard_normal() for _ in range(700)]
+    model = FlexibleDriveModel(DriveParameters(current_noise=sigma, seed=seed))
+    got = [model.step(0.0, 0.0, H).i_a for _ in range(300)]
+    state = json.loads(json.dumps(model.get_state()))
+    other = FlexibleDriveModel(DriveParameters(current_noise=sigma, seed=5))
+    other.set_state(state)
+    got += [other.step(0.0, 0.0, H).i_a for _ in range(400)]
+    assert got == expected
+
+
 def test_get_set_state_reproduces_bit_for_bit() -> None:
     import json
 
