@@ -8,9 +8,12 @@ when the run completed, else where and why it stopped (:class:`harness.recording
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Callable, Protocol, Sequence
+import contextlib
+import signal
+import threading
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Protocol, Sequence
 
-from harness.errors import StartValueError
+from harness.errors import RunInterrupted, StartValueError
 from harness.recording import Stop
 
 if TYPE_CHECKING:
@@ -134,3 +137,51 @@ class Progress:
         if self._bar is not None:
             self._bar.close()
             self._bar = None
+
+
+class StopOnSignal:
+    """Stops the run between two steps once SIGINT or SIGTERM has come (see
+    :func:`stop_on_signals`): the FMUs run Python in this interpreter, so an exception
+    raised by a signal handler inside an FMU's code would make that FMU fail fatally;
+    the handler only notes the signal, and this observer raises :class:`RunInterrupted`
+    at ``t_k``, after the row of ``t_k`` is recorded."""
+
+    def __init__(self) -> None:
+        self.signal_name = ""
+
+    def setup(self, sim: "CoSimulation") -> None:
+        pass
+
+    def bind(self, n_steps: int) -> None:
+        pass
+
+    def observe(self, k: int, t: float) -> None:
+        if self.signal_name:
+            raise RunInterrupted(self.signal_name)
+
+    def end(self, stop: Stop | None) -> None:
+        pass
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[StopOnSignal]:
+    """While the block runs, SIGINT and SIGTERM ask the :class:`StopOnSignal` it yields
+    to stop the run; a second signal raises at once. Main thread only (elsewhere the
+    observer never fires); the previous handlers come back afterwards."""
+    stopper = StopOnSignal()
+    if threading.current_thread() is not threading.main_thread():
+        yield stopper
+        return
+
+    def handler(signum: int, _frame: Any) -> None:
+        name = signal.Signals(signum).name
+        if stopper.signal_name:          # asked twice: stop now, wherever we are
+            raise RunInterrupted(name)
+        stopper.signal_name = name
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stopper
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)

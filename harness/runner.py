@@ -3,22 +3,20 @@
 :func:`run_scenario` checks the scenario against the FMUs' model descriptions before
 any FMU is loaded (:mod:`harness.scenario_check`), runs it, writes its trace (complete
 under its name, or partial and marked: :mod:`harness.recording`) and keeps it in
-memory. While it runs, SIGTERM stops the run like SIGINT does (the trace is marked
-with where it stopped), when it runs in the main thread.
+memory. While it runs (in the main thread), SIGINT and SIGTERM stop it between two
+steps (:func:`harness.observers.stop_on_signals`); the trace says where.
 """
 from __future__ import annotations
 
-import contextlib
-import signal
-import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
 from harness.comparison import ComparisonResult, compare_traces
-from harness.errors import HarnessError, RunInterrupted
+from harness.errors import HarnessError
+from harness.observers import stop_on_signals
 from harness.naming import CONTROLLER_FMU, PLANT_FMU
 from harness.scenario_check import check_scenario, descriptions
 from harness.scenarios import Scenario
@@ -32,24 +30,6 @@ class ScenarioRun:
     result: Any  # harness.master.RunResult
     csv_path: Path | None
     traces: dict[str, np.ndarray]
-
-
-@contextlib.contextmanager
-def stop_on_sigterm() -> Iterator[None]:
-    """Turn SIGTERM into :class:`RunInterrupted` while the block runs (main thread
-    only; elsewhere, and afterwards, the handler in place stays)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, _frame: Any) -> None:
-        raise RunInterrupted(signal.Signals(signum).name)
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def start_values(sim: Any, scn: Scenario) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -112,11 +92,11 @@ def run_scenario(scn: Scenario, csv_path: str | Path | None = None, *,
     mem = MemoryTrace()
     writer = CsvTraceWriter(csv_path, flush_every) if csv_path is not None else None
     try:
-        with stop_on_sigterm():
+        with stop_on_signals() as stopper:
             result = sim.run(scn.duration, scn.step, plant_start=p_start, controller_start=c_start,
                              inputs=dict(scn.inputs), record=list(scn.record) if scn.record else None,
                              sinks=[mem] + ([writer] if writer else []), progress=progress,
-                             record_every=scn.record_every)
+                             record_every=scn.record_every, observers=[stopper])
     except BaseException as err:
         if writer is not None and writer.stop is not None:
             older = (f"; {writer.path} is an older complete trace" if writer.path.is_file()

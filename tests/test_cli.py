@@ -169,11 +169,13 @@ def test_reference_regenerates_identical_bytes(capsys: pytest.CaptureFixture, tm
 
 
 @pytest.mark.parametrize("sig, said", [(signal.SIGTERM, "stopped by SIGTERM"),
-                                       (signal.SIGINT, "interrupted (SIGINT)")])
+                                       (signal.SIGINT, "stopped by SIGINT")])
 def test_a_run_stopped_by_a_signal_leaves_a_marked_partial_trace(
         capsys: pytest.CaptureFixture, tmp_path: Path, sig: signal.Signals, said: str) -> None:
     """Stopped mid-way, a run keeps every row so far under the partial name, with a last
-    line saying where and why it stopped; `compare` on it fails and says so."""
+    line saying where and why it stopped; `compare` on it fails and says so. (The run
+    stops between two steps: a signal handled inside the plant's Python code would make
+    the plant fail fatally instead.)"""
     env = dict(os.environ, FLEXDRIVE_CACHE=os.environ["FLEXDRIVE_CACHE"])
     proc = subprocess.Popen([sys.executable, "-m", "harness.cli", "run", "plant_multisine",
                              "--set", "duration=600", "--out", str(tmp_path), "--no-progress"],
@@ -196,8 +198,8 @@ def test_a_run_stopped_by_a_signal_leaves_a_marked_partial_trace(
     assert m and said in m.group(4), why
     k, last = int(m.group(1)), float(m.group(3))
     assert float(m.group(2)) == k * 1e-3
-    # every row to the last is there (the signal came before or after step k's row)
-    assert k >= 1000 and len(traces["time"]) in (k, k + 1) and traces["time"][-1] == last
+    # every row to the last is there: t_0 .. t_k (stopped after step k's row)
+    assert k >= 1000 and len(traces["time"]) == k + 1 and traces["time"][-1] == last == k * 1e-3
     assert np.array_equal(traces["time"], np.arange(len(traces["time"])) * 1e-3)
     ref = str(scenarios.load_scenario("plant_multisine").reference_path())
     code, out, err = flexdrive(capsys, "compare", str(partial), ref, "--scenario", "plant_multisine")
