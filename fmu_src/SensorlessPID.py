@@ -49,6 +49,9 @@ _INTEGERS = (
     ("controlled_mass", "which load's estimate is fed back: 1..n"),
     ("observer", "which estimate feeds the controller: 0 Kalman observer, 1 the paper's "
                  "recursive chain (Eq. 16-20)"),
+    ("model_current", "what drives the Kalman observer's model: 0 the controller's own command, "
+                      "1 the measured current i_a (default: it includes the current loop and "
+                      "the limit)"),
     ("control_law", "0: the product's law (PID on the estimate, active damping of every mode, "
                     "feed-forward); 1: Eq. 22 exactly as printed"),
     ("k_source", "stiffness used: 0 the impedance fit; 1 Eq. 15 corrected for n loads; "

@@ -137,11 +137,20 @@ class StartValues:
 
 @dataclass(frozen=True)
 class ObserverConfig:
-    """Which flexible-motion estimate is fed back: 0 Kalman, 1 the recursive chain."""
+    """The observers.
+
+    Attributes:
+        observer: which flexible-motion estimate is fed back: 0 Kalman, 1 the recursive chain.
+        model_current: what drives the Kalman observer's model: 0 the controller's own
+            command, 1 the measured current ``i_a`` (it includes the current loop's lag
+            and the current limit).
+    """
 
     observer: int = OBSERVER_KALMAN
+    model_current: int = 1
 
     def __post_init__(self) -> None:
+        _choice("model_current", self.model_current, {0: "command", 1: "measured i_a"})
         _choice("observer", self.observer, {OBSERVER_KALMAN: "Kalman",
                                             OBSERVER_RECURSIVE: "recursive chain"})
 

@@ -29,7 +29,8 @@ viscous friction is fed forward with the sign of the motor's reference velocity 
 the reference moves, of the observer's predicted motor velocity once arrived (tanh over
 ``friction_eps``); the observer is told the same torque.  Ending: once arrived, the
 command is held while the motor count's centre is within ``band`` (0.6 count) of the
-set-point (with the chain at rest and no load torque every angle equals the motor's).
+motor's rest angle for the set-point: the set-point itself less the controlled load's
+deflection under the estimated load torque (``j tau_ext / k``).
 """
 from __future__ import annotations
 
@@ -241,6 +242,16 @@ class DampedPid:
         x_ref0, _ = self.reference(t)
         x_ref1, _ = self.reference(t1)
         x_mid, tau_ff = self.reference(t1 + 0.5 * h)  # torque held over [t1, t1 + h]
+        # under a load torque the chain is deflected at rest: the reference state is the
+        # controlled load on its reference with every other body where the identified
+        # static torque on the last load puts it (the law cancels the torque at the
+        # motor).  The identified value, not the observer's live estimate: that one is
+        # noisy and its noise, through the energy weights, shook the loads (0.11 deg p-p
+        # against 0.034 on the nominal rig).
+        defl = mod.deflection(mod.tau_load)
+        defl -= defl[self.j]
+        x_ref0[:m] += defl
+        x_ref1[:m] += defl
         self.theta_ref_now = float(x_ref0[self.j])
         if not self.opt.feedforward:
             tau_ff = 0.0
@@ -249,7 +260,7 @@ class DampedPid:
         self.tau_fric = self.friction_torque(omega_ref_m)
         e = float(est.theta[self.j] - x_ref0[self.j])
         if not moving and t >= self.traj.t_end + self.opt.settle_time:
-            e_count = est.theta_count + 0.5 * self.q - x_ref0[self.j]
+            e_count = est.theta_count + 0.5 * self.q - x_ref0[0]  # the motor's rest angle
             if abs(e_count) <= self.band:
                 if not self.holding:
                     self.holding = True

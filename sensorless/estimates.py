@@ -20,6 +20,8 @@ class ActuatorEstimate:
         i_visc: viscous friction as current per speed (A s/rad).
         tau_coulomb: Coulomb friction torque ``k_t i_coulomb`` (N m).
         b_visc: viscous friction ``k_t i_visc`` (N m s/rad).
+        tau_load, tau_load_ci: a constant torque on the load side (N m; positive in +theta,
+            like ``tau_ext``) and its 95 % half-width.
         plateau_speeds, plateau_currents: mean motor speed (rad/s) and mean current (A)
             over each plateau window (the data of the friction fit).
     """
@@ -29,6 +31,8 @@ class ActuatorEstimate:
     i_visc: float
     tau_coulomb: float
     b_visc: float
+    tau_load: float = 0.0
+    tau_load_ci: float = 0.0
     plateau_speeds: tuple[float, ...] = ()
     plateau_currents: tuple[float, ...] = ()
 
@@ -43,9 +47,10 @@ class ActuatorEstimate:
             return 0.0
         return math.copysign(self.i_coulomb, omega) + self.i_visc * omega
 
-    def friction_torque(self, omega: float) -> float:
-        """Friction at speed ``omega`` (rad/s) as torque (N m); 0 at rest."""
-        return self.k_t * self.friction_current(omega)
+    @property
+    def friction_coefficients(self) -> tuple[float, float]:
+        """``(tau_coulomb, b_visc)`` (N m, N m s/rad) at this ``k_t``."""
+        return self.k_t * self.i_coulomb, self.k_t * self.i_visc
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -105,17 +110,21 @@ class ChainEstimate:
 
 def identify(actuator: ActuatorEstimate, chain: ChainEstimate, drive: DriveData,
              k_source: int = 0) -> IdentifiedModel:
-    """The identified model: ``J_m`` nominal, ``J`` as told, ``k``, ``B`` from the fit
-    ``k_source`` names (the impedance fit, or Eq. 15 corrected or as printed; ``B``
-    clipped at 0), ``k_t`` from experiment 1 times the impedance fit's torque scale
-    (Eq. 15 cannot separate a torque scale: experiment 1's ``k_t`` is kept with it),
-    friction from experiment 1's currents times that ``k_t``."""
+    """The identified model: ``J_m`` nominal, ``J`` as told, ``k`` from the fit
+    ``k_source`` names (the impedance fit, or Eq. 15 corrected or as printed), ``k_t``
+    from experiment 1 times the impedance fit's torque scale (Eq. 15 cannot separate a
+    torque scale: experiment 1's ``k_t`` is kept with it), friction and the load torque
+    from experiment 1 (currents times that ``k_t``).  ``B``: the lower end of its 95 %
+    interval (at least 0): an observer and a law that count on damping the chain lacks
+    let the modes grow, while under-estimating it costs little (NOTES.md)."""
     if k_source == K_PAPER_CORRECTED:
-        k, B, k_t = chain.k_hat_paper, chain.B_hat_paper, actuator.k_t
+        k, B, B_ci, k_t = chain.k_hat_paper, chain.B_hat_paper, chain.B_ci_paper, actuator.k_t
     elif k_source == K_PAPER_PRINTED:
-        k, B, k_t = chain.k_hat_paper_raw, chain.B_hat_paper, actuator.k_t
+        k, B, B_ci, k_t = chain.k_hat_paper_raw, chain.B_hat_paper, chain.B_ci_paper, actuator.k_t
     else:
-        k, B, k_t = chain.k_hat, chain.B_hat, chain.k_t_hat
-    return IdentifiedModel(J_m=drive.J_m_nom, J=tuple(drive.J), k=k, B=max(0.0, B), k_t=k_t,
+        k, B, B_ci, k_t = chain.k_hat, chain.B_hat, chain.B_ci, chain.k_t_hat
+    scale = k_t / actuator.k_t
+    return IdentifiedModel(J_m=drive.J_m_nom, J=tuple(drive.J), k=k, B=max(0.0, B - B_ci), k_t=k_t,
                            tau_coulomb=max(0.0, k_t * actuator.i_coulomb),
-                           b_visc=max(0.0, k_t * actuator.i_visc))
+                           b_visc=max(0.0, k_t * actuator.i_visc),
+                           tau_load=actuator.tau_load * scale)

@@ -238,7 +238,8 @@ class ChainExperiment(_Experiment):
         self.w_hat = w_new
         self._record(s, tau=True)
         ref = self.reference(self.k)
-        ff = self.act.k_t * self.act.friction_current(ref[1])
+        # friction, and holding experiment 1's load torque
+        ff = self.act.k_t * self.act.friction_current(ref[1]) - self.act.tau_load
         return self.loop.step(s.theta_m, s.omega_m, ref, ff)
 
     def _extra_state(self) -> dict[str, Any]:

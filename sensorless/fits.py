@@ -61,14 +61,18 @@ def fit_actuator(rec: Records, plateaus: Sequence[tuple[int, int, float]],
                  J_total: float) -> ActuatorEstimate:
     """Momentum balance between averaging windows of experiment 1.
 
-    ``k_t i - tau_c sign(w) - b w = dP/dt`` with ``P = J_total w_m + sum J_i (w_i -
-    w_m)``; averaged over a plateau window the last term is small.  Between windows A
-    and B: ``k_t dmean(int i) - tau_c dmean(int sign w) - b dmean(theta_m) = J_total
-    dmean(w_m)``, linear in ``(k_t, tau_c, b)``.  Each plateau window is split in two
-    halves: 8 windows, 7 equations for 3 unknowns.
+    ``k_t i - tau_c sign(w) - b w + tau_L = dP/dt`` with ``P = J_total w_m + sum J_i (w_i -
+    w_m)`` and ``tau_L`` an unknown constant torque on the load side (gravity on an arm,
+    a belt's preload: it does not flip with the direction, Coulomb friction does);
+    averaged over a plateau window the last term of ``P`` is small.  Between windows A
+    and B: ``k_t dmean(int i) - tau_c dmean(int sign w) - b dmean(theta_m) + tau_L dmean(t)
+    = J_total dmean(w_m)``, linear in ``(k_t, tau_c, b, tau_L)``.  Each plateau window is
+    split in two halves: 8 windows, 7 equations for 4 unknowns.  A Coulomb torque on the
+    loads flips with the common motion: it is found in ``tau_c``.
     """
     h, i, w = rec.h, rec.i_a, rec.omega_m
     Ci, Cs, Cw = np.cumsum(i) * h, np.cumsum(np.sign(w)) * h, np.cumsum(w) * h
+    t = np.arange(1, len(i) + 1) * h
     wins: list[Window] = []
     speeds, currents = [], []
     for a, b, _ in plateaus:
@@ -76,15 +80,16 @@ def fit_actuator(rec: Records, plateaus: Sequence[tuple[int, int, float]],
         wins += [(a, m), (m, b)]
         speeds.append(float(np.mean(w[a:b])))
         currents.append(float(np.mean(i[a:b])))
-    feats = np.array([[np.mean(Ci[a:b]), -np.mean(Cs[a:b]), -np.mean(Cw[a:b]),
+    feats = np.array([[np.mean(Ci[a:b]), -np.mean(Cs[a:b]), -np.mean(Cw[a:b]), np.mean(t[a:b]),
                        J_total * np.mean(w[a:b])] for a, b in wins])
     d = feats[1:] - feats[:1]
-    x, *_ = np.linalg.lstsq(d[:, :3], d[:, 3], rcond=None)
-    k_t, tau_c, b_v = (float(v) for v in x)
+    x, ci = ols(d[:, :4], d[:, 4])
+    k_t, tau_c, b_v, tau_L = (float(v) for v in x)
     if not k_t > 0.0:
         raise ParameterError("k_t_hat", k_t, "experiment 1 found no positive torque constant")
     return ActuatorEstimate(k_t=k_t, i_coulomb=tau_c / k_t, i_visc=b_v / k_t,
-                            tau_coulomb=tau_c, b_visc=b_v,
+                            tau_coulomb=tau_c, b_visc=b_v, tau_load=tau_L,
+                            tau_load_ci=float(ci[3]),
                             plateau_speeds=tuple(speeds), plateau_currents=tuple(currents))
 
 

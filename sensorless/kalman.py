@@ -141,9 +141,14 @@ class KalmanChainObserver:
             R = t.sigma_angle ** 2
         P = _prior_covariance(self.Phi, C, Qd, R)
         self.L = (P @ C.T / (float(P[0, 0]) + R)).ravel()
-        self.x_pred = np.zeros(nx)  # a priori estimate at the current sample
-        self.x_pred[:m] = float(initial_angle)
+        # a priori estimate at the current sample: at rest, the chain deflected by the
+        # identified load torque, which is the external torque's start value
+        self.x_pred = np.zeros(nx)
+        self.x_pred[:m] = float(initial_angle) + self.model.deflection(self.model.tau_load)
+        self.x_pred[nc + 1] = self.model.tau_load
         self.innovation = 0.0
+        self.x_post: np.ndarray | None = None  # filtered state (measured-current mode)
+        self.tau_known_prev = 0.0
 
     @classmethod
     def for_model(cls, model: IdentifiedModel, h: float, tuning: KalmanTuning | None = None,
@@ -154,20 +159,34 @@ class KalmanChainObserver:
 
     def step(self, s: Sample, i_applied: float, tau_known: float = 0.0) -> ChainEstimates:
         """One sample: measurements ``s``, the command (A) the plant applies over
-        ``[t_k, t_{k+1}]`` and the known motor torque (N m) over that step."""
+        ``[t_k, t_{k+1}]`` and the known motor torque (N m) over that step.
+
+        With ``use_measured_current`` the time update to ``t_k`` is made now, with the
+        current measured over the step just ended (``s.i_a``: it includes the current
+        loop's lag and the limit) instead of the command given for it; the prediction
+        for ``t_{k+1}`` handed to the law still uses the command (nothing else is known
+        of the coming step)."""
+        if self.use_measured_current and self.x_post is not None:
+            self.x_pred = (self.Phi @ self.x_post
+                           + self.Gam_u @ np.array([s.i_a, self.tau_known_prev]))
         y = s.theta_m + 0.5 * self.q  # count angle is floor(theta/q) q: centre it
         self.innovation = y - self.x_pred[0]
         x = self.x_pred + self.L * self.innovation
-        u = s.i_a if self.use_measured_current else float(i_applied)
-        self.x_pred = self.Phi @ x + self.Gam_u @ np.array([u, float(tau_known)])
+        x_next = self.Phi @ x + self.Gam_u @ np.array([float(i_applied), float(tau_known)])
+        if self.use_measured_current:
+            self.x_post, self.tau_known_prev = x, float(tau_known)
+        else:
+            self.x_pred = x_next
         m, nc = self.m, self.nc
         return ChainEstimates(theta=x[:m].copy(), omega=x[m:nc].copy(),
                               tau_ext=float(x[nc + 1]), d_motor=float(x[nc]),
-                              x_next=self.x_pred[:nc].copy(), theta_count=s.theta_m)
+                              x_next=x_next[:nc].copy(), theta_count=s.theta_m)
 
     def get_state(self) -> dict[str, Any]:
         """JSON-able state (floats round-trip exactly)."""
-        return {"x_pred": [float(v) for v in self.x_pred], "innovation": self.innovation}
+        return {"x_pred": [float(v) for v in self.x_pred], "innovation": self.innovation,
+                "x_post": None if self.x_post is None else [float(v) for v in self.x_post],
+                "tau_known_prev": self.tau_known_prev}
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore a state taken by :meth:`get_state`."""
@@ -176,3 +195,5 @@ class KalmanChainObserver:
             raise ParameterError("x_pred", len(x), f"must have {self.nx} entries")
         self.x_pred = x
         self.innovation = float(state["innovation"])
+        self.x_post = None if state["x_post"] is None else np.array(state["x_post"], dtype=float)
+        self.tau_known_prev = float(state["tau_known_prev"])

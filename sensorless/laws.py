@@ -17,13 +17,17 @@ import math
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+import numpy as np
+
 from sensorless.config import (FF_SHARE, LAW_PAPER, TRAJ_MOVE, TRAJ_SEGMENTS, TRAJ_SINE,
                                ControllerConfig)
+from sensorless.feedforward import ChainFeedForward
 from sensorless.kalman import ChainEstimates
 from sensorless.measurement import Sample
 from sensorless.model import IdentifiedModel
 from sensorless.trajectories import (MultiMove, SineTrajectory, SmoothMove, Trajectory,
-                                     smoothstep_peak_acceleration, trajectory_from_dict)
+                                     smoothstep, smoothstep_peak_acceleration,
+                                     trajectory_from_dict)
 
 
 class ControlLaw(Protocol):
@@ -44,15 +48,44 @@ class ControlLaw(Protocol):
 
 
 def min_move_time(distance: float, model: IdentifiedModel, i_max: float, r: int) -> float:
-    """Shortest duration (s) of a smoothstep move of ``distance`` (rad) whose rigid-body
-    feed-forward current stays within ``FF_SHARE * i_max``: a move that asks for more
+    """Shortest duration (s) of a smoothstep move of ``distance`` (rad) of the last load
+    whose feed-forward current (the chain's whole inverse dynamics, :class:`ChainFeedForward`,
+    plus the Coulomb friction) stays within ``FF_SHARE * i_max``: a move that asks for more
     saturates the command, and a state feedback of a flexible chain is not stable under
-    a saturated command (measured: with i_max = 0.1 A a 2 s move of 90 deg ran away)."""
+    a saturated command (measured: with i_max = 0.1 A a 2 s move of 90 deg ran away).
+    The rigid-body part alone grows like ``d/T^2`` but the flexible part like
+    ``d/T^(2n+2)``: a short move of a few mrad asked for 7e5 A.  Bisection on ``T``
+    from the rigid-body bound (the peak falls with ``T``)."""
     if distance == 0.0:
         return 0.0
     J_tot = model.J_m + float(sum(model.J))
-    return math.sqrt(J_tot * abs(distance) * smoothstep_peak_acceleration(r)
-                     / (FF_SHARE * i_max * model.k_t))
+    # N m; 1 % kept back for the peak between the grid's points
+    budget = 0.99 * FF_SHARE * i_max * model.k_t - model.tau_coulomb
+    if budget <= 0.0:
+        return math.inf
+    T_lo = math.sqrt(J_tot * abs(distance) * smoothstep_peak_acceleration(r) / budget)
+    ff = ChainFeedForward(model)
+    tau = np.linspace(0.0, 1.0, 1001)
+    poly = smoothstep(r)
+    P = []
+    for _ in range(ff.n_derivs):
+        P.append(poly(tau))
+        poly = poly.deriv()
+    P = np.array(P).T  # (grid, derivative order)
+    q = ff.Mx[-1]  # torque per derivative of the last load's angle
+
+    def peak(T: float) -> float:
+        return abs(distance) * float(np.max(np.abs(P @ (q / T ** np.arange(ff.n_derivs)))))
+
+    T_hi = T_lo
+    while peak(T_hi) > budget:
+        T_hi *= 2.0
+    if T_hi == T_lo:
+        return T_lo
+    for _ in range(40):
+        T_mid = 0.5 * (T_lo + T_hi)
+        T_lo, T_hi = (T_lo, T_mid) if peak(T_mid) <= budget else (T_mid, T_hi)
+    return T_hi
 
 
 @dataclass(frozen=True)
@@ -89,8 +122,8 @@ def make_reference(cfg: ControllerConfig, model: IdentifiedModel, start: Control
         return SmoothMove(th0, a, t1, T, r)
     if c.trajectory == TRAJ_SEGMENTS:
         T = max(c.trajectory_time, 0.5, min_move_time(a, model, i_max, r))
-        segments = [(t0, T, a), (t0 + T + 1.0, 0.75 * T, -0.5 * a),
-                    (t0 + 1.75 * T + 2.0, 0.75 * T, 0.5 * a)]
+        T2 = max(0.75 * T, min_move_time(0.5 * a, model, i_max, r))
+        segments = [(t0, T, a), (t0 + T + 1.0, T2, -0.5 * a), (t0 + T + T2 + 2.0, T2, 0.5 * a)]
         return MultiMove(theta_hold, segments, r)
     assert c.trajectory == TRAJ_SINE
     return SineTrajectory(theta_hold, a, c.trajectory_freq, t0, c.trajectory_time, r)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 from flexdrive_common.errors import InputError, require_positive
 
@@ -136,10 +136,11 @@ class Sample:
 class Measurement:
     """Count angle and disturbance observer, run once per step for every block.
 
-    The observer's actuator model (``J_m``, ``k_t``, friction) changes with what is
-    known: nothing during experiment 1, experiment 1's result during experiment 2, the
-    identified model in control; :meth:`set_actuator` starts a fresh filter (the motor
-    is at rest at each of these switches).
+    The observer's actuator model (``J_m``, ``k_t``, Coulomb and viscous friction)
+    changes with what is known: nothing during experiment 1, experiment 1's result
+    during experiment 2, the identified model in control; :meth:`set_actuator` starts a
+    fresh filter (the motor is at rest at each of these switches).  The model is part
+    of the state, so a restore needs nothing else.
     """
 
     def __init__(self, g_dist: float, h: float) -> None:
@@ -148,13 +149,22 @@ class Measurement:
         self.g_dist, self.h = float(g_dist), float(h)
         self.angle = CountAngle()
         self.dob: ReflectedTorqueObserver | None = None
-        self.friction: Callable[[float], float] = lambda omega: 0.0
+        self.actuator: tuple[float, float, float, float] | None = None
         self.k = 0
 
-    def set_actuator(self, J_m: float, k_t: float, friction: Callable[[float], float]) -> None:
-        """Use ``J_m`` (kg m^2), ``k_t`` (N m/A) and ``friction(omega)`` (N m) from now on."""
+    def set_actuator(self, J_m: float, k_t: float, tau_coulomb: float, b_visc: float) -> None:
+        """Use ``J_m`` (kg m^2), ``k_t`` (N m/A) and the friction ``tau_coulomb`` (N m),
+        ``b_visc`` (N m s/rad), removed inside the filter, from now on."""
         self.dob = ReflectedTorqueObserver(J_m, k_t, self.g_dist, self.h)
-        self.friction = friction
+        self.actuator = (float(J_m), float(k_t), float(tau_coulomb), float(b_visc))
+
+    def friction(self, omega: float) -> float:
+        """The friction torque (N m) the observer removes at ``omega`` (rad/s); 0 at rest."""
+        if self.actuator is None:
+            return 0.0
+        _, _, tau_c, b = self.actuator
+        s = 1.0 if omega > 0.0 else (-1.0 if omega < 0.0 else 0.0)
+        return tau_c * s + b * omega
 
     def step(self, i_a: float, omega_m: float) -> Sample:
         """The sample at ``t = k h`` from the step's inputs; refuses non-finite ones."""
@@ -168,12 +178,14 @@ class Measurement:
         return s
 
     def get_state(self) -> dict[str, Any]:
-        return {"k": self.k, "angle": self.angle.get_state(),
+        return {"k": self.k, "angle": self.angle.get_state(), "actuator": self.actuator,
                 "dob": self.dob.get_state() if self.dob else None}
 
     def set_state(self, state: dict[str, Any]) -> None:
-        """Restore; the actuator model must have been set as it was (the supervisor does)."""
         self.k = int(state["k"])
         self.angle.set_state(state["angle"])
-        if self.dob is not None and state["dob"] is not None:
+        if state["actuator"] is None:
+            self.dob, self.actuator = None, None
+        else:
+            self.set_actuator(*state["actuator"])
             self.dob.set_state(state["dob"])

@@ -30,6 +30,8 @@ class IdentifiedModel:
         k_t: torque constant k_t_hat (N m/A).
         tau_coulomb: Coulomb friction of the motor (N m), from experiment 1.
         b_visc: viscous friction of the motor (N m s/rad), from experiment 1.
+        tau_load: constant torque on the load side (N m, +theta), from experiment 1; the
+            observer starts with it on the last load and the chain deflected by it.
     """
 
     J_m: float
@@ -39,6 +41,7 @@ class IdentifiedModel:
     k_t: float
     tau_coulomb: float = 0.0
     b_visc: float = 0.0
+    tau_load: float = 0.0
 
     def __post_init__(self) -> None:
         require_positive("J_m", self.J_m)
@@ -56,6 +59,12 @@ class IdentifiedModel:
     def masses(self) -> np.ndarray:
         """``[J_m, J_1 .. J_n]`` (kg m^2)."""
         return np.array([self.J_m, *self.J])
+
+    def deflection(self, tau: float) -> np.ndarray:
+        """Every body's angle relative to the motor's (rad) at rest under a torque ``tau``
+        (N m) on the last load: each joint carries it, so body ``i`` sits ``i tau/k``
+        ahead of the motor."""
+        return np.arange(self.n + 1) * (tau / self.k)
 
     def friction(self, omega: float) -> float:
         """Identified motor friction torque at ``omega`` (rad/s), N m; 0 at rest."""

@@ -68,8 +68,9 @@ class ObserverBank:
     """
 
     def __init__(self, cfg: ControllerConfig, dm: DiscreteModel, tuning: KalmanTuning,
-                 initial_angle: float, use_measured_current: bool = False) -> None:
-        self.kalman = KalmanChainObserver(dm, tuning, initial_angle, use_measured_current)
+                 initial_angle: float) -> None:
+        self.kalman = KalmanChainObserver(dm, tuning, initial_angle,
+                                          use_measured_current=cfg.observer.model_current == 1)
         chain = RecursiveChainObserver(dm.model, cfg.measurement.g_dist, cfg.measurement.g_lpf, dm.h)
         self.recursive = RecursiveObserver(chain, dm)
         self.selected = cfg.observer.observer

@@ -127,7 +127,8 @@ class SensorlessController:
     # ------------------------------------------------------------------ transitions
     def _start_chain_experiment(self, actuator: ActuatorEstimate, theta_m0: float) -> None:
         self.actuator = actuator
-        self.measure.set_actuator(self.cfg.drive.J_m_nom, actuator.k_t, actuator.friction_torque)
+        self.measure.set_actuator(self.cfg.drive.J_m_nom, actuator.k_t,
+                                  *actuator.friction_coefficients)
         self.exp = ChainExperiment(self.cfg.drive, self.cfg.identification, actuator,
                                    theta_m0=theta_m0)
 
@@ -153,7 +154,7 @@ class SensorlessController:
         cpr = cfg.drive.encoder_cpr
         tuning = KalmanTuning.for_estimation(cpr) if testing else KalmanTuning(encoder_cpr=cpr)
         self.dm = DiscreteModel(model, self.h, tuning.t_leak)
-        self.measure.set_actuator(model.J_m, model.k_t, model.friction)
+        self.measure.set_actuator(model.J_m, model.k_t, model.tau_coulomb, model.b_visc)
         self.observers = ObserverBank(cfg, self.dm, tuning, theta0)
         self.monitor = (Monitor(model, cfg.drive.i_max, self.h, cfg.drive.count,
                                 at_rest_checks=not testing) if cfg.control.fail_safe else None)

@@ -159,7 +159,7 @@ def chain_experiment(drive: DriveData, act: ActuatorEstimate, excitation: int = 
     experiment 1's ``k_t`` and friction."""
     meas = Measurement(G_DIST, H)
     meas.angle.theta = theta_m0
-    meas.set_actuator(drive.J_m_nom, act.k_t, act.friction_torque)
+    meas.set_actuator(drive.J_m_nom, act.k_t, *act.friction_coefficients)
     exp = ChainExperiment(drive, IdentificationConfig(excitation=excitation), act,
                           theta_m0=theta_m0, **kw)
     return exp, meas

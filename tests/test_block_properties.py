@@ -7,7 +7,7 @@ within +-i_max; and a state saved at a drawn sample, passed through JSON (as an 
 serialises it) and restored into a freshly built block (as an FMU restores into a
 fresh instance) gives the same outputs bit for bit for the rest of the sequence, and
 the same final state.  Law 0's feed-forward is checked against its share of i_max
-(``config.FF_SHARE``): a known failure, marked xfail.
+(``config.FF_SHARE``).
 
 Hypothesis is derandomised (the examples are a function of the test) and keeps no
 example database in the tree.
@@ -213,7 +213,7 @@ def test_measurement_finite_and_restores(seq, model: IdentifiedModel, actuator: 
     def make() -> Measurement:
         m = Measurement(100.0, H)
         if actuator:
-            m.set_actuator(model.J_m, model.k_t, model.friction)
+            m.set_actuator(model.J_m, model.k_t, model.tau_coulomb, model.b_visc)
         return m
 
     outs = restore_check(make, lambda m, x: asdict(m.step(*x)), seq, k)
@@ -275,7 +275,7 @@ def test_chain_experiment_bounded_and_restores(data, i_max: float, excitation: i
     k = data.draw(st.integers(0, len(seq)))
     meas = Measurement(100.0, H)
     meas.angle.theta = theta_m0
-    meas.set_actuator(drive.J_m_nom, act.k_t, act.friction_torque)
+    meas.set_actuator(drive.J_m_nom, act.k_t, *act.friction_coefficients)
     samples = samples_of(meas, seq)
     first = ChainExperiment(drive, ident, act, theta_m0=theta_m0, **kw)
     made = [first]
@@ -297,7 +297,7 @@ def test_chain_experiment_bounded_and_restores(data, i_max: float, excitation: i
 def _observer_inputs(data, model: IdentifiedModel, seq, i_max: float) -> list[tuple]:
     """(sample, command applied over the coming step, known motor torque) per step."""
     meas = Measurement(100.0, H)
-    meas.set_actuator(model.J_m, model.k_t, model.friction)
+    meas.set_actuator(model.J_m, model.k_t, model.tau_coulomb, model.b_visc)
     rng = np.random.default_rng(data.draw(st.integers(0, 2 ** 32 - 1)))
     u = np.clip(rng.normal(0.0, data.draw(st.floats(0.0, 1.0)) * i_max, len(seq)), -i_max, i_max)
     tau = [-model.friction(w) for _, w in seq]
@@ -459,16 +459,6 @@ def test_paper_pid_bounded_and_restores(par: dict[str, Any], model: IdentifiedMo
     _law_test(PaperPid, 1, par, model, data)
 
 
-FF_BUG = ("sensorless/laws.py min_move_time stretches a move only for its rigid-body "
-          "feed-forward (~ d/T^2), but the chain's inverse dynamics have derivatives up to "
-          "order 2n+2 (~ d/T^8): a short move asks far more, e.g. law 0 from a rigid angle of "
-          "0.0025 rad to theta_ref = 0 with trajectory_time = 0 (T = 42 ms) asks a feed-forward "
-          "of 7e5 A and a motor reference of 9e3 rad (i_max 2 A, FF_SHARE 0.5); 0.1 rad: 7.6 A; "
-          "0.05 rad with trajectory_time 0.3 s: 1.9 A; segments of 0.3 rad, trajectory_time 0: "
-          "1.27 A")
-
-
-@pytest.mark.xfail(strict=True, reason=FF_BUG)
 @settings(max_examples=10, deadline=None, derandomize=True, database=None,
           phases=[Phase.explicit, Phase.generate])
 @example(par={"controlled_mass": 1, "theta_ref": 0.0, "trajectory": 0, "trajectory_time": 0.0,

@@ -17,6 +17,7 @@ from sensorless.experiments import ActuatorExperiment, ChainExperiment
 from sensorless.fits import driving_point_impedance, fit_actuator, fit_chain, stiffness_gamma
 from sensorless.measurement import FirstOrderLag, Measurement
 from plant_models.flexible_drive_model import DEFAULT_J, DriveParameters, FlexibleDriveModel
+from plain_loops import chain_experiment
 
 H = 1e-3
 REAL = dict(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=7)
@@ -47,17 +48,6 @@ def _run(exp, plant: FlexibleDriveModel, meas: Measurement) -> list[float]:
         y = plant.step(u_prev, 0.0, H)
         u_prev = u
     return out
-
-
-def chain_experiment(drive: DriveData, act: ActuatorEstimate, excitation: int = MULTISINE,
-                     theta_m0: float = 0.0, **kw) -> tuple[ChainExperiment, Measurement]:
-    """Experiment 2 and the measurement block set up as the supervisor sets them up."""
-    meas = Measurement(G_DIST, H)
-    meas.angle.theta = theta_m0
-    meas.set_actuator(drive.J_m_nom, act.k_t, act.friction_torque)
-    exp = ChainExperiment(drive, IdentificationConfig(excitation=excitation), act,
-                          theta_m0=theta_m0, **kw)
-    return exp, meas
 
 
 def chain_fit(exp: ChainExperiment, drive: DriveData, act: ActuatorEstimate) -> ChainEstimate:
@@ -217,7 +207,7 @@ def test_online_rigid_motion_estimate_fig5(f_init: float) -> None:
     drive = DriveData()
     act = ActuatorEstimate(k_t=p.k_t, i_coulomb=0.0, i_visc=0.0, tau_coulomb=0.0, b_visc=0.0)
     meas = Measurement(G_DIST, H)
-    meas.set_actuator(drive.J_m_nom, act.k_t, act.friction_torque)
+    meas.set_actuator(drive.J_m_nom, act.k_t, *act.friction_coefficients)
     exp = ChainExperiment(drive, IdentificationConfig(f_init=f_init, excitation=SINE), act,
                           t_settle=0.0, sine_amplitude=2.0)
     plant = FlexibleDriveModel(p)
@@ -259,5 +249,6 @@ def test_fits_are_pure_functions_of_the_records() -> None:
     again = fit_chain(rec, e2.windows, e2.lines_w, drive, act, G_DIST, True)
     assert again == ch
     swapped = fit_chain(rec, e2.windows[::-1], e2.lines_w, drive, act, G_DIST, True)
-    assert swapped.k_hat == pytest.approx(ch.k_hat, rel=1e-9)
+    # the same minimum reached along another path: least_squares stops at xtol = 1e-8
+    assert swapped.k_hat == pytest.approx(ch.k_hat, rel=1e-7)
     assert np.array_equal(rec.i_a, before)
