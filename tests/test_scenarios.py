@@ -311,3 +311,26 @@ def test_profiles_are_inherited_and_overridden(tmp_path: Path) -> None:
     assert own.own_tolerances == ("controller.i_ref",)
     closed = [s for s in SCENARIOS.values() if s.closed_loop]
     assert len(closed) >= 11 and all(s.tolerances == scn.tolerances for s in closed)
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_every_packaged_scenario_fits_its_fmus(name: str) -> None:
+    """Names, types and ranges of every packaged scenario against dist/'s model
+    descriptions (read from the zip files; no FMU runs)."""
+    from harness.scenario_check import check_scenario, descriptions
+
+    scn = SCENARIOS[name]
+    check_scenario(scn, descriptions(scn))
+
+
+def test_the_harness_does_not_import_the_fmus_code() -> None:
+    """The report reads what it needs from the scenario, the traces and the FMUs' model
+    descriptions, never from the controller's or the plant's Python modules."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import harness.cli, harness.report, harness.plots, harness.workflows; "
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('fmu_src', 'sensorless', 'plant_models')); print(bad); sys.exit(1 if bad else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
