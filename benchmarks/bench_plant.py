@@ -126,11 +126,17 @@ def fmu_time(fmu: Path, params: dict[str, Any], kind: str, N: int, repeat: int,
                           json.dumps(params), "--kind", kind, "--steps", str(N),
                           "--repeat", str(repeat), "--outputs", json.dumps(outputs)],
                          capture_output=True, text=True, cwd=tempfile.gettempdir())
+    words = res.stdout.split()
     if res.returncode != 0:
         if "has no variable" in res.stdout + res.stderr:
             return None  # a parameter the baseline FMU does not have
-        raise RuntimeError(f"timing {fmu} failed:\n{res.stdout}{res.stderr}")
-    return float(res.stdout.split()[-1])
+        if not words:
+            raise RuntimeError(f"timing {fmu} failed:\n{res.stdout}{res.stderr}")
+        # the timing was printed and the process died afterwards (seen twice in about
+        # 100 worker processes: glibc's "corrupted double-linked list" at exit)
+        print(f"warning: the process timing {fmu.name} exited with {res.returncode} after "
+              f"the run: {res.stderr.strip()[-200:]}", file=sys.stderr)
+    return float(words[-1])
 
 
 def interleaved(repeat: int, *runs: Callable[[], float | None]) -> list[float | None]:

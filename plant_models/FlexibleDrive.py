@@ -17,7 +17,7 @@ from pythonfmu import DefaultExperiment, Fmi2Causality
 from flexdrive_common.errors import FlexDriveError
 from flexdrive_common.fmu_facade import FacadeBase
 from plant_models.flexible_drive_model import (DEFAULT_J, LOAD_PARAMETERS, DriveParameters,
-                                               FlexibleDriveModel)
+                                               FlexibleDriveModel, PlantOutputs)
 
 _P, _IN, _OUT = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
 
@@ -43,6 +43,9 @@ class FlexibleDrive(FacadeBase):
         self.i_ref = 0.0
         self.tau_ext = 0.0
         self.model: FlexibleDriveModel | None = None
+        #: the outputs the getters read: zeros until initialised, then the model's
+        self._zeros = PlantOutputs(0.0, 0.0, 0.0, 0.0, (0.0,) * n, (0.0,) * n, 0.0, 0.0, 0)
+        self.out = self._zeros
 
         def par_real(name: str, unit: str, text: str) -> None:
             self.add_real(name, _P, text, unit, lambda: self.par[name],
@@ -70,25 +73,26 @@ class FlexibleDrive(FacadeBase):
         self.add_real("tau_ext", _IN, "external torque on the last load inertia", "N.m",
                       lambda: self.tau_ext, lambda v: setattr(self, "tau_ext", float(v)))
 
-        def out(name: str, unit: str | None, text: str, get: Any) -> None:
-            self.add_real(name, _OUT, text, unit, lambda: get(self.model.outputs) if self.model else 0.0)
+        def out(name: str, unit: str, text: str, attr: str) -> None:
+            self.add_real(name, _OUT, text, unit, lambda: getattr(self.out, attr))
 
-        out("i_a", "A", "measured motor current (current sensor, with its noise)", lambda o: o.i_a)
+        out("i_a", "A", "measured motor current (current sensor, with its noise)", "i_a")
         out("omega_m", "rad/s", "measured motor velocity: encoder count difference over the step",
-            lambda o: o.omega_m)
-        out("theta_m", "rad", "true motor angle (ground truth)", lambda o: o.theta_m)
-        out("omega_m_true", "rad/s", "true motor velocity (ground truth)", lambda o: o.omega_m_true)
+            "omega_m")
+        out("theta_m", "rad", "true motor angle (ground truth)", "theta_m")
+        out("omega_m_true", "rad/s", "true motor velocity (ground truth)", "omega_m_true")
         for i in range(n):
-            out(f"theta[{i + 1}]", "rad", f"true angle of load {i + 1} (ground truth)",
-                lambda o, i=i: o.thetas[i])
+            self.add_real(f"theta[{i + 1}]", _OUT, f"true angle of load {i + 1} (ground truth)",
+                          "rad", lambda i=i: self.out.thetas[i])
         for i in range(n):
-            out(f"omega[{i + 1}]", "rad/s", f"true velocity of load {i + 1} (ground truth)",
-                lambda o, i=i: o.omegas[i])
+            self.add_real(f"omega[{i + 1}]", _OUT,
+                          f"true velocity of load {i + 1} (ground truth)", "rad/s",
+                          lambda i=i: self.out.omegas[i])
         out("tau_ref", "N.m", "true reflected torque k(theta_m-theta[1]) + B(omega_m_true-omega[1])",
-            lambda o: o.tau_ref)
-        out("i_motor", "A", "true motor current (after the current loop)", lambda o: o.i_motor)
+            "tau_ref")
+        out("i_motor", "A", "true motor current (after the current loop)", "i_motor")
         self.add_integer("encoder_count", _OUT, "encoder count (floor of theta_m / (2 pi/cpr))",
-                         lambda: self.model.outputs.encoder_count if self.model else 0)
+                         lambda: self.out.encoder_count)
         # per-load parameters last: the variables above keep their value references
         for name, unit, text in (
                 ("tau_coulomb_load", "N.m", "Coulomb friction torque on load {i} (bearing)"),
@@ -108,6 +112,7 @@ class FlexibleDrive(FacadeBase):
     def exit_initialization_mode(self) -> None:
         try:
             self.model = FlexibleDriveModel(self.parameters())
+            self.out = self.model.outputs
         except FlexDriveError as err:
             self.fail(err, "initialisation")
 
@@ -115,7 +120,7 @@ class FlexibleDrive(FacadeBase):
         # A bad input is refused with fmi2Discard and the state left as it was, so
         # the master loses nothing (PythonFMU 0.7 turns exceptions into fmi2Fatal).
         try:
-            self.model.step(self.i_ref, self.tau_ext, step_size)
+            self.out = self.model.step(self.i_ref, self.tau_ext, step_size)
         except FlexDriveError as err:
             return self.refuse(err, f"do_step at t = {current_time!r}")
         return True
@@ -133,7 +138,9 @@ class FlexibleDrive(FacadeBase):
         self.i_ref, self.tau_ext = state["i_ref"], state["tau_ext"]
         if state["model"] is None:  # taken before initialisation
             self.model = None
+            self.out = self._zeros
         else:
             if self.model is None or self.model.p != self.parameters():
                 self.model = FlexibleDriveModel(self.parameters())
             self.model.set_state(state["model"])
+            self.out = self.model.outputs
