@@ -574,7 +574,9 @@ def test_load_held_by_its_friction_below_breakaway_stays_exactly_at_rest() -> No
         assert np.all(o.theta == 0.0) and np.all(o.omega == 0.0)
     p = DriveParameters(B=1e-2, tau_coulomb_load=(0.0, 0.0, 2e-3), tau_load=(0.0, 0.0, 1e-3))
     model = FlexibleDriveModel(p)
-    i = -0.5e-3 / p.k_t  # pulls the chain back: load 3 sees at most 1 + 0.5 (x2 overshoot)
+    # the motor pulls back with 0.5 mN m, which joint 3 carries to load 3: with the
+    # overshoot at most twice that, load 3's holding torque stays in 0..1 mN m < 2 mN m
+    i = -0.5e-3 / p.k_t
     moved = 0.0
     for _ in range(2000):
         o = model.step(i, 0.0, H)
