@@ -331,8 +331,12 @@ class FlexibleDriveModel:
         into the physical one, to first order in the sub-step: 0 if the holding torque
         ``tau_h`` is within the cone (it stops and sticks), else the ratio of the net
         accelerations after and before the reversal, ``(tau_h + tau_c s)/(tau_h -
-        tau_c s)``, in (0, 1): friction opposes the new motion.  The kinetic energy
-        kept is less than the plant's own, so no energy is created (README)."""
+        tau_c s)``, in (0, 1): friction opposes the new motion.  Energy: after the
+        reversal the sub-step's friction did the work ``tau_c |dtheta|`` with
+        ``dtheta = a d^2 / 2`` (``J |a| = |tau_h| + tau_c``, ``d`` the time since the
+        reversal); the factor removes the share ``4 |tau_h| tau_c / (|tau_h| +
+        tau_c)^2`` of the kinetic energy ``J a^2 d^2 / 2``, which is at least that work
+        because ``|tau_h| > tau_c``: no energy is created (to first order in ``d``)."""
         tc = self._tc[j]
         held = self._holding_torque(x, j, tau_ext)
         if abs(held) <= tc or held * s >= 0.0:
