@@ -73,7 +73,11 @@ _OUTPUTS = (
     ("tau_ref_hat", "N.m", "estimated reflected torque (Eq. 8)"),
     ("tau_ext_hat", "N.m", "estimated external torque on the last load"),
     ("k_hat", "N.m/rad", "identified joint stiffness (the one used: see k_source)"),
-    ("B_hat", "N.m.s/rad", "identified joint damping"),
+    ("B_hat", "N.m.s/rad", "identified joint damping (the fit's estimate, clipped at 0)"),
+    ("B_design", "N.m.s/rad", "joint damping the observers and the law are designed for: the "
+                              "lower end of B_hat's 95 % interval (never more damping than sure)"),
+    ("tau_load_hat", "N.m", "identified constant torque on the load side (experiment 1; positive "
+                            "in +theta, like tau_ext)"),
     ("k_hat_ci", "N.m/rad", "half-width of the 95 % confidence interval of the impedance fit's k"),
     ("B_hat_ci", "N.m.s/rad", "half-width of the 95 % confidence interval of B_hat"),
     ("k_hat_paper", "N.m/rad", "stiffness by the paper's regression (Eq. 15), corrected for n loads"),

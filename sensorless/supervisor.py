@@ -69,6 +69,8 @@ class ControllerOutputs:
     k_t_hat: float = 0.0
     tau_coulomb_hat: float = 0.0
     b_visc_hat: float = 0.0
+    tau_load_hat: float = 0.0
+    B_design: float = 0.0
     theta_ref_traj: float = 0.0
     kp_used: float = 0.0
     ki_used: float = 0.0
@@ -133,9 +135,14 @@ class SensorlessController:
                                    theta_m0=theta_m0)
 
     def _show_model(self, model: IdentifiedModel) -> None:
+        """The model's values as outputs; ``B_hat`` is the fit's estimate (clipped at 0),
+        ``B_design`` the damping the observers and the law count on (its interval's
+        lower end)."""
         out = self.out
-        out.k_hat, out.B_hat, out.k_t_hat = model.k, model.B, model.k_t
+        out.k_hat, out.B_design, out.k_t_hat = model.k, model.B, model.k_t
+        out.B_hat = max(0.0, self.chain.B_hat) if self.chain is not None else model.B
         out.tau_coulomb_hat, out.b_visc_hat = model.tau_coulomb, model.b_visc
+        out.tau_load_hat = model.tau_load
 
     def _enter_control(self, model: IdentifiedModel) -> None:
         """Enter control (or the estimation test) on ``model``."""
@@ -233,6 +240,7 @@ class SensorlessController:
             out = self.out
             out.k_t_hat = act.k_t
             out.tau_coulomb_hat, out.b_visc_hat = act.tau_coulomb, act.b_visc
+            out.tau_load_hat = act.tau_load
             self._start_chain_experiment(act, s.theta_m)
             self._set_phase(P_EXP2)
         return u

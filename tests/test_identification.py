@@ -30,6 +30,11 @@ PLANTS = {
     "J3": (DriveParameters(**REAL, J=J3), J3),
     "kt5_Jm10": (DriveParameters(**REAL, k_t=0.0406 * 1.05, J_m=2.09e-5 * 1.1), DEFAULT_J),
     "friction": (DriveParameters(**{**REAL, "tau_coulomb": 1e-3}, b_visc=1e-5), DEFAULT_J),
+    # a static torque on the last load from the start, of either sign, and a Coulomb
+    # torque on it (bearing friction: it flips with the direction of motion)
+    "load+1mNm": (DriveParameters(**REAL, tau_load=(0.0, 0.0, 1e-3)), DEFAULT_J),
+    "load-1mNm": (DriveParameters(**REAL, tau_load=(0.0, 0.0, -1e-3)), DEFAULT_J),
+    "load_coulomb": (DriveParameters(**REAL, tau_coulomb_load=(0.0, 0.0, 3e-4)), DEFAULT_J),
 }
 
 
@@ -85,7 +90,18 @@ def test_stiffness_within_half_percent_and_in_ci(name: str) -> None:
     assert abs(model.k_t / p.k_t - 1) < 0.003, model.k_t
 
 
-@pytest.mark.parametrize("name", ["realistic", "friction"])
+@pytest.mark.parametrize("name", ["realistic", "load+1mNm", "load-1mNm", "friction"])
+def test_load_torque_is_an_unknown_of_the_fit(name: str) -> None:
+    """Experiment 1's momentum balance carries a constant load-side torque as its own
+    unknown: it is found to 0.05 mN m (5 % of 1 mN m; 0 where there is none) and does
+    not leak into the friction (Coulomb within 0.05 mN m of the truth)."""
+    p, _, _, act, _, _, _, _ = identified(name)
+    truth = sum(p.tau_load) if p.tau_load else 0.0
+    assert abs(act.tau_load - truth) < 5e-5, (act.tau_load, truth)
+    assert abs(act.tau_coulomb - p.tau_coulomb) < 5e-5, act.tau_coulomb
+
+
+@pytest.mark.parametrize("name", ["realistic", "friction", "load+1mNm", "load-1mNm"])
 def test_friction(name: str) -> None:
     """Coulomb within 15 % + 2e-5 N m; viscous within 1e-5 N m s/rad (6e-5 N m at the
     top plateau speed): the viscous part is the weak one (see the report)."""
