@@ -95,8 +95,11 @@ _KEPT: list[Any] = []
 
 def keep_alive(obj: Any) -> None:
     """Keep ``obj`` referenced until the process ends (a logger callback a PythonFMU
-    binary may still call; an instance abandoned after fmi2Fatal)."""
+    binary may still call; an instance abandoned after fmi2Fatal), through the
+    interpreter's shutdown too: the extra reference is never released, so clearing the
+    modules at exit does not free a callback a binary may still call then."""
     _KEPT.append(obj)
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
 
 
 def script_module(unzipdir: Path) -> str | None:

@@ -13,8 +13,9 @@ is extracted or loaded) and refuses, naming the file, the key and the reason:
 - a tolerance the file itself gives for a signal the scenario does not record (a
   profile's entries may cover signals it does not record).
 
-:data:`RANGES` declares the ranges of the contract's parameters (``INTERFACE.md``);
-a parameter it does not list (a new one) is checked for name and type only. ``J[]``
+:data:`RANGES` declares the ranges of the contract's parameters (``INTERFACE.md``), no
+stricter than the FMUs' own checks (a test holds them to it); a parameter it does not
+list (a new one) is checked for name and type only. ``J[]``
 stands for every ``J[i]``; ``"n"`` as an upper bound is the number of loads (the
 ``J[i]`` parameters of that FMU).
 """
@@ -70,8 +71,9 @@ RANGES: dict[str, dict[str, Range]] = {
         "k_hat_start": NON_NEGATIVE, "B_hat_start": NON_NEGATIVE,
         "tau_coulomb_start": NON_NEGATIVE, "b_visc_start": NON_NEGATIVE,
         "kp": NON_NEGATIVE, "ki": NON_NEGATIVE, "kd": NON_NEGATIVE,
-        "trajectory_time": NON_NEGATIVE, "trajectory_freq": NON_NEGATIVE,
-        "forcing_amplitude": NON_NEGATIVE, "encoder_cpr": NON_NEGATIVE, "seed": NON_NEGATIVE,
+        "trajectory_time": NON_NEGATIVE, "forcing_amplitude": NON_NEGATIVE,
+        "encoder_cpr": NON_NEGATIVE, "seed": NON_NEGATIVE, "model_current": Range(0, 1),
+        "k_source": Range(0, 2), "fail_safe": Range(0, 1),
     },
 }
 

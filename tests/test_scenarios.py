@@ -334,3 +334,57 @@ def test_the_harness_does_not_import_the_fmus_code() -> None:
             "('fmu_src', 'sensorless', 'plant_models')); print(bad); sys.exit(1 if bad else 0)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+_PROBE = r"""
+import json, os, sys
+from harness.coupling import CoSimulation
+from harness.errors import CoSimulationError
+from harness.scenario_check import RANGES, _range
+out = []
+with CoSimulation(sys.argv[1], sys.argv[2], cache_dir=sys.argv[3]) as sim:
+    for role, table in RANGES.items():
+        unit = sim.unit(role)
+        n = sum(1 for v in unit.md.modelVariables if v.name.startswith("J[") and v.causality == "parameter")
+        for v in unit.md.modelVariables:
+            rng = _range(role, v, n) if v.causality == "parameter" else None
+            if rng is None or v.min is not None or v.max is not None:
+                continue
+            hi = n if rng.hi == "n" else rng.hi
+            for x in ([rng.lo if rng.lo_open else rng.lo - 1] if rng.lo is not None else []) + (
+                    [hi + 1] if hi is not None else []):
+                x = int(x) if v.type == "Integer" else float(x)
+                start = {"plant": {}, "controller": {"mode": 2, "k_hat_start": 0.1627,
+                                                    "B_hat_start": 8.82e-6}}
+                start[role][v.name] = x
+                try:
+                    sim.run(0.002, plant_start=start["plant"], controller_start=start["controller"],
+                            progress=False, record=["plant.theta_m"])
+                    out.append([role, v.name, x, ""])
+                except CoSimulationError as err:
+                    out.append([role, v.name, x, err.fmu_message])
+print(json.dumps(out), flush=True)
+os._exit(0)   # skip the interpreter's shutdown after dozens of abandoned instances
+"""
+
+
+def test_the_declared_ranges_are_no_stricter_than_the_fmus(tmp_path: Path) -> None:
+    """Every value just outside a range of harness.scenario_check.RANGES is one the FMU
+    itself refuses at initialisation: the early check refuses nothing the FMU would
+    take. (In a subprocess: each refusal leaves an abandoned PythonFMU instance.)"""
+    import json
+    import subprocess
+    import sys
+
+    from harness.naming import CONTROLLER_FMU, PLANT_FMU
+
+    proc = subprocess.run([sys.executable, "-c", _PROBE, str(PLANT_FMU), str(CONTROLLER_FMU),
+                           str(tmp_path / "cache")], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    results = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert len(results) >= 30    # every range of both tables that the FMUs have
+    accepted = [f"{role}.{name} = {x}" for role, name, x, said in results if not said]
+    assert not accepted, f"the FMU takes values the harness refuses: {accepted}"
+    for role, name, x, said in results:   # refused for that value (the plant's seed < 0
+        # fails inside numpy, unnamed: the early check is what names it)
+        assert name in said or (role, name) == ("plant", "seed"), (role, name, x, said)
