@@ -157,6 +157,27 @@ def test_ideal_plant_equals_ode_solution(J: tuple[float, ...], wc: float, extra:
     np.testing.assert_array_equal(sim["i_a"], sim["i_motor"])
 
 
+def test_variable_steps_are_exact_and_the_cache_stays_bounded() -> None:
+    """Steps of 12 different lengths in turn: the ideal plant still equals the ODE
+    solution step by step, and with friction the cache keeps at most 8 step lengths."""
+    lengths = [H * (0.5 + 0.1 * j) for j in range(12)]
+    p = DriveParameters(**PAPER)
+    f, m = reference_rhs(p)
+    model = FlexibleDriveModel(p)
+    x = np.zeros(2 * m)
+    for k in range(240):
+        h, u = lengths[k % 12], 0.3 * math.sin(0.02 * k)
+        o = model.step(u, 0.0, h)
+        x = solve_ivp(f, (0.0, h), x, method="DOP853", rtol=1e-10, atol=1e-14,
+                      args=(u, 0.0)).y[:, -1]
+        np.testing.assert_allclose(np.r_[o.theta_m, o.theta, o.omega_m_true, o.omega], x,
+                                   rtol=1e-7, atol=1e-12)
+    fric = FlexibleDriveModel(DriveParameters(tau_coulomb=TC, tau_coulomb_load=(0, 0, TC)))
+    for k in range(240):
+        fric.step(0.2 * math.sin(0.05 * k), 0.0, lengths[k % 12])
+        assert len(fric._cache) <= 8 and set(fric._powers) == set(fric._cache)
+
+
 # ---------------------------------------------------------------- modes and energy
 def reference_modes(J_m: float, J: tuple[float, ...], k: float) -> np.ndarray:
     M, _, K = reference_matrices(J_m, J, k, 0.0)
