@@ -26,11 +26,12 @@ Reference: :func:`sensorless.laws.make_reference`; the identified chain's invers
 dynamics (:class:`~sensorless.feedforward.ChainFeedForward`) give every body's
 reference state and the feed-forward torque.  Friction: the identified Coulomb and
 viscous friction is fed forward with the sign of the motor's reference velocity while
-the reference moves, of the observer's predicted motor velocity once arrived (tanh over
-``friction_eps``); the observer is told the same torque.  Ending: once arrived, the
-command is held while the motor count's centre is within ``band`` (0.6 count) of the
-motor's rest angle for the set-point: the set-point itself less the controlled load's
-deflection under the estimated load torque (``j tau_ext / k``).
+the reference moves (tanh over ``friction_eps``), and once arrived in the direction the
+feedback asks for (``demand_eps``: a stuck motor has no velocity sign, and a quantised
+observer's velocity sign made the loop hunt); the observer is told the same torque.
+With that, the loop needs no hold at the end (an earlier version froze the command
+inside a dead band of the motor count: the hunting stopped, but whatever vibration the
+loads had then rang on with the motor stuck in its friction).
 """
 from __future__ import annotations
 
@@ -79,17 +80,17 @@ class ControlOptions:
         smoothness: vanishing derivatives of a move at both ends (None: 2n+2).
         friction_eps: velocity (rad/s) over which the friction feed-forward's sign is
             smoothed (tanh).
-        band: accepted final error of the motor count's centre (rad); None = 0.6 count.
-        settle_time: time after the reference arrives before the hold may engage (s).
         feedforward: False drops the model-based feed-forward torque (for comparison).
+        demand_eps: once arrived, the Coulomb friction is compensated in the direction
+            the feedback asks for, ``tau_c tanh(k_t u_fb / (demand_eps tau_c))``; 0: by
+            the sign of the observer's predicted motor velocity, as while moving.
     """
 
     weights: LqrWeights = field(default_factory=LqrWeights)
     smoothness: int | None = None
     friction_eps: float = 0.1
-    band: float | None = None
-    settle_time: float = 0.3
     feedforward: bool = True
+    demand_eps: float = 0.2
 
 
 def _augmented(dm: DiscreteModel, j: int) -> tuple[np.ndarray, np.ndarray]:
@@ -178,13 +179,9 @@ class DampedPid:
         c = cfg.control
         self.gains = ((c.kp, c.ki, c.kd) if c.gains_given
                       else (float(K[self.j]), self.Ki, float(K[self.m + self.j])))
-        q = cfg.drive.count
-        self.q = q
-        self.band = self.opt.band if self.opt.band is not None else max(0.6 * q, 1e-6)
         self.traj = make_reference(cfg, mod, start, self.r)
         self.xi = 0.0
-        self.holding = False
-        self.u_hold = self.u_last = self.v_last = 0.0
+        self.u_last = self.v_last = 0.0
         self.pid_given = c.gains_given
         self.tau_fric = 0.0
         self.theta_ref_now = float(self.traj.derivatives(start.t_first, 0)[0])
@@ -259,17 +256,17 @@ class DampedPid:
         omega_ref_m = float(x_mid[m]) if moving else float(est.x_next[m])
         self.tau_fric = self.friction_torque(omega_ref_m)
         e = float(est.theta[self.j] - x_ref0[self.j])
-        if not moving and t >= self.traj.t_end + self.opt.settle_time:
-            e_count = est.theta_count + 0.5 * self.q - x_ref0[0]  # the motor's rest angle
-            if abs(e_count) <= self.band:
-                if not self.holding:
-                    self.holding = True
-                    self.u_hold = self.u_last
-                return self.u_hold
-            self.holding = False
         dx = est.x_next - x_ref1
         xi_new = self.xi + h * e
         u_fb = -float(self.K @ dx) - self.Ki * xi_new - self.Ku * self.v_last
+        if not moving and self.opt.demand_eps > 0.0 and mod.tau_coulomb > 0.0:
+            # A stuck motor has no velocity to take friction's sign from, and a quantised
+            # observer's velocity flips at random: compensating by it made the loop hunt
+            # (the motor 0.25 deg p-p, the loads 0.05-0.08 deg).  The sign of what the
+            # feedback asks for removes the dead zone the loop sees, not the holding
+            # torque (static friction may hold a load torque: it is left out).
+            self.tau_fric = mod.tau_coulomb * math.tanh(
+                mod.k_t * u_fb / (self.opt.demand_eps * mod.tau_coulomb))
         u = (tau_ff + self.tau_fric - est.d_motor - est.tau_ext) / mod.k_t + u_fb
         i_max = self.cfg.drive.i_max
         u_sat = min(max(u, -i_max), i_max)
@@ -289,12 +286,11 @@ class DampedPid:
 
     # ------------------------------------------------------------------ state
     def get_state(self) -> dict[str, Any]:
-        return {"traj": self.traj.to_dict(), "xi": self.xi, "holding": self.holding,
-                "u_hold": self.u_hold, "u_last": self.u_last, "v_last": self.v_last,
+        return {"traj": self.traj.to_dict(), "xi": self.xi,
+                "u_last": self.u_last, "v_last": self.v_last,
                 "tau_fric": self.tau_fric, "theta_ref_now": self.theta_ref_now}
 
     def set_state(self, st: dict[str, Any]) -> None:
         self.traj = trajectory_from_dict(st["traj"])
-        for name in ("xi", "u_hold", "u_last", "v_last", "tau_fric", "theta_ref_now"):
+        for name in ("xi", "u_last", "v_last", "tau_fric", "theta_ref_now"):
             setattr(self, name, float(st[name]))
-        self.holding = bool(st["holding"])

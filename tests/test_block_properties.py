@@ -425,8 +425,6 @@ def _law_test(law_cls, law: int, par: dict[str, Any], model: IdentifiedModel, da
     start = ControlStart(0.0, 0.0, data.draw(st.floats(-1.0, 1.0)), rigid)
     inputs = _law_inputs(data, model.n, ref, data.draw(st.integers(50, 900)), rigid)
     k = data.draw(st.integers(0, len(inputs)))
-    # law 0 holds its command once arrived: as often as not, save in a hold (if any)
-    in_hold = law == 0 and data.draw(st.booleans())
     tuning = KalmanTuning()
     require_designable(cfg, model)
 
@@ -438,8 +436,7 @@ def _law_test(law_cls, law: int, par: dict[str, Any], model: IdentifiedModel, da
         u = lw.step(*x)
         return u, lw.known_torque(), lw.theta_ref_now
 
-    outs = restore_check(make, step, inputs, k,
-                         save_when=lambda lw: lw.holding if in_hold else True)
+    outs = restore_check(make, step, inputs, k)
     assert_finite(outs)
     assert_within([o[0] for o in outs], cfg.drive.i_max)
 
@@ -448,7 +445,7 @@ def _law_test(law_cls, law: int, par: dict[str, Any], model: IdentifiedModel, da
 @given(par=control_params(0), model=models(n=3), data=st.data())
 def test_damped_pid_bounded_and_restores(par: dict[str, Any], model: IdentifiedModel, data) -> None:
     """Law 0 (product tuning or given gains, every trajectory): command finite and
-    within +-i_max, also while holding; restore into a freshly designed law."""
+    within +-i_max, also once arrived; restore into a freshly designed law."""
     _law_test(DampedPid, 0, par, model, data)
 
 

@@ -126,13 +126,7 @@ NON_DEFAULT = {
 }
 
 
-SOFT_MISS = pytest.mark.xfail(strict=True, reason="known weakness: on the soft chain the "
-                              "motor's stick-slip cycle rings load 1 by 0.05-0.06 deg p2p, "
-                              "above the 0.05 deg target")
-
-
-@pytest.mark.parametrize("name,plant", [pytest.param(k, v, marks=SOFT_MISS if k == "k=0.12" else ())
-                                        for k, v in NON_DEFAULT.items()])
+@pytest.mark.parametrize("name,plant", list(NON_DEFAULT.items()))
 def test_setpoint_non_default_plants(name: str, plant: dict) -> None:
     p = replace(REALISTIC, seed=5, **plant)
     j = 1 + list(NON_DEFAULT).index(name) % 3
@@ -143,9 +137,9 @@ def test_setpoint_non_default_plants(name: str, plant: dict) -> None:
     assert p2p <= TARGET, math.degrees(p2p)
 
 
-@pytest.mark.xfail(reason="known weakness: with 1 mN m Coulomb friction the loop keeps a "
-                          "stick-slip limit cycle of 0.2-0.4 deg p2p (closed loop not "
-                          "passive from motor torque to motor velocity)", strict=True)
+@pytest.mark.xfail(reason="known weakness: with 1 mN m Coulomb friction (5x the rig's) the "
+                          "loads keep 0.16 deg p-p (0.2-0.4 before the friction was "
+                          "compensated by the feedback's demand)", strict=True)
 def test_setpoint_heavy_friction() -> None:
     p = replace(REALISTIC, seed=5, tau_coulomb=1e-3, b_visc=1e-5)
     cfg = config(controlled_mass=2, theta_ref=math.pi / 2, trajectory_time=2.0)
@@ -236,8 +230,9 @@ def test_external_torque_estimate() -> None:
     assert abs((after - before) - tau) < 0.1 * tau, (before, after)
 
 
-@pytest.mark.xfail(reason="known weakness: under a static load torque the motor holds a "
-                          "torque in friction and the loop hunts (0.1-0.3 deg p2p)",
+@pytest.mark.xfail(reason="known weakness: 5 s after a 5 mN m step load 3 is still 0.1 deg "
+                          "off (the integral's pace; still within 0.02 deg p-p); 10 s after "
+                          "a 2.5 mN m step it is within 0.04 deg (scenario torque_steps)",
                    strict=True)
 def test_external_torque_rejection() -> None:
     run, _ = _external_run()
@@ -259,7 +254,9 @@ def test_current_limit_holds_and_the_move_is_stretched() -> None:
     plant = FlexibleDriveModel(DriveParameters(encoder_cpr=8000, current_noise=2e-3,
                                                tau_coulomb=2e-4, seed=3))
     i_max = 0.1
-    ctrl = SensorlessController(config(mode=2, i_max=i_max, trajectory_time=0.0))
+    # mode 2 with the friction an identification finds (the law compensates it)
+    ctrl = SensorlessController(config(mode=2, i_max=i_max, trajectory_time=0.0,
+                                       tau_coulomb_start=1.85e-4))
     u, y, cmds, th = 0.0, plant.outputs, [], []
     for _ in range(15000):
         u_next = ctrl.step(y.i_a, y.omega_m).i_ref

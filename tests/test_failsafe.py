@@ -32,9 +32,14 @@ MISMATCHED = {  # the plant's truth; the controller is told the rig (mode 2 star
 }
 
 
+#: mode 2's start values: the rig's stiffness and damping, and the friction an
+#: identification of the rig finds (experiment 1: 0.185 mN m for the true 0.2)
+START = {"mode": 2, "k_hat_start": 0.1627, "tau_coulomb_start": 1.85e-4}
+
+
 def run(plant: dict, T: float = 15.0, **par) -> tuple[np.ndarray, np.ndarray, list[str], SensorlessController]:
     """Mode 2 on load 3 (90 deg), returns (commands A, true angles rad, log, controller)."""
-    ctrl = SensorlessController(ControllerConfig.from_parameters({"mode": 2, **par}))
+    ctrl = SensorlessController(ControllerConfig.from_parameters({**START, **par}))
     p = FlexibleDriveModel(DriveParameters(**{**REAL, **plant}))
     y, u, us, th, log = p.outputs, 0.0, [], [], []
     for _ in range(int(round(T / H))):
@@ -60,13 +65,7 @@ def longest_at_limit(u: np.ndarray, i_max: float = 2.0) -> float:
     return best * H
 
 
-LIMIT_CYCLE = pytest.mark.xfail(strict=True, reason="known weakness: the motor's encoder/friction "
-                                "limit cycle rings the loads by 0.053 deg p-p (target 0.05) on "
-                                "a last load 1.5x heavier than the model's")
-
-
-@pytest.mark.parametrize("name", [pytest.param(n, marks=LIMIT_CYCLE) if n == "J3 x1.5" else n
-                                  for n in MISMATCHED])
+@pytest.mark.parametrize("name", list(MISMATCHED))
 def test_mismatched_plant_controlled_or_stopped(name: str) -> None:
     u, th, log, ctrl = run(MISMATCHED[name])
     assert longest_at_limit(u) <= 1.0
