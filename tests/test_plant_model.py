@@ -837,3 +837,65 @@ def test_trace_bit_identical_under_every_openblas_kernel() -> None:
     assert len(cores) >= 3, f"OpenBLAS did not switch kernels: {cores}"
     assert len(controls) >= 2, "the kernels gave the same BLAS bits: the test shows nothing"
     assert len(set(traces.values())) == 1, f"traces differ between kernels: {traces}"
+
+
+# ---------------------------------------------------------------- properties over drawn rigs
+def _drawn_rig():
+    """Rigs with Coulomb and viscous friction on drawn bodies, drawn static load torques
+    and a drawn current loop, with a drawn current sequence (held 50 ms each)."""
+    from hypothesis import strategies as st
+
+    torque = st.floats(0.0, 3e-3)
+    return st.tuples(
+        st.floats(0.08, 0.3),                           # k
+        st.floats(0.0, 5e-4),                           # B
+        st.tuples(torque, torque, torque, torque),      # Coulomb on motor, loads 1-3
+        st.tuples(*[st.floats(0.0, 2e-5)] * 3),         # load viscous
+        st.tuples(*[st.floats(-2e-3, 2e-3)] * 3),       # static load torques
+        st.sampled_from([0.0, 0.0, 3000.0]),            # current loop (ideal twice as often)
+        st.lists(st.floats(-0.3, 0.3), min_size=10, max_size=10))
+
+
+def test_drawn_rigs_never_create_energy_and_hold_stuck_bodies_exactly() -> None:
+    """Over drawn rigs: at every step the chain's energy never exceeds the work of the
+    motor torque and the static torques (checked with the ideal current loop, where the
+    motor torque is constant over a step and its work exact); a body at zero speed sits
+    exactly still until it moves again; and a JSON state restores bit for bit."""
+    import json
+
+    from hypothesis import HealthCheck, given, settings
+
+    @settings(max_examples=25, deadline=None, derandomize=True, database=None,
+              suppress_health_check=[HealthCheck.too_slow])
+    @given(_drawn_rig())
+    def check(rig) -> None:  # noqa: ANN001
+        k, B, tc, bl, tl, wc, currents = rig
+        p = DriveParameters(k=k, B=B, tau_coulomb=tc[0], tau_coulomb_load=tc[1:],
+                            b_visc_load=bl, tau_load=tl, current_bandwidth=wc)
+        model = FlexibleDriveModel(p)
+        q_prev, w_prev = state_of(model.outputs)
+        work, worst, saved = 0.0, -np.inf, None
+        for k_step in range(500):
+            u = currents[k_step // 50]
+            if k_step == 250:
+                saved = json.loads(json.dumps(model.get_state()))
+            o = model.step(u, 0.0, H)
+            q, w = state_of(o)
+            dq = q - q_prev
+            work += p.k_t * u * dq[0] + float(np.dot(tl, dq[1:]))
+            worst = max(worst, chain_energy(p, q, w) - work)
+            for j in range(4):  # a body at rest now and before has not moved
+                if w[j] == 0.0 and w_prev[j] == 0.0:
+                    assert q[j] == q_prev[j]
+            q_prev, w_prev = q, w
+            if k_step == 499:
+                last = (o.theta_m, o.thetas, o.omega_m_true, o.omegas)
+        if wc == 0.0:
+            assert worst <= 1e-15, f"energy exceeded the work by {worst:.3g} J"
+        again = FlexibleDriveModel(p)
+        again.set_state(saved)
+        for k_step in range(250, 500):
+            o = again.step(currents[k_step // 50], 0.0, H)
+        assert (o.theta_m, o.thetas, o.omega_m_true, o.omegas) == last
+
+    check()
