@@ -269,39 +269,19 @@ def test_other_n_builds_and_runs(make_slave, extract_fmu, tmp_path: Path) -> Non
 
 # ---------------------------------------------------------------- determinism
 FMU_TRACE_SCRIPT = """
-import hashlib, sys, tempfile
-import fmpy
-from fmpy import read_model_description
-from fmpy.fmi2 import FMU2Slave
-import math
+import hashlib, sys
+import numpy as np
+from fmpy import simulate_fmu
 params = {"encoder_cpr": 8000, "current_noise": 2e-3, "tau_coulomb": 2e-4, "b_visc": 1e-6,
           "current_bandwidth": 2000.0, "seed": 42, "tau_coulomb_load[1]": 1e-4,
           "tau_coulomb_load[3]": 3e-4, "b_visc_load[3]": 2e-6, "tau_load[3]": 2e-4}
-with tempfile.TemporaryDirectory() as tmp:
-    d = fmpy.extract(sys.argv[1], unzipdir=tmp)
-    md = read_model_description(d)
-    var = {v.name: v for v in md.modelVariables}
-    s = FMU2Slave(guid=md.guid, unzipDirectory=d,
-                  modelIdentifier=md.coSimulation.modelIdentifier, instanceName="det")
-    s.instantiate()
-    s.setupExperiment(startTime=0.0)
-    s.enterInitializationMode()
-    for k, v in params.items():
-        (s.setInteger if var[k].type == "Integer" else s.setReal)([var[k].valueReference], [v])
-    s.exitInitializationMode()
-    vr_in = [var["i_ref"].valueReference, var["tau_ext"].valueReference]
-    vr_out = [v.valueReference for v in md.modelVariables if v.causality == "output"
-              and v.type == "Real"]
-    h = hashlib.sha256()
-    for k in range(3000):
-        t = k * 1e-3
-        u = 0.2 * math.sin(6.0 * t) + 0.05 * math.sin(17.0 * t) + 0.03 * math.sin(95.0 * t)
-        s.setReal(vr_in, [u * (t < 2.0), 0.01 * (0.4 < t < 0.45)])
-        s.doStep(t, 1e-3)
-        h.update(repr(s.getReal(vr_out)).encode())
-    s.terminate()
-    s.freeInstance()
-print(h.hexdigest())
+t = np.arange(3001) * 1e-3
+u = 0.2 * np.sin(6.0 * t) + 0.05 * np.sin(17.0 * t) + 0.03 * np.sin(95.0 * t)
+inputs = np.array(list(zip(t, u * (t < 2.0), 0.01 * ((t > 0.4) & (t < 0.45)))),
+                  dtype=[("time", float), ("i_ref", float), ("tau_ext", float)])
+res = simulate_fmu(sys.argv[1], start_values=params, input=inputs, stop_time=3.0,
+                   step_size=1e-3, output_interval=1e-3)
+print(hashlib.sha256(res.tobytes()).hexdigest(), len(res), len(res.dtype.names))
 """
 
 
@@ -320,5 +300,7 @@ def test_fmu_trace_bit_identical_under_openblas_kernels() -> None:
                               str(ROOT / "dist" / "FlexibleDrive.fmu")], env=env,
                              capture_output=True, text=True, timeout=300)
         assert res.stdout.strip(), f"{core}: {res.stderr[-500:]}"
-        digests[core] = res.stdout.split()[-1]
+        digest, rows, columns = res.stdout.split()[-3:]
+        assert int(rows) == 3001 and int(columns) > 10  # every step, every output
+        digests[core] = digest
     assert len(set(digests.values())) == 1, digests
