@@ -11,8 +11,10 @@ measures and commands (never on the plant's truth).  Each check has a physical b
 * ``runaway``: the motor's count angle farther from the controlled load's reference
   than the chain can deflect under the full current (``n k_t i_max / k_hat``) plus
   ``margin``;
-* ``not still``: ``t_settle`` s after the reference has come to rest, the motor's
-  measured velocity has an RMS above ``omega_still`` over the last ``t_window`` s;
+* ``not still``: ``t_settle`` s after the reference has come to rest, the motor's count
+  angle spans more than ``angle_still`` (plus ``still_counts`` counts) within a window of
+  ``t_window`` s (the angle, not the measured velocity: at 2000 counts one count per
+  step reads as 3.1 rad/s, and a motor toggling one count is still);
 * ``innovation``: the observer's innovation (count angle minus its prediction),
   low-passed over ``t_window``, above ``innovation_counts`` counts (or ``sigma`` rad
   for an ideal encoder): the model no longer explains the motor's motion.
@@ -40,7 +42,8 @@ class MonitorConfig:
     t_window: float = 1.0
     margin: float = 0.5
     t_settle: float = 4.0
-    omega_still: float = 0.5
+    angle_still: float = math.radians(1.0)
+    still_counts: float = 4.0
     innovation_counts: float = 20.0
     sigma: float = 1e-3
     #: identification: widest relative 95 % interval of k accepted
@@ -49,8 +52,8 @@ class MonitorConfig:
     scale_range: tuple[float, float] = (0.7, 1.4)
 
     def __post_init__(self) -> None:
-        for name in ("t_limit", "duty_limit", "t_window", "margin", "t_settle", "omega_still",
-                     "innovation_counts", "sigma", "k_ci_max"):
+        for name in ("t_limit", "duty_limit", "t_window", "margin", "t_settle", "angle_still",
+                     "still_counts", "innovation_counts", "sigma", "k_ci_max"):
             require_positive(name, getattr(self, name))
 
 
@@ -97,18 +100,20 @@ class Monitor:
                  cfg: MonitorConfig = MonitorConfig(), at_rest_checks: bool = True) -> None:
         self.cfg, self.i_max, self.h = cfg, float(i_max), float(h)
         self.reach = model.n * model.k_t * i_max / model.k + cfg.margin
+        self.span_max = cfg.angle_still + cfg.still_counts * q
+        self.n_window = max(1, int(round(cfg.t_window / h)))
+        self.lo = self.hi = math.nan  # the count angle's range in the current window
         self.nu_max = cfg.innovation_counts * q if q > 0 else cfg.sigma
         self.at_rest_checks = at_rest_checks
         self.a = math.exp(-h / cfg.t_window)  # window as a first-order average
         self.run = 0  # samples in a row at one limit
         self.sign = 0.0
         self.duty = 0.0  # averaged share of samples at a limit
-        self.w2 = 0.0  # averaged omega_m^2
         self.nu = 0.0  # averaged |innovation|
         self.k = 0
 
-    def step(self, t: float, u: float, theta_m: float, omega_m: float, theta_ref: float,
-             t_rest: float, innovation: float) -> None:
+    def step(self, t: float, u: float, theta_m: float, theta_ref: float, t_rest: float,
+             innovation: float) -> None:
         """One sample; raises :class:`FaultDetected`.  ``t_rest``: when the reference
         came (or comes) to rest (s), ``inf`` for a trajectory that does not."""
         c, a = self.cfg, self.a
@@ -118,7 +123,10 @@ class Monitor:
         self.run = self.run + 1 if (at and s == self.sign) else (1 if at else 0)
         self.sign = s
         self.duty = a * self.duty + (1.0 - a) * (1.0 if at else 0.0)
-        self.w2 = a * self.w2 + (1.0 - a) * omega_m * omega_m
+        # the count angle's span over consecutive windows of t_window
+        if self.k % self.n_window == 1 or self.n_window == 1 or not self.lo == self.lo:
+            self.lo = self.hi = theta_m
+        self.lo, self.hi = min(self.lo, theta_m), max(self.hi, theta_m)
         self.nu = a * self.nu + (1.0 - a) * abs(innovation)
         warm = self.k * self.h >= c.t_window
         if self.run * self.h >= c.t_limit:
@@ -137,14 +145,16 @@ class Monitor:
             raise FaultDetected("runaway", f"motor at {theta_m:.4g} rad, {theta_m - theta_ref:+.4g} "
                                 f"rad from the reference {theta_ref:.4g} rad; the chain cannot "
                                 f"deflect more than {self.reach:.3g} rad under the current limit")
-        if t >= t_rest + c.t_settle and warm and math.sqrt(self.w2) > c.omega_still:
+        if t >= t_rest + c.t_settle and self.hi - self.lo > self.span_max:
             raise FaultDetected("not still", f"{t - t_rest:.2f} s after the reference came to "
-                                f"rest the motor still moves at {math.sqrt(self.w2):.3g} rad/s RMS "
-                                f"(bound {c.omega_still:g} rad/s)")
+                                f"rest the motor still swings over {math.degrees(self.hi - self.lo):.3g} "
+                                f"deg within {c.t_window:g} s (bound "
+                                f"{math.degrees(self.span_max):.3g} deg)")
 
     def get_state(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in ("run", "sign", "duty", "w2", "nu", "k")}
+        return {k: getattr(self, k) for k in ("run", "sign", "duty", "nu", "k", "lo", "hi")}
 
     def set_state(self, st: dict[str, Any]) -> None:
         self.run, self.k = int(st["run"]), int(st["k"])
-        self.sign, self.duty, self.w2, self.nu = (float(st[k]) for k in ("sign", "duty", "w2", "nu"))
+        self.sign, self.duty, self.nu, self.lo, self.hi = (
+            float(st[k]) for k in ("sign", "duty", "nu", "lo", "hi"))

@@ -1,0 +1,105 @@
+"""Robustness over random rigs (the real-rig issue's last target): rigs drawn within the
+ranges a drive of this size spans, each identified (mode 0) and controlled, judged on
+the plant's TRUE angles 10 s into control.  Prints the pass rate, the misses and the
+worst figures; no asserts (a benchmark, not a test).
+
+Ranges: k 0.11-0.25 N m/rad, B 4e-6-3e-5 N m s/rad, each load inertia +-15 % with the
+controller told it within 2 %, k_t +-8 % and J_m +-15 % against the data sheet, Coulomb
+friction up to 0.6 mN m, viscous up to 8e-6 N m s/rad, a static load torque within
++-1 mN m, encoder 2000, 4000 or 8000 counts, current noise 1-4 mA, current loop ideal,
+800 or 3000 rad/s, any load controlled.  Targets: k_hat within 0.5 %, final error within
+0.05 deg (0.1 deg at 2000 counts: half a count is 0.09 deg), every load within 0.05 deg
+peak-to-peak over the last second, no fault.
+
+    python benchmarks/random_rigs.py [--draws 200] [--seed 1] [--workers 2]
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+H = 1e-3
+NOMINAL_J = (5.15299e-4, 5.15299e-4, 6.192707e-4)
+
+
+def draw(rng: np.random.Generator) -> tuple[dict, dict]:
+    """One rig: (plant parameters, controller parameters)."""
+    J = tuple(float(j * rng.uniform(0.85, 1.15)) for j in NOMINAL_J)
+    told = [float(j * rng.uniform(0.98, 1.02)) for j in J]
+    cpr = int(rng.choice([2000, 4000, 8000]))
+    plant = dict(k=float(rng.uniform(0.11, 0.25)), B=float(rng.uniform(4e-6, 3e-5)), J=J,
+                 k_t=0.0406 * float(rng.uniform(0.92, 1.08)),
+                 J_m=2.09e-5 * float(rng.uniform(0.85, 1.15)),
+                 tau_coulomb=float(rng.uniform(0.0, 6e-4)), b_visc=float(rng.uniform(0.0, 8e-6)),
+                 tau_load=(0.0, 0.0, float(rng.uniform(-1e-3, 1e-3))), encoder_cpr=cpr,
+                 current_noise=float(rng.uniform(1e-3, 4e-3)),
+                 current_bandwidth=float(rng.choice([0.0, 800.0, 3000.0])),
+                 seed=int(rng.integers(1, 2**31)))
+    ctrl = {"mode": 0, "controlled_mass": int(rng.integers(1, 4)), "encoder_cpr": cpr, "J": told}
+    return plant, ctrl
+
+
+def run_one(args: tuple[int, dict, dict]) -> dict:
+    """Identify and control one rig; metrics on the true angles."""
+    from sensorless.config import ControllerConfig
+    from sensorless.supervisor import SensorlessController
+    from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
+
+    i, plant, ctrl = args
+    cfg = ControllerConfig.from_parameters(ctrl)
+    c = SensorlessController(cfg)
+    p = FlexibleDriveModel(DriveParameters(**plant))
+    y, u, k, t_ctrl, th = p.outputs, 0.0, 0, None, []
+    while True:
+        o = c.step(y.i_a, y.omega_m)
+        t = k * H
+        if t_ctrl is None and o.phase in (4, 9):
+            t_ctrl = t
+        y = p.step(u, 0.0, H)
+        u = o.i_ref
+        th.append(y.theta)
+        k += 1
+        if (t_ctrl is not None and t >= t_ctrl + 10.0) or t > 80.0:
+            break
+    th = np.array(th[-1000:])
+    j = cfg.control.controlled_mass
+    err = math.degrees(float(th[:, j - 1].mean()) - cfg.control.theta_ref)
+    p2p = math.degrees(float(np.ptp(th, axis=0).max()))
+    k_err = 100.0 * (c.out.k_hat / plant["k"] - 1.0) if c.out.k_hat else math.nan
+    final_max = 0.1 if plant["encoder_cpr"] == 2000 else 0.05
+    ok = (not c.out.fault and abs(k_err) <= 0.5 and abs(err) <= final_max and p2p <= 0.05)
+    return dict(i=i, ok=ok, err=err, p2p=p2p, k_err=k_err, fault=bool(c.out.fault),
+                why=(c.messages or [""])[0][:120], plant=plant, load=j)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--draws", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args()
+    rng = np.random.default_rng(a.seed)
+    jobs = [(i, *draw(rng)) for i in range(a.draws)]
+    with ProcessPoolExecutor(a.workers) as ex:
+        res = list(ex.map(run_one, jobs))
+    n_ok = sum(r["ok"] for r in res)
+    print(f"{n_ok} of {len(res)} rigs meet every target ({100.0 * n_ok / len(res):.1f} %)")
+    for r in res:
+        if not r["ok"]:
+            pl = r["plant"]
+            print(f"  miss #{r['i']}: load {r['load']} k {pl['k']:.3f} B {pl['B']:.1e} cpr "
+                  f"{pl['encoder_cpr']} tau_c {1e3 * pl['tau_coulomb']:.2f} mN m tau_L "
+                  f"{1e3 * pl['tau_load'][2]:+.2f} mN m bw {pl['current_bandwidth']:.0f}: k_err "
+                  f"{r['k_err']:+.3f} % err {r['err']:+.4f} deg p2p {r['p2p']:.4f} deg"
+                  + (f" FAULT {r['why']}" if r["fault"] else ""))
+    for key in ("err", "p2p", "k_err"):
+        v = np.abs([r[key] for r in res if math.isfinite(r[key])])
+        print(f"  |{key}|: median {np.median(v):.4f}, 95th percentile {np.percentile(v, 95):.4f}, "
+              f"worst {v.max():.4f}")
+
+
+if __name__ == "__main__":
+    main()
