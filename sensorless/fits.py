@@ -71,7 +71,14 @@ def fit_actuator(rec: Records, plateaus: Sequence[tuple[int, int, float]],
     loads flips with the common motion: it is found in ``tau_c``.
     """
     h, i, w = rec.h, rec.i_a, rec.omega_m
-    Ci, Cs, Cw = np.cumsum(i) * h, np.cumsum(np.sign(w)) * h, np.cumsum(w) * h
+    Ci, Cw = np.cumsum(i) * h, np.cumsum(w) * h
+    # The direction of motion from the count angle over +-25 ms, not the sign of each
+    # step's count difference: with a coarse encoder a slow motor crosses no count in
+    # most steps (2 rad/s at 2000 counts: 0.6 counts per step), and sign(omega_m) = 0
+    # there read as standing still (Coulomb friction came out 2.4x too high).
+    pad = 25
+    theta = np.concatenate((np.full(pad, Cw[0]), Cw, np.full(pad, Cw[-1])))
+    Cs = np.cumsum(np.sign(theta[2 * pad:] - theta[:-2 * pad])) * h
     t = np.arange(1, len(i) + 1) * h
     wins: list[Window] = []
     speeds, currents = [], []

@@ -35,6 +35,8 @@ PLANTS = {
     "load+1mNm": (DriveParameters(**REAL, tau_load=(0.0, 0.0, 1e-3)), DEFAULT_J),
     "load-1mNm": (DriveParameters(**REAL, tau_load=(0.0, 0.0, -1e-3)), DEFAULT_J),
     "load_coulomb": (DriveParameters(**REAL, tau_coulomb_load=(0.0, 0.0, 3e-4)), DEFAULT_J),
+    # a cheap drive: a 2000-count encoder and 3x the rig's Coulomb friction
+    "coarse": (DriveParameters(**{**REAL, "encoder_cpr": 2000, "tau_coulomb": 6e-4}), DEFAULT_J),
 }
 
 
@@ -101,7 +103,7 @@ def test_load_torque_is_an_unknown_of_the_fit(name: str) -> None:
     assert abs(act.tau_coulomb - p.tau_coulomb) < 5e-5, act.tau_coulomb
 
 
-@pytest.mark.parametrize("name", ["realistic", "friction", "load+1mNm", "load-1mNm"])
+@pytest.mark.parametrize("name", ["realistic", "friction", "load+1mNm", "load-1mNm", "coarse"])
 def test_friction(name: str) -> None:
     """Coulomb within 15 % + 2e-5 N m; viscous within 1e-5 N m s/rad (6e-5 N m at the
     top plateau speed): the viscous part is the weak one (see the report)."""
