@@ -196,14 +196,17 @@ def lazy_affine(Phi: np.ndarray, Gamma: np.ndarray, install: Callable[[AffineMap
     terms = affine_terms(Phi, Gamma)
     nx, nu = Phi.shape[1], Gamma.shape[1]
     uses = 0
+    compiled: AffineMap | None = None
 
     def affine(x: Sequence[float], u: Sequence[float]) -> list:
-        nonlocal uses
+        nonlocal uses, compiled
+        if compiled is not None:  # a caller that kept this function
+            return compiled(x, u)
         uses += 1
         if uses > compile_after:
-            f = _compile(terms, nx, nu)
-            install(f)
-            return f(x, u)
+            compiled = _compile(terms, nx, nu)
+            install(compiled)
+            return compiled(x, u)
         v = (*x, *u)
         out = []
         for row in terms:

@@ -223,9 +223,9 @@ class FlexibleDriveModel:
     def _propagator(self, h: float, blocks: int, mask: int) -> AffineMap:
         """Map over ``blocks`` sub-steps of ``h / friction_substeps`` (all of ``h`` if
         ``blocks`` is ``friction_substeps``, else a power of two), cached per step
-        length.  The whole step's maps are compiled at once; the sub-step maps are
-        doublings of one sub-step's (one exponential per regime), compiled once they
-        are used often (:func:`lazy_affine`)."""
+        length.  The sub-step maps are doublings of one sub-step's (one exponential per
+        regime).  With friction every map is compiled once it is used often
+        (:func:`lazy_affine`: rare regimes never pay for it); without, at once."""
         maps = self._cache.get(h)
         if maps is None:
             if len(self._cache) >= _CACHE_STEPS:  # variable steps: keep the cache bounded
@@ -238,13 +238,18 @@ class FlexibleDriveModel:
         if f is None:
             N = self.p.friction_substeps
             if blocks == N:
-                f = maps[key] = compile_affine(*self.discretisation(h, mask))
+                matrices = self.discretisation(h, mask)
             else:
-                powers = self._powers[h].setdefault(mask, [self.discretisation(h / N, mask)])
+                powers = self._powers[h].get(mask)
+                if powers is None:
+                    powers = self._powers[h][mask] = [self.discretisation(h / N, mask)]
                 while len(powers) < blocks.bit_length():
                     powers.append(zoh_double(*powers[-1]))
-                f = maps[key] = lazy_affine(*powers[blocks.bit_length() - 1],
-                                            lambda g: maps.__setitem__(key, g))
+                matrices = powers[blocks.bit_length() - 1]
+            if self._fb:
+                f = maps[key] = lazy_affine(*matrices, lambda g: maps.__setitem__(key, g))
+            else:  # no friction: the one map of every step
+                f = maps[key] = compile_affine(*matrices)
         return f
 
     def reset(self) -> None:

@@ -778,7 +778,9 @@ def test_interpreted_and_compiled_maps_give_the_same_bits() -> None:
         assert a == b and all(type(v) is float for v in a)
         np.testing.assert_allclose(a, Phi @ x + Gam @ u, rtol=1e-14, atol=1e-14)
         assert a[2] == x[2]
-    assert len(installed) == 2  # compiled at the 4th and 5th call (the caller installs)
+    assert len(installed) == 1  # compiled once, at the 4th call; kept and used after
+    x, u = rng.standard_normal(9).tolist(), rng.standard_normal(4).tolist()
+    assert lazy(x, u) == installed[0](x, u) == fast(x, u)
     model = FlexibleDriveModel(DriveParameters(tau_coulomb=TC, current_bandwidth=2000.0))
     P, G = model.discretisation(H / 50, 1)
     for _ in range(5):
