@@ -1,5 +1,19 @@
 """Parameter sweeps of a scenario, scaled out on Dask.
 
+Two kinds: :func:`run_map` evaluates the points of a robustness sweep (``flexdrive
+sweep``, :mod:`harness.sweep_space`) on a ``dask.distributed`` cluster, one task per
+point, each returning its metrics and targets (:class:`harness.sweep_table.PointResult`)
+as it finishes; :func:`run_sweep` runs a scenario's own ``[sweep]`` and keeps the traces.
+
+:func:`run_map` starts a local cluster (processes, one worker per core, one thread
+each: PythonFMU FMUs run inside the worker's interpreter, so two co-simulations must
+never share a process at the same time) and stops it at the end, or uses an existing
+one at ``scheduler`` (``tcp://host:port``) unchanged. Each worker process opens the FMUs
+once (extracted into the on-disk cache, instantiated) and resets the same instances for
+every later point (:func:`worker_cosimulation`). A point that fails returns its error
+text; the sweep goes on. The FMU files are named by path: workers of a remote cluster
+need them at the same path.
+
 A scenario's ``[sweep]`` table lists values per start value (zipped columns); each
 point is an independent co-simulation, run as one ``dask.delayed`` task.  The default
 scheduler is Dask's ``processes``: every worker is its own interpreter, which the
@@ -11,10 +25,16 @@ points one after the other in this process (for tests and debugging); a
 """
 from __future__ import annotations
 
+import atexit
 import logging
+import os
+import socket
+import threading
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -24,6 +44,7 @@ from harness.naming import point_label, trace_path
 from harness.runner import run_scenario
 from harness.scenario_check import check_scenario, descriptions
 from harness.scenarios import Scenario
+from harness.sweep_table import PointResult
 
 log = logging.getLogger(__name__)
 
@@ -90,4 +111,161 @@ def _checked(scn: Scenario, runs: list[SweepRun]) -> list[SweepRun]:
     return runs
 
 
-__all__ = ["SweepRun", "point_label", "run_sweep"]
+# ------------------------------------------------------------- robustness maps
+#: The co-simulation each worker process keeps open: (pid, plant, controller, the
+#: files' versions) -> CoSimulation. The pid keeps a forked child off its parent's.
+_WORKER_SIMS: dict[tuple[Any, ...], Any] = {}
+
+
+def _version(path: Path) -> tuple[str, int, int]:
+    st = path.stat()
+    return str(path.resolve()), st.st_mtime_ns, st.st_size
+
+
+def worker_cosimulation(plant: Path, controller: Path | None) -> tuple[Any, bool]:
+    """This process's open co-simulation of ``plant`` and ``controller`` (opened on the
+    first call; again only when a file changes); ``(sim, opened_now)``."""
+    from harness.master import CoSimulation
+
+    key = (os.getpid(), _version(plant), _version(controller) if controller else None)
+    sim = _WORKER_SIMS.get(key)
+    if sim is not None:
+        return sim, False
+    for old in [k for k in _WORKER_SIMS if k[0] == key[0]]:
+        _WORKER_SIMS.pop(old).close()  # a rebuilt FMU: free the older instances
+    for old in [k for k in _WORKER_SIMS if k[0] != key[0]]:
+        _WORKER_SIMS.pop(old)  # a parent's, inherited by fork: never touched here
+    sim = CoSimulation(plant, controller)
+    if not _WORKER_SIMS and threading.current_thread() is not threading.main_thread():
+        atexit.register(_exit_without_finalising)
+    _WORKER_SIMS[key] = sim
+    return sim, True
+
+
+def _exit_without_finalising() -> None:
+    """End a process whose PythonFMU FMUs ran outside its main thread (a Dask worker's
+    task thread) before the interpreter finalises: PythonFMU 0.7 then corrupts the heap
+    ("free(): corrupted unsorted chunks", SIGABRT), freed instances or not. Runs as the
+    first exit handler: the instances are freed, logs and streams flushed first."""
+    import sys
+
+    close_worker_cosimulations()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(0)
+
+
+def close_worker_cosimulations() -> int:
+    """Free this process's open co-simulations (before the worker exits: PythonFMU
+    instances left to the interpreter's shutdown crash it); how many were open."""
+    n = 0
+    for key in [k for k in _WORKER_SIMS if k[0] == os.getpid()]:
+        _WORKER_SIMS.pop(key).close()
+        n += 1
+    return n
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+
+
+def evaluate_point(scn: Scenario, index: int, point: dict[str, Any], plant: str,
+                   controller: str | None) -> PointResult:
+    """Run ``scn`` at ``point`` on this worker's FMUs and evaluate its kind's metrics
+    and targets; any failure is returned as the result's ``error``, not raised."""
+    from harness.report import evaluate
+
+    t0 = time.perf_counter()
+    res = PointResult(index, dict(point), worker=f"{socket.gethostname()}:{os.getpid()}")
+    try:
+        s = scn.with_overrides(point)
+        sim, res.fresh = worker_cosimulation(Path(plant), Path(controller) if controller else None)
+        run = run_scenario(s, None, sim=sim, progress=False)
+        rep = evaluate(s, [({}, run.traces)])
+        res.metrics = {r.metric: float(r.value) for r in rep.rows}
+        for name, tgt in s.targets.items():
+            res.targets[name] = next(r.passed for r in rep.rows if r.metric == tgt["metric"])
+    except Exception as err:  # noqa: BLE001 - a failed point is a row, not the end
+        res.error = describe(err) if isinstance(err, FlexDriveError) else (
+            f"{type(err).__name__}: {err}")
+        res.metrics, res.targets = {}, {}
+    res.wall_s = time.perf_counter() - t0
+    res.peak_rss_mb = _peak_rss_mb()
+    return res
+
+
+@contextmanager
+def dask_client(workers: int | None = None, scheduler: str | None = None) -> Iterator[Any]:
+    """A ``distributed.Client``: of the cluster at ``scheduler``, or of a local cluster
+    of ``workers`` processes (default one per core) with one thread each, stopped at
+    the end."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as err:
+        raise HarnessError("a sweep needs the `distributed` package "
+                           "(pip install distributed)") from err
+    if scheduler is not None:
+        if not scheduler.startswith(("tcp://", "tls://", "inproc://", "ws://", "wss://")):
+            raise HarnessError(f"--scheduler {scheduler!r}: give an address like tcp://host:8786")
+        try:
+            client = Client(scheduler, timeout=20)
+        except (OSError, TimeoutError) as err:
+            raise HarnessError(f"cannot reach the Dask scheduler at {scheduler}: {err}") from err
+        with client:
+            yield client
+        return
+    n = workers if workers is not None else (os.cpu_count() or 1)
+    if n < 1:
+        raise HarnessError(f"--workers {n}: must be >= 1")
+    # Dask's own INFO lines (cluster start and stop) only with -v.
+    dlog = logging.getLogger("distributed")
+    saved = dlog.level
+    if not log.isEnabledFor(logging.INFO):
+        dlog.setLevel(logging.WARNING)
+    try:
+        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                          dashboard_address=None) as cluster, Client(cluster) as client:
+            try:
+                yield client
+            finally:  # our workers: free the FMUs before they exit
+                client.run(close_worker_cosimulations)
+    finally:
+        dlog.setLevel(saved)
+
+
+def run_map(scn: Scenario, todo: Sequence[tuple[int, dict[str, Any]]],
+            on_result: Callable[[PointResult], None], *, workers: int | None = None,
+            scheduler: str | None = None, plant: str | Path | None = None,
+            controller: str | Path | None = None) -> None:
+    """Evaluate every ``(index, point)`` of ``todo`` on Dask (:func:`dask_client`),
+    handing each result to ``on_result`` as it arrives (in this process)."""
+    from distributed import as_completed
+
+    from harness.naming import CONTROLLER_FMU, PLANT_FMU
+
+    p = str(Path(plant or PLANT_FMU).resolve())
+    c = str(Path(controller or CONTROLLER_FMU).resolve()) if scn.closed_loop else None
+    if not todo:
+        return
+    with dask_client(workers, scheduler) as client:
+        futures = {client.submit(evaluate_point, scn, i, point, p, c, pure=False): (i, point)
+                   for i, point in todo}
+        log.info("sweep %s: %d points on %s", scn.name, len(todo), client.scheduler.address)
+        for fut in as_completed(futures):
+            try:
+                res = fut.result()
+            except Exception as err:  # noqa: BLE001 - e.g. the worker died (KilledWorker)
+                i, point = futures[fut]
+                res = PointResult(i, dict(point), error=f"{type(err).__name__}: {err}")
+            fut.release()
+            on_result(res)
+
+
+__all__ = ["SweepRun", "close_worker_cosimulations", "dask_client", "evaluate_point", "point_label", "run_map", "run_sweep",
+           "worker_cosimulation"]

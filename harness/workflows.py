@@ -187,3 +187,108 @@ def identify(sets: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice()) 
     values = {k.removeprefix("controller."): float(tr[k][-1]) for k in tr
               if k.startswith("controller.")}
     return Identification(scn, values, run.path)
+
+
+@dataclass
+class SweepOutcome:
+    """A robustness sweep's files, its summary and how many points ran now."""
+
+    table: Path
+    summary_path: Path
+    figure: Path | None
+    summary: Any  # harness.sweep_report.SweepSummary
+    ran: int
+    skipped: int
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """What ``flexdrive sweep`` varies and how (see :mod:`harness.sweep_space`):
+    ``vary`` items, ``sets`` (``--set`` items applied first), ``samples`` of the
+    ranges, ``seed`` and ``sampler`` of the sequence, ``metric`` and ``axes`` of the
+    summary and the map (None: the first target's metric, the first two varied names),
+    ``limit``: run at most that many of the missing points."""
+
+    vary: tuple[str, ...]
+    sets: tuple[str, ...] = ()
+    samples: int = 16
+    seed: int = 0
+    sampler: str = "halton"
+    metric: str | None = None
+    axes: tuple[str, ...] | None = None
+    limit: int | None = None
+    plot: bool = True
+
+
+def _sweep_metric(scn: Scenario, spec: SweepSpec) -> str:
+    from harness.kinds import get_kind
+
+    kind = get_kind(scn.kind)
+    metric = spec.metric or (next(iter(scn.targets.values()))["metric"] if scn.targets else None)
+    if metric is None:
+        raise HarnessError(f"{scn.name} has no targets: name the metric to rank and plot "
+                           f"with --metric ({', '.join(kind.metrics)})")
+    if not kind.knows(metric):
+        raise HarnessError(f"--metric {metric!r} is not a metric of kind {kind.name!r} "
+                           f"({', '.join(kind.metrics)})")
+    return metric
+
+
+def sweep(scenario: str, spec: SweepSpec, out_dir: Path, workers: int | None = None,
+          scheduler: str | None = None) -> SweepOutcome:
+    """Run a robustness sweep of ``scenario`` (``flexdrive sweep``): check every point,
+    run the ones ``out_dir``'s table lacks on Dask, writing each row as it arrives,
+    then write the summary and the map. Raises :class:`HarnessError` (or its
+    :class:`ScenarioError`) before anything runs if an argument or a point is bad."""
+    from harness import sweep_table as T
+    from harness.sweep import run_map
+    from harness.sweep_report import plot_map, summarize, worse_is_larger
+    from harness.sweep_space import parse_vary, sample_points
+
+    if workers is not None and workers < 1:
+        raise HarnessError(f"--workers {workers}: must be >= 1")
+    base = load_scenario(scenario)
+    sets = parse_set(spec.sets)
+    scn = base.with_overrides(sets)
+    varies = parse_vary(spec.vary)
+    names = [v.name for v in varies]
+    metric = _sweep_metric(scn, spec)
+    axes = tuple(spec.axes) if spec.axes else tuple(names[:2])
+    bad = [a for a in axes if a not in names]
+    if bad or not 1 <= len(axes) <= 2:
+        raise HarnessError(f"--axes {','.join(axes)}: give one or two of the varied names "
+                           f"({', '.join(names)})")
+    if spec.limit is not None and spec.limit < 0:
+        raise HarnessError(f"--limit {spec.limit}: must be >= 0")
+    points = sample_points(scn, varies, spec.samples, spec.seed, spec.sampler)
+    keyed: dict[tuple[str, ...], tuple[int, dict[str, Any]]] = {}
+    for i, p in enumerate(points):  # equal points (integer ranges) run once
+        keyed.setdefault(tuple(repr(p[n]) for n in names), (i, p))
+
+    T.check_manifest(out_dir, T.manifest(base.source, base.name, sets, names))
+    table = out_dir / T.TABLE_NAME
+    header, rows = T.read_table(table, names)
+    have = {T.row_key(r, names) for r in rows}
+    todo = [ip for key, ip in keyed.items() if key not in have]
+    skipped = len(keyed) - len(todo)
+    if spec.limit is not None:
+        todo = todo[: spec.limit]
+    log.info("sweep %s: %d points, %d in %s already, %d to run", scn.name, len(keyed),
+             skipped, table, len(todo))
+    writer = T.TableWriter(table, names, list(scn.targets), header)
+    try:
+        run_map(scn, todo, writer.write, workers=workers, scheduler=scheduler)
+    finally:
+        writer.close()
+
+    _, rows = T.read_table(table, names)
+    current = [r for r in rows if T.row_key(r, names) in keyed]
+    summary = summarize(scn.name, current, names, list(scn.targets), metric,
+                        worse_is_larger(scn.targets, metric), len(keyed))
+    summary_path = out_dir / T.SUMMARY_NAME
+    summary_path.write_text("\n".join(summary.lines()) + "\n", encoding="utf-8")
+    figure = None
+    if spec.plot and current:
+        title = f"{scn.name}, {len(current)} points"
+        figure = plot_map(current, axes, metric, title, out_dir / T.FIGURE_NAME)
+    return SweepOutcome(table, summary_path, figure, summary, len(todo), skipped)
