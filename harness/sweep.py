@@ -242,30 +242,39 @@ def dask_client(workers: int | None = None, scheduler: str | None = None) -> Ite
 def run_map(scn: Scenario, todo: Sequence[tuple[int, dict[str, Any]]],
             on_result: Callable[[PointResult], None], *, workers: int | None = None,
             scheduler: str | None = None, plant: str | Path | None = None,
-            controller: str | Path | None = None) -> None:
-    """Evaluate every ``(index, point)`` of ``todo`` on Dask (:func:`dask_client`),
-    handing each result to ``on_result`` as it arrives (in this process)."""
-    from distributed import as_completed
-
+            controller: str | Path | None = None, client: Any = None) -> None:
+    """Evaluate every ``(index, point)`` of ``todo`` on Dask (``client``, else a
+    :func:`dask_client` of ``workers``/``scheduler``), handing each result to
+    ``on_result`` as it arrives (in this process)."""
     from harness.naming import CONTROLLER_FMU, PLANT_FMU
 
     p = str(Path(plant or PLANT_FMU).resolve())
     c = str(Path(controller or CONTROLLER_FMU).resolve()) if scn.closed_loop else None
     if not todo:
         return
-    with dask_client(workers, scheduler) as client:
-        futures = {client.submit(evaluate_point, scn, i, point, p, c, pure=False): (i, point)
-                   for i, point in todo}
-        log.info("sweep %s: %d points on %s", scn.name, len(todo), client.scheduler.address)
-        for fut in as_completed(futures):
-            try:
-                res = fut.result()
-            except Exception as err:  # noqa: BLE001 - e.g. the worker died (KilledWorker)
-                i, point = futures[fut]
-                res = PointResult(i, dict(point), error=f"{type(err).__name__}: {err}")
-            fut.release()
-            on_result(res)
+    if client is not None:
+        _gather(client, scn, todo, on_result, p, c)
+        return
+    with dask_client(workers, scheduler) as own:
+        _gather(own, scn, todo, on_result, p, c)
 
 
-__all__ = ["SweepRun", "close_worker_cosimulations", "dask_client", "evaluate_point", "point_label", "run_map", "run_sweep",
-           "worker_cosimulation"]
+def _gather(client: Any, scn: Scenario, todo: Sequence[tuple[int, dict[str, Any]]],
+            on_result: Callable[[PointResult], None], p: str, c: str | None) -> None:
+    from distributed import as_completed
+
+    futures = {client.submit(evaluate_point, scn, i, point, p, c, pure=False): (i, point)
+               for i, point in todo}
+    log.info("sweep %s: %d points on %s", scn.name, len(todo), client.scheduler.address)
+    for fut in as_completed(futures):
+        try:
+            res = fut.result()
+        except Exception as err:  # noqa: BLE001 - e.g. the worker died (KilledWorker)
+            i, point = futures[fut]
+            res = PointResult(i, dict(point), error=f"{type(err).__name__}: {err}")
+        fut.release()
+        on_result(res)
+
+
+__all__ = ["SweepRun", "close_worker_cosimulations", "dask_client", "evaluate_point",
+           "point_label", "run_map", "run_sweep", "worker_cosimulation"]
