@@ -9,10 +9,11 @@ as it finishes; :func:`run_sweep` runs a scenario's own ``[sweep]`` and keeps th
 each: PythonFMU FMUs run inside the worker's interpreter, so two co-simulations must
 never share a process at the same time) and stops it at the end, or uses an existing
 one at ``scheduler`` (``tcp://host:port``) unchanged. Each worker process opens the FMUs
-once (extracted into the on-disk cache, instantiated) and resets the same instances for
-every later point (:func:`worker_cosimulation`). A point that fails returns its error
-text; the sweep goes on. The FMU files are named by path: workers of a remote cluster
-need them at the same path.
+once and resets the same instances for every later point (:func:`worker_cosimulation`):
+the client reads the FMU files and sends their bytes to every worker once
+(:class:`FmuFile`), each worker copies them into its machine's cache and extracts them
+there. A point that fails returns its error
+text; the sweep goes on.
 
 A scenario's ``[sweep]`` table lists values per start value (zipped columns); each
 point is an independent co-simulation, run as one ``dask.delayed`` task.  The default
@@ -26,6 +27,7 @@ points one after the other in this process (for tests and debugging); a
 from __future__ import annotations
 
 import atexit
+import hashlib
 import logging
 import os
 import socket
@@ -115,29 +117,62 @@ def _checked(scn: Scenario, runs: list[SweepRun]) -> list[SweepRun]:
 #: The co-simulation each worker process keeps open: (pid, plant, controller, the
 #: files' versions) -> CoSimulation. The pid keeps a forked child off its parent's.
 _WORKER_SIMS: dict[tuple[Any, ...], Any] = {}
+_EXIT_HOOKED = False
 
 
-def _version(path: Path) -> tuple[str, int, int]:
-    st = path.stat()
-    return str(path.resolve()), st.st_mtime_ns, st.st_size
+@dataclass(frozen=True)
+class FmuFile:
+    """An FMU's bytes as the client read them, sent once to every worker (the workers
+    need no shared file system, and a sweep runs one version even if dist/ is rebuilt
+    meanwhile)."""
+
+    stem: str
+    digest: str  # sha256 of data
+    data: bytes
+
+    @classmethod
+    def read(cls, path: str | Path) -> "FmuFile":
+        p = Path(path)
+        try:
+            data = p.read_bytes()
+        except OSError as err:
+            raise HarnessError(f"cannot read the FMU {p}: {err}") from err
+        return cls(p.stem, hashlib.sha256(data).hexdigest(), data)
+
+    def local_copy(self) -> Path:
+        """The file in this machine's cache (``<cache>/sweep/<stem>-<digest>.fmu``),
+        written once (to a temporary name, then renamed: processes may race)."""
+        from harness.fmu_files import default_cache_dir
+
+        root = default_cache_dir() / "sweep"
+        path = root / f"{self.stem}-{self.digest[:16]}.fmu"
+        if not path.is_file():
+            root.mkdir(parents=True, exist_ok=True)
+            tmp = root / f".{path.name}.{os.getpid()}.tmp"
+            tmp.write_bytes(self.data)
+            tmp.replace(path)
+        return path
 
 
-def worker_cosimulation(plant: Path, controller: Path | None) -> tuple[Any, bool]:
-    """This process's open co-simulation of ``plant`` and ``controller`` (opened on the
-    first call; again only when a file changes); ``(sim, opened_now)``."""
+def worker_cosimulation(plant: FmuFile, controller: FmuFile | None) -> tuple[Any, bool]:
+    """This process's open co-simulation of ``plant`` and ``controller`` (copied into
+    the cache, extracted and instantiated on the first call; again only for other
+    FMU contents); ``(sim, opened_now)``."""
     from harness.master import CoSimulation
 
-    key = (os.getpid(), _version(plant), _version(controller) if controller else None)
+    global _EXIT_HOOKED
+    key = (os.getpid(), plant.digest, controller.digest if controller else None)
     sim = _WORKER_SIMS.get(key)
     if sim is not None:
         return sim, False
     for old in [k for k in _WORKER_SIMS if k[0] == key[0]]:
-        _WORKER_SIMS.pop(old).close()  # a rebuilt FMU: free the older instances
+        _WORKER_SIMS.pop(old).close()  # other FMUs now: free the older instances
     for old in [k for k in _WORKER_SIMS if k[0] != key[0]]:
         _WORKER_SIMS.pop(old)  # a parent's, inherited by fork: never touched here
-    sim = CoSimulation(plant, controller)
-    if not _WORKER_SIMS and threading.current_thread() is not threading.main_thread():
+    sim = CoSimulation(plant.local_copy(), controller.local_copy() if controller else None)
+    if not _EXIT_HOOKED and threading.current_thread() is not threading.main_thread():
         atexit.register(_exit_without_finalising)
+        _EXIT_HOOKED = True
     _WORKER_SIMS[key] = sim
     return sim, True
 
@@ -175,8 +210,8 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
 
-def evaluate_point(scn: Scenario, index: int, point: dict[str, Any], plant: str,
-                   controller: str | None) -> PointResult:
+def evaluate_point(scn: Scenario, index: int, point: dict[str, Any], plant: FmuFile,
+                   controller: FmuFile | None) -> PointResult:
     """Run ``scn`` at ``point`` on this worker's FMUs and evaluate its kind's metrics
     and targets; any failure is returned as the result's ``error``, not raised."""
     from harness.report import evaluate
@@ -185,7 +220,7 @@ def evaluate_point(scn: Scenario, index: int, point: dict[str, Any], plant: str,
     res = PointResult(index, dict(point), worker=f"{socket.gethostname()}:{os.getpid()}")
     try:
         s = scn.with_overrides(point)
-        sim, res.fresh = worker_cosimulation(Path(plant), Path(controller) if controller else None)
+        sim, res.fresh = worker_cosimulation(plant, controller)
         run = run_scenario(s, None, sim=sim, progress=False)
         rep = evaluate(s, [({}, run.traces)])
         res.metrics = {r.metric: float(r.value) for r in rep.rows}
@@ -248,10 +283,10 @@ def run_map(scn: Scenario, todo: Sequence[tuple[int, dict[str, Any]]],
     ``on_result`` as it arrives (in this process)."""
     from harness.naming import CONTROLLER_FMU, PLANT_FMU
 
-    p = str(Path(plant or PLANT_FMU).resolve())
-    c = str(Path(controller or CONTROLLER_FMU).resolve()) if scn.closed_loop else None
     if not todo:
         return
+    p = FmuFile.read(plant or PLANT_FMU)
+    c = FmuFile.read(controller or CONTROLLER_FMU) if scn.closed_loop else None
     if client is not None:
         _gather(client, scn, todo, on_result, p, c)
         return
@@ -260,10 +295,13 @@ def run_map(scn: Scenario, todo: Sequence[tuple[int, dict[str, Any]]],
 
 
 def _gather(client: Any, scn: Scenario, todo: Sequence[tuple[int, dict[str, Any]]],
-            on_result: Callable[[PointResult], None], p: str, c: str | None) -> None:
+            on_result: Callable[[PointResult], None], p: FmuFile, c: FmuFile | None) -> None:
     from distributed import as_completed
 
-    futures = {client.submit(evaluate_point, scn, i, point, p, c, pure=False): (i, point)
+    # Once to every worker, not with every task.
+    sent = client.scatter([f for f in (p, c) if f is not None], broadcast=True)
+    fmus = [*sent, None][:2]
+    futures = {client.submit(evaluate_point, scn, i, point, *fmus, pure=False): (i, point)
                for i, point in todo}
     log.info("sweep %s: %d points on %s", scn.name, len(todo), client.scheduler.address)
     for fut in as_completed(futures):
@@ -276,5 +314,5 @@ def _gather(client: Any, scn: Scenario, todo: Sequence[tuple[int, dict[str, Any]
         on_result(res)
 
 
-__all__ = ["SweepRun", "close_worker_cosimulations", "dask_client", "evaluate_point",
+__all__ = ["FmuFile", "SweepRun", "close_worker_cosimulations", "dask_client", "evaluate_point",
            "point_label", "run_map", "run_sweep", "worker_cosimulation"]

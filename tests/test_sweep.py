@@ -98,11 +98,12 @@ def test_a_bad_vary_is_refused_before_anything_runs(scenario: Path, tmp_path: Pa
 
 
 def test_a_worker_opens_the_fmus_once() -> None:
-    from harness.sweep import close_worker_cosimulations, worker_cosimulation
+    from harness.sweep import FmuFile, close_worker_cosimulations, worker_cosimulation
 
+    plant, controller = FmuFile.read(PLANT_FMU), FmuFile.read(CONTROLLER_FMU)
     try:
-        first, opened = worker_cosimulation(PLANT_FMU, CONTROLLER_FMU)
-        again, reopened = worker_cosimulation(PLANT_FMU, CONTROLLER_FMU)
+        first, opened = worker_cosimulation(plant, controller)
+        again, reopened = worker_cosimulation(plant, controller)
         assert opened and not reopened and again is first
     finally:
         assert close_worker_cosimulations() == 1
