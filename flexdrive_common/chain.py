@@ -11,7 +11,8 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
-from scipy.linalg import expm
+
+from flexdrive_common import fixed_linalg
 
 
 def chain_matrices(J_m: float, J: Sequence[float], k: float, B: float,
@@ -40,11 +41,11 @@ def chain_state_space(J_m: float, J: Sequence[float], k: float, B: float,
     """
     M, D, K = chain_matrices(J_m, J, k, B, b_visc)
     m = M.shape[0]
-    Minv = np.diag(1.0 / np.diag(M))
+    Jd = np.diag(M)[:, None]
     A = np.zeros((2 * m, 2 * m))
     A[:m, m:] = np.eye(m)
-    A[m:, :m] = -Minv @ K
-    A[m:, m:] = -Minv @ D
+    A[m:, :m] = -K / Jd  # M is diagonal: elementwise, no BLAS product
+    A[m:, m:] = -D / Jd
     G = np.zeros((2 * m, 2))
     G[m, 0] = 1.0 / M[0, 0]
     G[2 * m - 1, 1] = 1.0 / M[-1, -1]
@@ -56,19 +57,16 @@ def zoh(A: np.ndarray, G: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]
 
     One matrix exponential of the augmented matrix ``[[A, G], [0, 0]] h`` gives
     ``Phi = e^{A h}`` and ``Gamma = int_0^h e^{A s} ds G`` together, without
-    inverting ``A`` (which is singular: the chain has a rigid-body mode).
+    inverting ``A`` (which is singular: the chain has a rigid-body mode).  The
+    exponential is :func:`flexdrive_common.fixed_linalg.expm`: the same bits on every
+    CPU (scipy's goes through BLAS).
     """
-    nx, nu = G.shape
-    aug = np.zeros((nx + nu, nx + nu))
-    aug[:nx, :nx] = A
-    aug[:nx, nx:] = G
-    E = expm(aug * h)
-    return E[:nx, :nx].copy(), E[:nx, nx:].copy()
+    return fixed_linalg.zoh(A, G, h)
 
 
 def modal_frequencies(J_m: float, J: Sequence[float], k: float) -> np.ndarray:
     """Undamped natural frequencies (rad/s) of the flexible modes, ascending."""
     M, _, K = chain_matrices(J_m, J, k, 0.0)
-    w2 = np.linalg.eigvals(np.linalg.solve(M, K)).real
-    w2 = np.sort(w2)[1:]  # drop the rigid-body mode
+    r = 1.0 / np.sqrt(np.diag(M))  # M^-1/2 K M^-1/2: symmetric, same eigenvalues
+    w2 = fixed_linalg.symmetric_eig(r[:, None] * K * r[None, :])[0][1:]  # rigid mode dropped
     return np.sqrt(np.maximum(w2, 0.0))

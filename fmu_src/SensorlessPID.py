@@ -49,6 +49,8 @@ _INTEGERS = (
     ("controlled_mass", "which load's estimate is fed back: 1..n"),
     ("observer", "which estimate feeds the controller: 0 Kalman observer, 1 the paper's "
                  "recursive chain (Eq. 16-20)"),
+    ("observers", "which observers run: 0 only the one fed back (theta_hat_recursive[i] NaN "
+                  "when that is the Kalman observer; faster), 1 both (default)"),
     ("model_current", "what drives the Kalman observer's model: 0 the controller's own command, "
                       "1 the measured current i_a (default: it includes the current loop and "
                       "the limit)"),

@@ -144,12 +144,17 @@ class ObserverConfig:
         model_current: what drives the Kalman observer's model: 0 the controller's own
             command, 1 the measured current ``i_a`` (it includes the current loop's lag
             and the current limit).
+        observers: which observers run: 0 only the one fed back (the recursive chain
+            needs the Kalman filter beside it), 1 both (the FMU outputs both estimates;
+            with 0 the other's outputs are NaN).
     """
 
     observer: int = OBSERVER_KALMAN
     model_current: int = 1
+    observers: int = 1
 
     def __post_init__(self) -> None:
+        _choice("observers", self.observers, {0: "the selected one", 1: "both"})
         _choice("model_current", self.model_current, {0: "command", 1: "measured i_a"})
         _choice("observer", self.observer, {OBSERVER_KALMAN: "Kalman",
                                             OBSERVER_RECURSIVE: "recursive chain"})

@@ -40,8 +40,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.linalg import eigh, solve_discrete_are
 
+from flexdrive_common import fixed_linalg
 from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError
 from sensorless.config import ControllerConfig
@@ -118,8 +118,12 @@ def lqr_rate(A: np.ndarray, G: np.ndarray, Q: np.ndarray, r_u: float, r_du: floa
     R = np.array([[r_u + r_du]])
     N = np.zeros((n, 1))
     N[n - 1, 0] = -r_du
-    P = solve_discrete_are(A, G, Qz, R, s=N)
-    return np.linalg.solve(R + G.T @ P @ G, G.T @ P @ A + N.T).ravel()
+    # the Riccati equation and the gain in fixed order (fixed_linalg: the same bits on
+    # every CPU; scipy's solve_discrete_are goes through LAPACK)
+    mm = fixed_linalg.matmul
+    P = fixed_linalg.dare(A, G, Qz, R, S=N)
+    GtP = mm(G.T, P)
+    return fixed_linalg.solve(R + mm(GtP, G), mm(GtP, A) + N.T).ravel()
 
 
 def modal_damping(dm: DiscreteModel, w_energy: float, r_v: float, r_dv: float) -> np.ndarray:
@@ -130,24 +134,27 @@ def modal_damping(dm: DiscreteModel, w_energy: float, r_v: float, r_dv: float) -
     and ``xi`` are the PID's alone: ``K_v`` has no gain on them."""
     mod = dm.model
     M, _, K = chain_matrices(mod.J_m, mod.J, mod.k, mod.B)
-    w2, Phi = eigh(K, M)
+    r = 1.0 / np.sqrt(np.diag(M))  # K v = w^2 M v  <=>  (M^-1/2 K M^-1/2) u = w^2 u, v = M^-1/2 u
+    w2, U = fixed_linalg.symmetric_eig(r[:, None] * K * r[None, :])
+    Phi = r[:, None] * U  # M-orthonormal mode shapes
     Pf = Phi[:, 1:]  # flexible mode shapes (the rigid mode, w = 0, first)
     m, nf, nc = dm.m, Pf.shape[1], dm.nc
     T = np.zeros((2 * nf, nc))
-    T[:nf, :m] = T[nf:, m:] = Pf.T @ M
+    mm = fixed_linalg.matmul
+    T[:nf, :m] = T[nf:, m:] = Pf.T * np.diag(M)[None, :]  # Pf' M, M diagonal
     Tinv = np.zeros((nc, 2 * nf))
     Tinv[:m, :nf] = Tinv[m:, nf:] = Pf
     A = np.zeros((2 * nf + 1, 2 * nf + 1))
-    A[:2 * nf, :2 * nf] = T @ dm.chain_phi @ Tinv
+    A[:2 * nf, :2 * nf] = mm(mm(T, dm.chain_phi), Tinv)
     G = np.zeros((2 * nf + 1, 1))
-    G[:2 * nf, 0] = T @ dm.chain_gam
+    G[:2 * nf, 0] = mm(T, dm.chain_gam)
     G[2 * nf, 0] = 1.0
     Q = np.zeros_like(A)  # modal energy: spring w^2 eta^2, kinetic eta'^2
     Q[:nf, :nf] = w_energy * np.diag(w2[1:])
     Q[nf:2 * nf, nf:2 * nf] = w_energy * np.eye(nf)
     Kf = lqr_rate(A, G, Q, r_v, r_dv)
     K_v = np.zeros(nc + 2)
-    K_v[:nc] = Kf[:2 * nf] @ T
+    K_v[:nc] = mm(Kf[None, :2 * nf], T)[0]
     K_v[nc + 1] = Kf[2 * nf]
     return K_v
 
@@ -185,6 +192,15 @@ class DampedPid:
         self.pid_given = c.gains_given
         self.tau_fric = 0.0
         self.theta_ref_now = float(self.traj.derivatives(start.t_first, 0)[0])
+        # per step, as Python floats (no BLAS, no small arrays): the gains, and the
+        # deflection at rest under the identified load torque relative to the
+        # controlled load's (see step)
+        self._K = self.K.tolist()
+        self._K_pid = self.K_pid[:nc].tolist()
+        self._Ki_pid = float(self.K_pid[nc])
+        defl = mod.deflection(mod.tau_load)
+        self._defl = (defl - defl[self.j]).tolist()
+        self._ref_cache: list[tuple[float, list[float], float]] = []
 
     def _design(self, dm: DiscreteModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(K_pid, K, closed-loop eigenvalues)`` (module docstring); refuses gains whose
@@ -207,7 +223,7 @@ class DampedPid:
         # the closed loop: v_prev+ = v, the chain driven by u = -K z
         Gc = Ga.copy()
         Gc[nc + 1, 0] = 0.0
-        A_cl = Pa - Gc @ K[None, :]
+        A_cl = Pa - Gc * K[None, :]  # outer product: elementwise
         A_cl[nc + 1, :] = -(K - K_pid)
         if K[nc] == 0.0:  # ki = 0: xi feeds nothing, its eigenvalue 1 is not the loop's
             keep = [i for i in range(nc + 2) if i != nc]
@@ -223,7 +239,20 @@ class DampedPid:
     # ------------------------------------------------------------------ per step
     def reference(self, t: float) -> tuple[np.ndarray, float]:
         """Reference state [theta, omega] (rad, rad/s) and feed-forward torque (N m)."""
-        return self.ff(self.traj.derivatives(t, self.ff.n_derivs - 1))
+        x, tau = self._reference(t)
+        return np.array(x), tau
+
+    def _reference(self, t: float) -> tuple[list[float], float]:
+        """:meth:`reference` as a list.  The last three evaluations are kept (the next
+        step asks for this step's ``t_{k+1}`` again) and, once the move has ended, one
+        stands for every later time (the reference is then constant)."""
+        t_end = self.traj.t_end
+        for c in self._ref_cache:
+            if c[0] == t or (t >= t_end and c[0] >= t_end):
+                return c[1], c[2]
+        x, tau = self.ff.evaluate(self.traj.derivatives_list(t, self.ff.n_derivs - 1))
+        self._ref_cache = [(t, x, tau), *self._ref_cache[:2]]
+        return x, tau
 
     def friction_torque(self, omega_ref_m: float) -> float:
         """Identified motor friction at the reference velocity (N m), smoothed sign."""
@@ -234,31 +263,40 @@ class DampedPid:
     def step(self, t: float, est: ChainEstimates, s: Sample) -> float:
         """Command (A) for ``[t + h, t + 2h]`` from the estimates at ``t`` (s)."""
         h, mod, m = self.h, self.model, self.m
-        nc = 2 * m
-        t1 = t + h
-        x_ref0, _ = self.reference(t)
-        x_ref1, _ = self.reference(t1)
-        x_mid, tau_ff = self.reference(t1 + 0.5 * h)  # torque held over [t1, t1 + h]
+        # the reference at t_{k+1} and at the middle of [t_{k+1}, t_{k+2}] (the torque held
+        # over that step), evaluated once each; the one at t_k is the last step's t_{k+1}
+        # (times from the sample index, so they are the same floats)
+        k = s.k
+        t1 = (k + 1) * h
+        x_ref0, _ = self._reference(t)
+        x_ref0 = x_ref0[:]
+        x_ref1, _ = self._reference(t1)
+        x_ref1 = x_ref1[:]
+        x_mid, tau_ff = self._reference((k + 1.5) * h)
         # under a load torque the chain is deflected at rest: the reference state is the
         # controlled load on its reference with every other body where the identified
         # static torque on the last load puts it (the law cancels the torque at the
         # motor).  The identified value, not the observer's live estimate: that one is
         # noisy and its noise, through the energy weights, shook the loads (0.11 deg p-p
         # against 0.034 on the nominal rig).
-        defl = mod.deflection(mod.tau_load)
-        defl -= defl[self.j]
-        x_ref0[:m] += defl
-        x_ref1[:m] += defl
-        self.theta_ref_now = float(x_ref0[self.j])
+        for i, d in enumerate(self._defl):
+            x_ref0[i] += d
+            x_ref1[i] += d
+        j = self.j
+        self.theta_ref_now = x_ref0[j]
         if not self.opt.feedforward:
             tau_ff = 0.0
+        x_next = est.x_next.tolist()
         moving = t < self.traj.t_end
-        omega_ref_m = float(x_mid[m]) if moving else float(est.x_next[m])
+        omega_ref_m = x_mid[m] if moving else x_next[m]
         self.tau_fric = self.friction_torque(omega_ref_m)
-        e = float(est.theta[self.j] - x_ref0[self.j])
-        dx = est.x_next - x_ref1
+        e = float(est.theta[j]) - x_ref0[j]
+        dx = [a - b for a, b in zip(x_next, x_ref1)]
         xi_new = self.xi + h * e
-        u_fb = -float(self.K @ dx) - self.Ki * xi_new - self.Ku * self.v_last
+        Kdx = 0.0
+        for g, v in zip(self._K, dx):  # fixed order, Python floats
+            Kdx += g * v
+        u_fb = -Kdx - self.Ki * xi_new - self.Ku * self.v_last
         if not moving and self.opt.demand_eps > 0.0 and mod.tau_coulomb > 0.0:
             # A stuck motor has no velocity to take friction's sign from, and a quantised
             # observer's velocity flips at random: compensating by it made the loop hunt
@@ -274,7 +312,12 @@ class DampedPid:
         if u == u_sat or (u > i_max and e < 0) or (u < -i_max and e > 0):
             self.xi = xi_new
         # the LQR's part v (without the fixed PID) as the command's limit left it
-        pid = -float(self.K_pid[:nc] @ dx) - float(self.K_pid[nc]) * xi_new if self.pid_given else 0.0
+        pid = 0.0
+        if self.pid_given:
+            Kpdx = 0.0
+            for g, v in zip(self._K_pid, dx):
+                Kpdx += g * v
+            pid = -Kpdx - self._Ki_pid * xi_new
         self.v_last = u_fb - pid + (u_sat - u)
         self.u_last = u_sat
         return u_sat
@@ -292,5 +335,6 @@ class DampedPid:
 
     def set_state(self, st: dict[str, Any]) -> None:
         self.traj = trajectory_from_dict(st["traj"])
+        self._ref_cache = []
         for name in ("xi", "u_last", "v_last", "tau_fric", "theta_ref_now"):
             setattr(self, name, float(st[name]))

@@ -8,10 +8,42 @@ from __future__ import annotations
 
 import math
 
+from typing import Sequence
+
 import numpy as np
 from numpy.polynomial import Polynomial
+from numpy.polynomial.polyutils import trimseq
 
+from flexdrive_common import fixed_linalg
 from sensorless.model import IdentifiedModel
+
+
+class _Poly(Polynomial):
+    """numpy's Polynomial with products in a fixed order (numpy multiplies by
+    ``np.convolve``, a BLAS ``ddot`` whose last bits depend on the CPU's kernel)."""
+
+    def __mul__(self, other):  # type: ignore[override]
+        if isinstance(other, Polynomial):
+            return _Poly(trimseq(list(fixed_linalg.polymul(self.coef, other.coef))))
+        return _Poly(self.coef * other)
+
+    def __rmul__(self, other):  # type: ignore[override]
+        return self.__mul__(other)
+
+    def __add__(self, other):  # type: ignore[override]
+        return _Poly(super().__add__(other).coef)
+
+    def __radd__(self, other):  # type: ignore[override]
+        return _Poly(super().__radd__(other).coef)
+
+    def __sub__(self, other):  # type: ignore[override]
+        return _Poly(super().__sub__(other).coef)
+
+    def __pow__(self, k: int):  # type: ignore[override]
+        out = _Poly([1.0])
+        for _ in range(int(k)):
+            out = out * self
+        return out
 
 class ChainFeedForward:
     """Inverse dynamics of the identified chain from the last load's trajectory (Fig. 10).
@@ -26,12 +58,12 @@ class ChainFeedForward:
 
     def __init__(self, model: IdentifiedModel, n_series: int = 3) -> None:
         n = model.n
-        c = Polynomial([model.k, model.B])
-        s = Polynomial([0.0, 1.0])
+        c = _Poly([model.k, model.B])
+        s = _Poly([0.0, 1.0])
         # P_i = c^i T_i with T_n = 1, T_{n-1} = c + J_n s^2 and
         # T_{i-1} = (2 c + J_i s^2) T_i - c^2 T_{i+1}: no polynomial division.
-        T: list[Polynomial] = [Polynomial([0.0])] * (n + 1)
-        T[n] = Polynomial([1.0])
+        T: list[Polynomial] = [_Poly([0.0])] * (n + 1)
+        T[n] = _Poly([1.0])
         if n >= 1:
             T[n - 1] = c + model.J[n - 1] * s * s
         for i in range(n - 1, 0, -1):
@@ -55,12 +87,19 @@ class ChainFeedForward:
         for i in range(self.m):  # velocities: s P_i
             rows.append(np.pad((s * P[i]).coef, (0, self.order_z + 2 - len((s * P[i]).coef))))
         rows.append(np.pad(Q.coef, (0, self.order_z + 2 - len(Q.coef))))
-        self.Mx = np.array(rows) @ Sz  # maps theta_n derivatives 0..order+1 to [x, tau]
+        # maps theta_n derivatives 0..order+1 to [x, tau]
+        self.Mx = fixed_linalg.matmul(np.array(rows), Sz)
         self.n_derivs = self.order + 2
+        self._map = fixed_linalg.compile_matvec(self.Mx, "feedforward")
 
     def __call__(self, thd: np.ndarray) -> tuple[np.ndarray, float]:
         """``thd``: last load's derivatives 0..order+1 -> (x_ref [theta, omega], tau_m)."""
-        v = self.Mx @ thd
-        return v[:-1], float(v[-1])
+        x, tau = self.evaluate(np.asarray(thd, dtype=float).tolist())
+        return np.array(x), tau
+
+    def evaluate(self, thd: Sequence[float]) -> tuple[list[float], float]:
+        """:meth:`__call__` on and to Python floats (fixed-order sums, the per-step path)."""
+        v = self._map(thd)
+        return v[:-1], v[-1]
 
 

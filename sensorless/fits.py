@@ -8,6 +8,14 @@
 * :func:`fit_paper_regression`: the paper's Eq. (10)-(15), with ``c1, c2`` in the
   same least squares, on the band below 4 rad/s the paper assumes (Fig. 5).
 * :func:`fit_chain`: both, with the forward/backward replicate spread in the intervals.
+
+Every result is the same on every CPU: no BLAS or LAPACK call (their kernels round
+differently from one CPU to the next).  Sums of products are elementwise products summed
+by numpy's fixed-order reductions, the least squares are
+:func:`flexdrive_common.fixed_linalg.lstsq` (Householder QR in fixed order), the
+impedance is the chain's Schur complement eliminated body by body, and the nonlinear fit
+is MINPACK's Levenberg-Marquardt (``least_squares(method='lm')``: its own QR, no BLAS) on
+those residuals.
 """
 from __future__ import annotations
 
@@ -19,6 +27,7 @@ from scipy.optimize import least_squares
 from scipy.signal import butter, lfilter, sosfiltfilt
 from scipy.stats import t as student_t
 
+from flexdrive_common import fixed_linalg
 from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError
 from sensorless.config import DriveData
@@ -43,17 +52,21 @@ def driving_point_impedance(w: np.ndarray, J_m: float, J: Sequence[float], k: fl
     the chain's dynamic stiffness ``-w^2 M + j w D + K`` (Eq. 1) onto the motor."""
     M, D, K = chain_matrices(J_m, J, k, B, b_visc)
     w = np.asarray(w, dtype=float)[:, None, None]
-    Z = -w * w * M + 1j * w * D + K  # (nw, n+1, n+1)
-    x = np.linalg.solve(Z[:, 1:, 1:], Z[:, 1:, :1])[..., 0]
-    return Z[:, 0, 0] - np.einsum("fi,fi->f", Z[:, 0, 1:], x)
+    Z = -w * w * M + 1j * w * D + K  # (nw, n+1, n+1), tridiagonal (a chain)
+    # eliminate the loads from the last one back (Gaussian elimination of a tridiagonal
+    # matrix, elementwise over the frequencies: no LAPACK solve)
+    Y = Z[:, -1, -1]
+    for i in range(Z.shape[1] - 2, -1, -1):
+        Y = Z[:, i, i] - Z[:, i, i + 1] * Z[:, i + 1, i] / Y
+    return Y
 
 
 def ols(A: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Linear least squares with 95 % half-widths from the covariance ``s^2 (A'A)^-1``."""
-    x, *_ = np.linalg.lstsq(A, y, rcond=None)
+    x, AtA_inv = fixed_linalg.lstsq(A, y)
     dof = max(1, A.shape[0] - A.shape[1])
-    s2 = float(np.sum((y - A @ x) ** 2)) / dof
-    cov = s2 * np.linalg.pinv(A.T @ A)
+    s2 = float(np.sum((y - fixed_linalg.matmul(A, x)) ** 2)) / dof
+    cov = s2 * AtA_inv
     return x, student_t.ppf(0.975, dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
 
 
@@ -111,8 +124,9 @@ def line_spectra(rec: Records, windows: Sequence[Window], lines: np.ndarray,
     T, Th = [], []
     for a, b in windows:
         E = np.exp(-1j * np.outer(lines, np.arange(a, b) * h))
-        T.append(k_t * (E @ rec.i_a[a:b]) * zoh)
-        Th.append((E @ rec.omega_m[a:b]) * h / (1.0 - np.exp(-1j * lines * h)))
+        # sums of elementwise products (E @ x would be a BLAS product)
+        T.append(k_t * np.sum(E * rec.i_a[None, a:b], axis=1) * zoh)
+        Th.append(np.sum(E * rec.omega_m[None, a:b], axis=1) * h / (1.0 - np.exp(-1j * lines * h)))
     return np.concatenate(T), np.concatenate(Th), np.concatenate([lines] * len(windows))
 
 
@@ -126,7 +140,8 @@ def fit_impedance(T: np.ndarray, Th: np.ndarray, wl: np.ndarray, drive: DriveDat
     best = (math.inf, 1.0 if k_start is None else float(k_start))
     for k_try in (np.logspace(-3, 3, 121) if k_start is None else ()):
         ZT = driving_point_impedance(wl, drive.J_m_nom, drive.J, k_try, 0.0, b_visc) * Th
-        c_try = float(np.real(np.vdot(ZT, T)) / np.real(np.vdot(ZT, ZT))) if fit_scale else 1.0
+        c_try = (float(np.real(np.sum(np.conj(ZT) * T)) / np.real(np.sum(np.conj(ZT) * ZT)))
+                 if fit_scale else 1.0)
         cost = float(np.sum(np.abs(T - c_try * ZT) ** 2))
         if cost < best[0]:
             best = (cost, float(k_try))
@@ -143,7 +158,7 @@ def fit_impedance(T: np.ndarray, Th: np.ndarray, wl: np.ndarray, drive: DriveDat
                         method="lm", x_scale="jac")
     J = sol.jac
     dof = max(1, J.shape[0] - J.shape[1])
-    cov = float(np.sum(sol.fun ** 2)) / dof * np.linalg.pinv(J.T @ J)
+    cov = float(np.sum(sol.fun ** 2)) / dof * fixed_linalg.lstsq(J, np.zeros(J.shape[0]))[1]
     ci = student_t.ppf(0.975, dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
     rms = math.sqrt(float(np.mean(sol.fun ** 2))) * scale_T
     if fit_scale:

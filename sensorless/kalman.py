@@ -9,8 +9,10 @@ on the last load (an INTERFACE output).  Input: the current the plant applies ov
 coming step (the controller's own previous command: the coupling's one-step delay)
 times ``k_t``, plus a known motor-side torque (the modelled friction).  Measurement: the
 count angle, ``floor(theta_m / q) q``: the observer adds ``q/2`` and models the rest as
-white noise of variance ``q^2/12`` (uniform quantisation).  Gains from
-``scipy.linalg.solve_discrete_are``.
+white noise of variance ``q^2/12`` (uniform quantisation).  Gains from the filter
+Riccati equation solved by :func:`flexdrive_common.fixed_linalg.dare`, and every
+product per step a fixed-order sum (:func:`~flexdrive_common.fixed_linalg.compile_matvec`):
+the same bits on every CPU.
 """
 from __future__ import annotations
 
@@ -19,8 +21,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
 
+from flexdrive_common import fixed_linalg
 from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
 from sensorless.measurement import Sample
 from sensorless.model import DiscreteModel, IdentifiedModel
@@ -92,14 +94,14 @@ class ChainEstimates:
 
 
 def _prior_covariance(Phi: np.ndarray, C: np.ndarray, Qd: np.ndarray, R: float) -> np.ndarray:
-    """A-priori steady-state covariance from the filter DARE (scipy).  With ``B_hat = 0``
-    the modes sit on the unit circle and the pencil can be judged too close to it; the
+    """A-priori steady-state covariance from the filter DARE.  With ``B_hat = 0``
+    the modes sit on the unit circle and the doubling iteration may not converge; the
     covariance of a model contracted by 1 - 1e-9 per step is then used (same gains to
     1e-6)."""
     Rm = np.array([[R]])
     for rho in (1.0, 1.0 - 1e-9, 1.0 - 1e-7, 1.0 - 1e-5):
         try:
-            return solve_discrete_are(rho * Phi.T, C.T, Qd, Rm)
+            return fixed_linalg.dare(rho * Phi.T, C.T, Qd, Rm)
         except (np.linalg.LinAlgError, ValueError):
             continue
     raise ParameterError("model", "chain", "the Kalman Riccati equation has no solution")
@@ -130,7 +132,7 @@ class KalmanChainObserver:
         Gw = dm.Gam[:, 2:] / h  # noise held over the step -> discrete covariance below
         t = tuning
         w2 = np.array([t.w_motor] + [t.w_load] * self.model.n + [t.w_dm, t.w_ext]) ** 2
-        Qd = Gw @ np.diag(w2) @ Gw.T * h  # white noise of intensity w^2
+        Qd = fixed_linalg.matmul(Gw * w2[None, :], Gw.T) * h  # white noise of intensity w^2
         C = np.zeros((1, nx))
         C[0, 0] = 1.0
         if t.encoder_cpr > 0:
@@ -140,14 +142,19 @@ class KalmanChainObserver:
             self.q = 0.0
             R = t.sigma_angle ** 2
         P = _prior_covariance(self.Phi, C, Qd, R)
-        self.L = (P @ C.T / (float(P[0, 0]) + R)).ravel()
+        self.L = P[:, 0] / (float(P[0, 0]) + R)  # P C' / (C P C' + R), C = e_0'
+        # per step: x_next = Phi x + Gam_u [i, tau], one fixed-order sum per row
+        self._advance = fixed_linalg.compile_matvec(np.hstack([self.Phi, self.Gam_u]),
+                                                    "kalman_advance")
+        self._L = self.L.tolist()
         # a priori estimate at the current sample: at rest, the chain deflected by the
         # identified load torque, which is the external torque's start value
-        self.x_pred = np.zeros(nx)
-        self.x_pred[:m] = float(initial_angle) + self.model.deflection(self.model.tau_load)
-        self.x_pred[nc + 1] = self.model.tau_load
+        x0 = np.zeros(nx)
+        x0[:m] = float(initial_angle) + self.model.deflection(self.model.tau_load)
+        x0[nc + 1] = self.model.tau_load
+        self.x_pred: list[float] = x0.tolist()
         self.innovation = 0.0
-        self.x_post: np.ndarray | None = None  # filtered state (measured-current mode)
+        self.x_post: list[float] | None = None  # filtered state (measured-current mode)
         self.tau_known_prev = 0.0
 
     @classmethod
@@ -167,20 +174,20 @@ class KalmanChainObserver:
         for ``t_{k+1}`` handed to the law still uses the command (nothing else is known
         of the coming step)."""
         if self.use_measured_current and self.x_post is not None:
-            self.x_pred = (self.Phi @ self.x_post
-                           + self.Gam_u @ np.array([s.i_a, self.tau_known_prev]))
+            self.x_pred = self._advance([*self.x_post, s.i_a, self.tau_known_prev])
         y = s.theta_m + 0.5 * self.q  # count angle is floor(theta/q) q: centre it
-        self.innovation = y - self.x_pred[0]
-        x = self.x_pred + self.L * self.innovation
-        x_next = self.Phi @ x + self.Gam_u @ np.array([float(i_applied), float(tau_known)])
+        nu = y - self.x_pred[0]
+        self.innovation = nu
+        x = [xp + l * nu for xp, l in zip(self.x_pred, self._L)]
+        x_next = self._advance([*x, float(i_applied), float(tau_known)])
         if self.use_measured_current:
             self.x_post, self.tau_known_prev = x, float(tau_known)
         else:
             self.x_pred = x_next
         m, nc = self.m, self.nc
-        return ChainEstimates(theta=x[:m].copy(), omega=x[m:nc].copy(),
-                              tau_ext=float(x[nc + 1]), d_motor=float(x[nc]),
-                              x_next=x_next[:nc].copy(), theta_count=s.theta_m)
+        return ChainEstimates(theta=np.array(x[:m]), omega=np.array(x[m:nc]),
+                              tau_ext=x[nc + 1], d_motor=x[nc],
+                              x_next=np.array(x_next[:nc]), theta_count=s.theta_m)
 
     def get_state(self) -> dict[str, Any]:
         """JSON-able state (floats round-trip exactly)."""
@@ -190,10 +197,10 @@ class KalmanChainObserver:
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore a state taken by :meth:`get_state`."""
-        x = np.array(state["x_pred"], dtype=float)
-        if x.shape != (self.nx,):
+        x = [float(v) for v in state["x_pred"]]
+        if len(x) != self.nx:
             raise ParameterError("x_pred", len(x), f"must have {self.nx} entries")
         self.x_pred = x
         self.innovation = float(state["innovation"])
-        self.x_post = None if state["x_post"] is None else np.array(state["x_post"], dtype=float)
+        self.x_post = None if state["x_post"] is None else [float(v) for v in state["x_post"]]
         self.tau_known_prev = float(state["tau_known_prev"])

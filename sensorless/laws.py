@@ -19,6 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from flexdrive_common import fixed_linalg
 from sensorless.config import (FF_SHARE, LAW_PAPER, TRAJ_MOVE, TRAJ_SEGMENTS, TRAJ_SINE,
                                ControllerConfig)
 from sensorless.feedforward import ChainFeedForward
@@ -75,7 +76,10 @@ def min_move_time(distance: float, model: IdentifiedModel, i_max: float, r: int)
     q = ff.Mx[-1]  # torque per derivative of the last load's angle
 
     def peak(T: float) -> float:
-        return abs(distance) * float(np.max(np.abs(P @ (q / T ** np.arange(ff.n_derivs)))))
+        # a fixed-order product (P @ v is a BLAS one: T would depend on the CPU's kernel)
+        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):  # T = 0: nan, as before
+            v = fixed_linalg.matmul(P, q / T ** np.arange(ff.n_derivs))
+        return abs(distance) * float(np.max(np.abs(v)))
 
     T_hi = T_lo
     while peak(T_hi) > budget:

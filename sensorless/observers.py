@@ -6,14 +6,19 @@ the plant applies over the coming step and the known motor-side torque, and retu
 steady-state Kalman filter; :class:`RecursiveObserver` is the paper's recursive chain
 (Eq. 16-20) for the loads, with the motor's own state, the disturbances and the
 one-step prediction taken from the Kalman filter it runs beside (the recursion gives
-angles only).  :class:`ObserverBank` runs both on one discretisation.
+angles only).  :class:`ObserverBank` runs them on one discretisation: the selected one
+(the recursive chain needs the Kalman filter beside it), and the other too only when
+asked to (``observers`` = 1, the default: the FMU outputs both).
 """
 from __future__ import annotations
 
 from typing import Any, Protocol
 
+import math
+
 import numpy as np
 
+from flexdrive_common import fixed_linalg
 from sensorless.config import OBSERVER_RECURSIVE, ControllerConfig
 from sensorless.kalman import ChainEstimates, KalmanChainObserver, KalmanTuning
 from sensorless.measurement import Sample
@@ -42,16 +47,21 @@ class RecursiveObserver:
     def __init__(self, chain: RecursiveChainObserver, dm: DiscreteModel) -> None:
         self.chain, self.dm = chain, dm
         self.phi, self.gam = dm.chain_phi.copy(), dm.chain_gam.copy()
+        # x_next = phi [theta, omega] + gam i: one fixed-order sum per row
+        self._predict = fixed_linalg.compile_matvec(np.hstack([self.phi, self.gam[:, None]]),
+                                                    "recursive_predict")
 
     def estimate(self, s: Sample, base: ChainEstimates, i_applied: float) -> ChainEstimates:
         """Advance the recursion by one sample and combine it with ``base``."""
-        rec = self.chain.step(s.tau_ref_hat, s.theta_m, s.omega_m)
-        theta = np.concatenate(([base.theta[0]], rec))
-        w_rec = np.asarray(self.chain.omega_hat, dtype=float)
-        omega = np.concatenate(([base.omega[0]], np.where(np.isfinite(w_rec), w_rec, base.omega[1:])))
-        x_next = self.phi @ np.concatenate((theta, omega)) + self.gam * i_applied
-        return ChainEstimates(theta=theta, omega=omega, tau_ext=base.tau_ext,
-                              d_motor=base.d_motor, x_next=x_next, theta_count=base.theta_count)
+        rec = self.chain.step(s.tau_ref_hat, s.theta_m, s.omega_m).tolist()
+        theta = [float(base.theta[0]), *rec]
+        w_base = base.omega.tolist()
+        omega = [w_base[0]] + [w if math.isfinite(w) else wb
+                               for w, wb in zip(self.chain.omega_hat.tolist(), w_base[1:])]
+        x_next = self._predict([*theta, *omega, float(i_applied)])
+        return ChainEstimates(theta=np.array(theta), omega=np.array(omega), tau_ext=base.tau_ext,
+                              d_motor=base.d_motor, x_next=np.array(x_next),
+                              theta_count=base.theta_count)
 
     def get_state(self) -> dict[str, Any]:
         return self.chain.get_state()
@@ -61,10 +71,12 @@ class RecursiveObserver:
 
 
 class ObserverBank:
-    """Both observers on one model; :attr:`selected` says which feeds back.
+    """The observers on one model; :attr:`selected` says which feeds back.
 
     ``step`` returns the selected estimate; :attr:`kalman_est` and
-    :attr:`recursive_est` hold both (the FMU outputs both, whichever feeds back).
+    :attr:`recursive_est` hold both when :attr:`run_recursive` (``observers`` = 1; the FMU
+    outputs both, whichever feeds back).  Otherwise only the selected one runs (the
+    recursive chain always with its Kalman filter) and the recursive estimate stays None.
     """
 
     def __init__(self, cfg: ControllerConfig, dm: DiscreteModel, tuning: KalmanTuning,
@@ -74,12 +86,14 @@ class ObserverBank:
         chain = RecursiveChainObserver(dm.model, cfg.measurement.g_dist, cfg.measurement.g_lpf, dm.h)
         self.recursive = RecursiveObserver(chain, dm)
         self.selected = cfg.observer.observer
+        self.run_recursive = cfg.observer.observers == 1 or self.selected == OBSERVER_RECURSIVE
         self.kalman_est: ChainEstimates | None = None
         self.recursive_est: ChainEstimates | None = None
 
     def step(self, s: Sample, i_applied: float, tau_known: float) -> ChainEstimates:
         self.kalman_est = self.kalman.step(s, i_applied, tau_known)
-        self.recursive_est = self.recursive.estimate(s, self.kalman_est, i_applied)
+        if self.run_recursive:
+            self.recursive_est = self.recursive.estimate(s, self.kalman_est, i_applied)
         return self.recursive_est if self.selected == OBSERVER_RECURSIVE else self.kalman_est
 
     def get_state(self) -> dict[str, Any]:

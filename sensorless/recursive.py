@@ -49,7 +49,8 @@ hold), which for the motor angle is what the count-difference velocity says (it 
 the angle's slope over each step) and for ``tau_ref_hat`` the natural reconstruction of
 a sampled signal.  The continuous system is realised in scaled time
 (``s = g_lpf sigma``), balanced, and discretised with
-``scipy.signal.cont2discrete(method='foh')`` (matrix exponentials; exact for that input).
+``scipy.signal.cont2discrete(method='foh')``'s construction on the kernel-independent
+:mod:`flexdrive_common.fixed_linalg` (matrix exponentials; exact for that input).
 
 Limits (measured in tests/test_recursive_observer.py).  The chain's inverse amplifies
 any error by the ratio of motor to load motion, which exceeds 1e3 above ~45 rad/s for
@@ -64,12 +65,27 @@ from typing import Any, Sequence
 
 import numpy as np
 from numpy.polynomial import polynomial as npoly
-from scipy.linalg import block_diag, matrix_balance
-from scipy.signal import cont2discrete, tf2ss
+from numpy.polynomial.polyutils import trimseq
+from scipy.linalg import block_diag
+from scipy.signal import tf2ss
 
+from flexdrive_common import fixed_linalg
 from flexdrive_common.errors import ParameterError, require_finite_input, require_positive
 
 from sensorless.model import IdentifiedModel
+
+def _pmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``npoly.polymul`` (ascending, trailing zeros trimmed) in a fixed order: numpy's is
+    ``np.convolve``, a BLAS ``ddot``."""
+    return np.array(trimseq(list(fixed_linalg.polymul(a, b))))
+
+
+def _ppow(p: np.ndarray, k: int) -> np.ndarray:
+    """``p^k`` by repeated :func:`_pmul` (ascending coefficients)."""
+    out = np.array([1.0])
+    for _ in range(k):
+        out = _pmul(out, p)
+    return out
 
 
 def chain_polynomials(J: Sequence[float], k: float, B: float,
@@ -89,12 +105,12 @@ def chain_polynomials(J: Sequence[float], k: float, B: float,
         if i == 1:
             a = np.array([1.0])  # th_1's theta_m part is th_m itself (Eq. 16)
         else:
-            a = npoly.polysub(npoly.polymul(Z, a_prev), c_cur)
-        b = npoly.polysub(npoly.polymul(Z, b_prev), d_cur)
+            a = npoly.polysub(_pmul(Z, a_prev), c_cur)
+        b = npoly.polysub(_pmul(Z, b_prev), d_cur)
         # load i's equation of motion: tau_{i+1} = tau_i - J_i s^2 th_i
-        c_next = (-Ji * npoly.polymul(s2, a) if i == 1
-                  else npoly.polysub(npoly.polymul(Z, c_cur), Ji * npoly.polymul(s2, a)))
-        d_next = npoly.polysub(npoly.polymul(Z, d_cur), Ji * npoly.polymul(s2, b))
+        c_next = (-Ji * _pmul(s2, a) if i == 1
+                  else npoly.polysub(_pmul(Z, c_cur), Ji * _pmul(s2, a)))
+        d_next = npoly.polysub(_pmul(Z, d_cur), Ji * _pmul(s2, b))
         out.append((a, b))
         a_prev, c_cur, b_prev, d_cur = a, c_next, b, d_next
     return out
@@ -117,7 +133,7 @@ def _realise(num_asc: np.ndarray, den_asc: np.ndarray,
     A, Bm, C, D = tf2ss(num / den[0], den / den[0])
     if A.size == 0:
         return np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), np.atleast_2d(D).reshape(1, 1)
-    _, (sc, _) = matrix_balance(A, permute=False, separate=True)
+    sc = fixed_linalg.balance(A)  # powers of two (exact), as LAPACK's gebal without permuting
     A = (A * sc) / sc[:, None]
     Bm = Bm / sc[:, None]
     C = C * sc
@@ -139,7 +155,7 @@ class RecursiveChainObserver:
     For exact parameters the estimate is the truth through the known lag of
     :meth:`lag_response` / :meth:`lag_filter` (on the deflection, or on the whole angle
     with ``lag_motor_angle``); :attr:`omega_hat` is the derivative of the same signal.
-    Cost: two dense matrix-vector products per step (20 states for n = 3, 17 us).
+    Cost: one compiled fixed-order matrix-vector product per step (20 states for n = 3).
     """
 
     def __init__(self, model: IdentifiedModel, g_dist: float, g_lpf: float, h: float,
@@ -167,12 +183,12 @@ class RecursiveChainObserver:
         blocks = []
         for (a, b), m in zip(polys, orders):
             i = len(blocks) + 1
-            Fden = npoly.polypow(np.array([1.0, 1.0]), m)  # (sigma + 1)^m, numerator 1
-            den_t = npoly.polymul(npoly.polymul(npoly.polypow(Zs, i - 1), Ls), Fden)
+            Fden = _ppow(np.array([1.0, 1.0]), m)  # (sigma + 1)^m, numerator 1
+            den_t = _pmul(_pmul(_ppow(Zs, i - 1), Ls), Fden)
             # deflection form: th_hat_i = th_m + F_i [(P_i - 1) L th_m + Q_i tau_ref_hat]
-            a_t = npoly.polysub(a, npoly.polypow(Zs, i - 1)) if not self.lag_motor_angle else a
+            a_t = npoly.polysub(a, _ppow(Zs, i - 1)) if not self.lag_motor_angle else a
             num_t = a_t * (g_dist / sc)
-            den_q = npoly.polymul(npoly.polypow(Zs, i), Fden)
+            den_q = _pmul(_ppow(Zs, i), Fden)
             blocks.append((_realise(num_t, den_t, sc), _realise(b, den_q, sc)))
         self._build(blocks)
         self.reset()
@@ -200,17 +216,20 @@ class RecursiveChainObserver:
                 # velocity of a strictly proper path: s H = C A (sI-A)^-1 B + C B
                 if Dm[0, 0] != 0.0:
                     self.velocities_available = False
-                Cv[i, off:off + nx] = Cm[0] @ A if nx else 0.0
-                Dv[i, j] = float(Cm[0] @ Bm[:, 0]) if nx else 0.0
+                Cv[i, off:off + nx] = fixed_linalg.matmul(Cm, A)[0] if nx else 0.0
+                Dv[i, j] = fixed_linalg.dot(Cm[0], Bm[:, 0]) if nx else 0.0
                 off += nx
         Ac = block_diag(*As) if ns else np.zeros((0, 0))
         Bc = np.vstack(Bs)
         Cc = np.vstack([C, Cv])
         Dc = np.vstack([D, Dv])
         self._cont = (Ac, Bc, Cc, Dc)
-        Ad, Bd, Cd, Dd, _ = cont2discrete((Ac, Bc, Cc, Dc), self.h, method="foh")
+        Ad, Bd, Cd, Dd = fixed_linalg.foh(Ac, Bc, Cc, Dc, self.h)
         self._Ad, self._Bd, self._Cd, self._Dd = Ad, Bd, Cd, Dd
         self.n_states = ns
+        # per step: [y; x+] = [[Cd, Dd], [Ad, Bd]] [x; u], one fixed-order sum per row
+        self._advance = fixed_linalg.compile_matvec(
+            np.vstack([np.hstack([Cd, Dd]), np.hstack([Ad, Bd])]), "recursive_advance")
 
     def reset(self) -> None:
         """Everything at rest, all angles 0 (the start of the simulation).
@@ -218,7 +237,7 @@ class RecursiveChainObserver:
         :attr:`velocities_available` is False when a path is not strictly proper (low
         ``filter_orders``, or ``B = 0`` on load 1): :attr:`omega_hat` is then NaN.
         """
-        self.x = np.zeros(self.n_states)
+        self.x: list[float] = [0.0] * self.n_states
         self.theta_hat = np.zeros(self.n)
         self.omega_hat = np.zeros(self.n)
 
@@ -232,16 +251,16 @@ class RecursiveChainObserver:
         """
         require_finite_input("tau_ref_hat", tau_ref_hat)
         require_finite_input("theta_m", theta_m)
-        u = np.array([theta_m, tau_ref_hat])
-        y = self._Cd @ self.x + self._Dd @ u
-        self.x = self._Ad @ self.x + self._Bd @ u
-        self.theta_hat = y[:self.n].copy()
-        self.omega_hat = y[self.n:].copy()
+        n = self.n
+        out = self._advance([*self.x, float(theta_m), float(tau_ref_hat)])
+        self.x = out[2 * n:]
+        th, om = out[:n], out[n:2 * n]
         if not self.lag_motor_angle:  # th_m passes unfiltered (deflection form)
-            self.theta_hat += theta_m
-            self.omega_hat += 0.0 if omega_m is None else omega_m
-        if not self.velocities_available:
-            self.omega_hat[:] = np.nan
+            w = 0.0 if omega_m is None else float(omega_m)
+            th = [v + theta_m for v in th]
+            om = [v + w for v in om]
+        self.theta_hat = np.array(th)
+        self.omega_hat = np.array(om) if self.velocities_available else np.full(n, np.nan)
         return self.theta_hat
 
     # ---------------------------------------------------------------- analysis
@@ -287,8 +306,8 @@ class RecursiveChainObserver:
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore :meth:`get_state`'s dict."""
-        x = np.array(state["x"], dtype=float)
-        if x.shape != (self.n_states,):
+        x = [float(v) for v in state["x"]]
+        if len(x) != self.n_states:
             raise ParameterError("state.x", len(x), f"needs {self.n_states} values")
         self.x = x
         self.theta_hat = np.array(state["theta_hat"], dtype=float)

@@ -262,13 +262,15 @@ class SensorlessController:
         est = obs.step(s, self.u_last, self.tau_known)
         out.tau_ref_hat = s.tau_ref_hat
         out.theta_hat_kalman = obs.kalman_est.theta[1:].tolist()
-        out.theta_hat_recursive = obs.recursive_est.theta[1:].tolist()
+        out.theta_hat_recursive = (obs.recursive_est.theta[1:].tolist() if obs.run_recursive
+                                   else [math.nan] * self.cfg.n)  # not run: observers = 0
         out.tau_ext_hat = obs.kalman_est.tau_ext
         out.theta_hat = est.theta[1:].tolist()
         if self.law is None:
-            masses = self.model.masses
-            self.start = ControlStart(self.t_phase, s.t, self.theta_hold,
-                                      float(masses @ est.theta / masses.sum()))
+            masses = self.model.masses.tolist()
+            # the mean angle, correctly rounded (a BLAS dot product is not the same on every CPU)
+            rigid = math.fsum(J * th for J, th in zip(masses, est.theta.tolist())) / math.fsum(masses)
+            self.start = ControlStart(self.t_phase, s.t, self.theta_hold, rigid)
             self.law = self._make_law(self.start)
             out.kp_used, out.ki_used, out.kd_used = self.law.gains
         u = self.law.step(s.t, est, s)

@@ -33,12 +33,23 @@ def smoothstep_peak_acceleration(r: int) -> float:
     return float(np.max(np.abs(s2(np.linspace(0.0, 1.0, 2001)))))
 
 
+def _horner(coef: list[float], x: float) -> float:
+    """``numpy.polynomial.polynomial.polyval`` for a scalar, in Python floats: the same
+    operations in the same order (so the same bits), without numpy's per-call cost."""
+    c0 = coef[-1]
+    for c in reversed(coef[:-1]):
+        c0 = c + c0 * x
+    return c0
+
+
 class Trajectory(Protocol):
     """Reference of the last load: derivatives 0..order at time t (rad, rad/s, ...)."""
 
     t_end: float
 
     def derivatives(self, t: float, order: int) -> np.ndarray: ...
+
+    def derivatives_list(self, t: float, order: int) -> list[float]: ...
 
     def to_dict(self) -> dict[str, Any]: ...
 
@@ -52,13 +63,18 @@ class SmoothMove:
         self.theta0, self.theta1, self.t0, self.T, self.r = (
             float(theta0), float(theta1), float(t0), float(T), int(r))
         self._polys = [smoothstep(self.r)]
+        self._coefs = [self._polys[0].coef.tolist()]
 
     @property
     def t_end(self) -> float:
         return self.t0 + self.T
 
     def derivatives(self, t: float, order: int) -> np.ndarray:
-        out = np.zeros(order + 1)
+        return np.array(self.derivatives_list(t, order))
+
+    def derivatives_list(self, t: float, order: int) -> list[float]:
+        """:meth:`derivatives` as Python floats (the per-step path)."""
+        out = [0.0] * (order + 1)
         if self.T <= 0.0 or t >= self.t0 + self.T:
             out[0] = self.theta1
             return out
@@ -67,10 +83,11 @@ class SmoothMove:
             return out
         while len(self._polys) <= order:
             self._polys.append(self._polys[-1].deriv())
+            self._coefs.append(self._polys[-1].coef.tolist())
         tau = (t - self.t0) / self.T
         d = self.theta1 - self.theta0
         for j in range(order + 1):
-            out[j] = d * self._polys[j](tau) / self.T ** j
+            out[j] = d * _horner(self._coefs[j], tau) / self.T ** j
         out[0] += self.theta0
         return out
 
@@ -94,10 +111,14 @@ class MultiMove:
         return max((mv.t_end for mv in self.moves), default=-math.inf)
 
     def derivatives(self, t: float, order: int) -> np.ndarray:
-        out = np.zeros(order + 1)
+        return np.array(self.derivatives_list(t, order))
+
+    def derivatives_list(self, t: float, order: int) -> list[float]:
+        """:meth:`derivatives` as Python floats (the per-step path)."""
+        out = [0.0] * (order + 1)
         out[0] = self.theta0
         for mv in self.moves:
-            out += mv.derivatives(t, order)
+            out = [a + b for a, b in zip(out, mv.derivatives_list(t, order))]
         return out
 
     def to_dict(self) -> dict[str, Any]:
@@ -118,7 +139,11 @@ class SineTrajectory:
         self.env = [smoothstep(r)]
 
     def derivatives(self, t: float, order: int) -> np.ndarray:
-        out = np.zeros(order + 1)
+        return np.array(self.derivatives_list(t, order))
+
+    def derivatives_list(self, t: float, order: int) -> list[float]:
+        """:meth:`derivatives` as Python floats (the per-step path)."""
+        out = [0.0] * (order + 1)
         out[0] = self.theta0
         if t <= self.t0:
             return out
@@ -126,8 +151,8 @@ class SineTrajectory:
         while len(self.env) <= order:
             self.env.append(self.env[-1].deriv())
         tau = min(s / self.ramp, 1.0)
-        e = [self.env[j](tau) / self.ramp ** j if (tau < 1.0 or j == 0) else 0.0
-             for j in range(order + 1)]
+        e = [_horner(self.env[j].coef.tolist(), tau) / self.ramp ** j if (tau < 1.0 or j == 0)
+             else 0.0 for j in range(order + 1)]
         if tau >= 1.0:
             e[0] = 1.0
         sn = [self.a * self.w ** j * math.sin(self.w * s + j * math.pi / 2) for j in range(order + 1)]
