@@ -17,8 +17,8 @@ fresh child process (PythonFMU FMUs share the host's modules), the cases alterna
 within each round; best of ``--repeat`` rounds. Instantiation is outside the timing;
 the first instance of each child warms up untimed.
 
-Then a small robustness sweep (``harness.sweep.run_map``: mode 2, ``--sweep-duration``
-s per point, ``--sweep-points`` points over plant.k) on a local Dask cluster of 1 and of
+Then a small robustness sweep (``harness.sweep.run_map``: the mode-2 set-point of
+tests/test_sweep.py, ``--sweep-duration`` s per point, ``--sweep-points`` points over plant.k) on a local Dask cluster of 1 and of
 2 workers: runs per second on a warm cluster (each worker has opened its FMUs on an
 untimed first round), best of ``--repeat``; and each worker's peak RSS.
 
@@ -83,27 +83,6 @@ PASS_CTRL = textwrap.dedent('''\
             self.i_ref = 0.5 * self.i_a
             return True
     ''')
-SWEEP_TOML = """\
-name = "bench_sweep"
-description = "mode 2 set-point of load 3, short, for the sweep benchmark"
-kind = "setpoint"
-duration = {duration}
-seed = 11
-record_every = 10
-record = ["plant.theta[1]", "plant.theta[2]", "plant.theta[3]", "controller.theta_hat[3]",
-          "controller.theta_ref_traj", "controller.phase", "controller.k_hat"]
-[plant]
-encoder_cpr = 8000
-current_noise = 2e-3
-tau_coulomb = 2e-4
-[controller]
-mode = 2
-controlled_mass = 3
-theta_ref = 1.5707963267948966
-[targets.final_error]
-metric = "final_error_deg"
-max = 0.05
-"""
 
 
 def conditions(mode: int) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -244,9 +223,12 @@ def sweep_throughput(workers: int, points: int, duration: float, tmp: Path, repe
     from harness.sweep import dask_client, run_map
     from harness.sweep_space import parse_vary, sample_points
 
-    toml = tmp / "bench_sweep.toml"
-    toml.write_text(SWEEP_TOML.format(duration=duration))
-    scn = load_scenario(toml)
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_sweep import SCENARIO as SWEEP_SCENARIO  # the sweep tests' short set-point
+
+    toml = tmp / "sweep_short.toml"
+    toml.write_text(SWEEP_SCENARIO)
+    scn = load_scenario(toml).with_overrides({"duration": duration})
     pts = sample_points(scn, parse_vary(["plant.k=0.14:0.19"]), points, 0)
     todo = list(enumerate(pts))
     results: list[Any] = []

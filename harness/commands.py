@@ -320,7 +320,8 @@ def _sweep_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=int, default=16, metavar="N",
                    help="quasi-random samples of the ranges (default 16), for each grid point")
     p.add_argument("--seed", type=int, default=0, metavar="S",
-                   help="seed of the sample sequence (default 0)")
+                   help="seed of the quasi-random sequence (default 0); the runs' own seed "
+                        "is the scenario's (--set seed=N, --vary seed=1,2,3)")
     p.add_argument("--sampler", choices=("halton", "sobol"), default="halton",
                    help="scrambled quasi-random sequence (scipy.stats.qmc; default halton)")
     p.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
@@ -329,8 +330,8 @@ def _sweep_args(p: argparse.ArgumentParser) -> None:
     where.add_argument("--workers", type=int, default=None, metavar="W",
                        help="a local Dask cluster of W worker processes (default: one per core)")
     where.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                       help="run on the existing Dask cluster at ADDRESS (tcp://host:8786); "
-                            "its workers need the FMU files at the same paths")
+                       help="run on the existing Dask cluster at ADDRESS (tcp://host:8786), "
+                            "unchanged; the FMUs go to its workers with the sweep")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="folder of results.csv, summary.txt, sweep.png (default runs/<scenario>_sweep); "
                         "run again with the same arguments to complete a stopped sweep")
