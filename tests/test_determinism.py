@@ -1,0 +1,229 @@
+"""Bit-identical traces whatever BLAS/LAPACK kernel OpenBLAS picks (issue 9, item 2).
+
+OpenBLAS chooses its kernels per CPU; ``OPENBLAS_CORETYPE`` forces one, so running the
+same thing under several core types in subprocesses is running it on several CPUs.
+Each test first shows that the kernels really differ on this machine (a BLAS dot
+product's bits part), then that the controller's results do not:
+
+* the default closed loop (``setpoint_load3``: both FMUs through the harness, mode 0:
+  both identification experiments, the fits, then control) writes byte-identical CSVs;
+* the identification's fits, called in process on the same records, return the same
+  floats;
+* :mod:`flexdrive_common.fixed_linalg` agrees with the LAPACK routines it replaces to
+  rounding (so determinism did not cost accuracy).
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+from flexdrive_common import fixed_linalg as fl
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _core_types() -> list[str]:
+    """OpenBLAS core types this CPU can run: the generic SSE3 ones always, the AVX ones
+    where the CPU has the instructions (a forced kernel the CPU lacks would crash)."""
+    flags: set[str] = set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    except OSError:
+        pass
+    kinds = ["Prescott", "Nehalem"]
+    if "avx" in flags:
+        kinds.append("Sandybridge")
+    if {"avx2", "fma"} <= flags:
+        kinds.append("Haswell")
+    if "avx512f" in flags:
+        kinds.append("SkylakeX")
+    return kinds
+
+
+KERNELS = _core_types()
+
+#: printed by every subprocess first: the bits of a BLAS product under its kernel
+_PROBE = """
+import hashlib, numpy as np
+_r = np.random.default_rng(5)
+_A, _x = _r.standard_normal((13, 37)), _r.standard_normal(37)
+print("PROBE", hashlib.sha256((_A @ _x).tobytes() + np.convolve(_x, _x[:9]).tobytes()).hexdigest())
+"""
+
+
+def _env(kernel: str) -> dict[str, str]:
+    env = dict(os.environ, OPENBLAS_CORETYPE=kernel, OPENBLAS_NUM_THREADS="1",
+               PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env.pop("OPENBLAS_VERBOSE", None)
+    return env
+
+
+def _run_all(script: str, args: dict[str, list[str]] | None = None) -> dict[str, tuple[str, str]]:
+    """Run ``python -c script *args[kernel]`` under every kernel, two at a time; returns
+    ``{kernel: (probe hash, rest of stdout)}``."""
+    out: dict[str, tuple[str, str]] = {}
+    for i in range(0, len(KERNELS), 2):
+        procs = {k: subprocess.Popen([sys.executable, "-c", _PROBE + script,
+                                      *(args or {}).get(k, [])], cwd=ROOT, env=_env(k),
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                 for k in KERNELS[i:i + 2]}
+        for k, p in procs.items():
+            stdout, stderr = p.communicate(timeout=900)
+            assert p.returncode == 0, f"{k}: {stderr[-3000:]}"
+            first, _, rest = stdout.partition("\n")
+            assert first.startswith("PROBE "), stdout[:200]
+            out[k] = (first.split()[1], rest)
+    return out
+
+
+def _kernels_differ(results: dict[str, tuple[str, str]]) -> None:
+    probes = {k: v[0] for k, v in results.items()}
+    if len(set(probes.values())) < 2:
+        pytest.skip(f"the OpenBLAS kernels {sorted(probes)} give the same bits here: nothing to show")
+
+
+@pytest.fixture(scope="module")
+def fmus(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Both FMUs built from this tree (not dist/: that may be stale while working)."""
+    dest = tmp_path_factory.mktemp("fmus")
+    subprocess.run([sys.executable, "-m", "harness.cli", "build", "--dest", str(dest)], cwd=ROOT,
+                   check=True, capture_output=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    return dest
+
+
+_CLOSED_LOOP = """
+import sys
+from harness.cli import main
+out = sys.argv[2]
+code = main(["run", "setpoint_load3", "--plant", sys.argv[1] + "/FlexibleDrive.fmu",
+             "--controller", sys.argv[1] + "/SensorlessPID.fmu", "--out", out, "--no-progress"])
+assert code == 0, code
+"""
+
+
+def test_closed_loop_bit_identical_across_kernels(fmus: Path, tmp_path: Path) -> None:
+    """mode 0 (identification and control, realistic sensors, 44 s): the same bytes."""
+    res = _run_all(_CLOSED_LOOP, {k: [str(fmus), str(tmp_path / k)] for k in KERNELS})
+    _kernels_differ(res)
+    traces = {k: (tmp_path / k / "setpoint_load3.csv").read_text() for k in KERNELS}
+    lines = [ln for ln in traces[KERNELS[0]].splitlines() if not ln.startswith("#")]
+    head = lines[0].split(",")
+    phase = [float(ln.split(",")[head.index('"controller.phase"')]) for ln in lines[1:]]
+    assert len(phase) > 2000 and phase[-1] == 4.0  # the whole run, into control
+    differ = [k for k in KERNELS if traces[k] != traces[KERNELS[0]]]
+    assert not differ, f"traces under {differ} differ from {KERNELS[0]}'s"
+
+
+_FITS = """
+import hashlib, json
+from sensorless.config import ControllerConfig
+from sensorless.experiments import ActuatorExperiment, ChainExperiment
+from sensorless.fits import fit_actuator, fit_chain
+from sensorless.measurement import Measurement
+from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
+
+cfg = ControllerConfig()
+h = cfg.h
+plant = FlexibleDriveModel(DriveParameters(encoder_cpr=8000, current_noise=2e-3,
+                                           tau_coulomb=2e-4, seed=4))
+meas = Measurement(cfg.measurement.g_dist, h)
+
+
+def run(exp):
+    y, u_prev = plant.outputs, 0.0
+    while not exp.done:
+        u = exp.step(meas.step(y.i_a, y.omega_m))
+        y = plant.step(u_prev, 0.0, h)
+        u_prev = u
+
+
+e1 = ActuatorExperiment(cfg.drive)
+run(e1)
+act = fit_actuator(e1.records(), e1.plateaus, e1.J_total)
+meas.set_actuator(cfg.drive.J_m_nom, act.k_t, *act.friction_coefficients)
+e2 = ChainExperiment(cfg.drive, cfg.identification, act)
+run(e2)
+ch = fit_chain(e2.records(), e2.windows, e2.lines_w, cfg.drive, act, cfg.measurement.g_dist,
+               e2.multisine)
+print(json.dumps({"actuator": act.to_dict(), "chain": ch.to_dict(),
+                  "records": hashlib.sha256(e2.records().omega_m.tobytes()).hexdigest()}))
+"""
+
+
+def test_identification_fits_identical_across_kernels() -> None:
+    """Experiment 1 and 2 on the plain plant, then the fits, in process: every float
+    of both estimates is the same under every kernel (the records are, so any
+    difference would be the fits')."""
+    res = _run_all(_FITS)
+    _kernels_differ(res)
+    fits = {k: json.loads(v[1]) for k, v in res.items()}
+    first = fits[KERNELS[0]]
+    assert 0.15 < first["chain"]["k_hat"] < 0.175  # a real identification (k = 0.1627)
+    for k in KERNELS[1:]:
+        assert fits[k]["records"] == first["records"]
+        assert fits[k]["actuator"] == first["actuator"], k
+        assert fits[k]["chain"] == first["chain"], k
+
+
+# ------------------------------------------------------------------ accuracy of the replacements
+def _rel(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+
+
+def test_fixed_linalg_agrees_with_lapack() -> None:
+    """Each replacement against the LAPACK routine it replaces, on the controller's
+    kind of matrices (a 3-load chain) and on random ones (seeded)."""
+    from flexdrive_common.chain import chain_state_space
+    from scipy.signal import cont2discrete
+
+    rng = np.random.default_rng(9)
+    A, G = chain_state_space(2.09e-5, (5.15e-4, 5.15e-4, 6.19e-4), 0.1627, 8.8e-6)
+    for h in (1e-3, 2e-2):
+        Phi, Gam = fl.zoh(A, G, h)
+        E = sla.expm(np.block([[A * h, G * h], [np.zeros((2, 10))]]))
+        assert _rel(Phi, E[:8, :8]) < 1e-14 and _rel(Gam, E[:8, 8:]) < 1e-13
+    M = rng.standard_normal((12, 12))
+    assert _rel(fl.expm(M), sla.expm(M)) < 1e-13
+    assert _rel(fl.solve(M, np.eye(12)), np.linalg.inv(M)) < 1e-12
+    Bf, Cf, Df = rng.standard_normal((12, 2)), rng.standard_normal((3, 12)), np.zeros((3, 2))
+    got = fl.foh(-M @ M.T * 0.1, Bf, Cf, Df, 0.1)
+    ref = cont2discrete((-M @ M.T * 0.1, Bf, Cf, Df), 0.1, method="foh")
+    for g, r in zip(got, ref[:4]):
+        assert _rel(g, r) < 1e-12
+    # DARE: the chain's LQR (a lightly damped chain: the hard case) and a random one
+    Phi, Gam = fl.zoh(A, G[:, :1], 1e-3)
+    Q = np.diag(np.r_[np.ones(4) * 1e3, np.ones(4)])
+    X, Xs = fl.dare(Phi, Gam, Q, np.eye(1)), sla.solve_discrete_are(Phi, Gam, Q, np.eye(1))
+    assert _rel(X, Xs) < 1e-8
+    Ar = rng.standard_normal((6, 6)) * 0.5
+    Br, Sr = rng.standard_normal((6, 2)), rng.standard_normal((6, 2)) * 0.1
+    Qr = np.eye(6)
+    assert _rel(fl.dare(Ar, Br, Qr, np.eye(2), Sr), sla.solve_discrete_are(Ar, Br, Qr, np.eye(2), s=Sr)) < 1e-10
+    S = rng.standard_normal((5, 5))
+    S = S + S.T
+    w, V = fl.symmetric_eig(S)
+    assert np.allclose(w, np.linalg.eigh(S)[0], rtol=0, atol=1e-13)
+    assert np.allclose(V.T @ V, np.eye(5), atol=1e-14) and np.allclose(S @ V, V * w, atol=1e-12)
+    Al, yl = rng.standard_normal((200, 5)), rng.standard_normal(200)
+    x, C = fl.lstsq(Al, yl)
+    assert _rel(x, np.linalg.lstsq(Al, yl, rcond=None)[0]) < 1e-13
+    assert _rel(C, np.linalg.inv(Al.T @ Al)) < 1e-12
+    a, b = rng.standard_normal(7), rng.standard_normal(4)
+    assert _rel(fl.polymul(a, b), np.convolve(a, b)) < 1e-15
+    Mv, xv = rng.standard_normal((9, 11)), rng.standard_normal(11)
+    assert _rel(np.array(fl.compile_matvec(Mv)(xv.tolist())), Mv @ xv) < 1e-14
+    with pytest.raises(np.linalg.LinAlgError):
+        fl.solve(np.ones((3, 3)), np.eye(3))
+    with pytest.raises(np.linalg.LinAlgError):  # an unstabilisable mode on the unit circle
+        fl.dare(np.diag([1.0, 0.5]), np.array([[0.0], [1.0]]), np.zeros((2, 2)), np.eye(1))
