@@ -254,7 +254,7 @@ def main() -> None:
     ap.add_argument("--mode0-seconds", type=float, default=None,
                     help="simulated seconds of the mode-0 timing (default: the scenario's)")
     ap.add_argument("--floor-seconds", type=float, default=10.0)
-    ap.add_argument("--sweep-points", type=int, default=8)
+    ap.add_argument("--sweep-points", type=int, default=12)
     ap.add_argument("--sweep-duration", type=float, default=4.0,
                     help="simulated seconds per sweep point (default 4)")
     ap.add_argument("--child", help=argparse.SUPPRESS)

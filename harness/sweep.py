@@ -298,8 +298,10 @@ def _gather(client: Any, scn: Scenario, todo: Sequence[tuple[int, dict[str, Any]
             on_result: Callable[[PointResult], None], p: FmuFile, c: FmuFile | None) -> None:
     from distributed import as_completed
 
-    # Once to every worker, not with every task.
-    sent = client.scatter([f for f in (p, c) if f is not None], broadcast=True)
+    # Once to every worker, not with every task. Keys of their own (hash=False): a
+    # second sweep on the same cluster scattering under the same content keys while
+    # the first one's are being released hung its tasks.
+    sent = client.scatter([f for f in (p, c) if f is not None], broadcast=True, hash=False)
     fmus = [*sent, None][:2]
     futures = {client.submit(evaluate_point, scn, i, point, *fmus, pure=False): (i, point)
                for i, point in todo}
