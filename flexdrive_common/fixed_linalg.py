@@ -267,17 +267,59 @@ def polymul(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
 MatVec = Callable[[Sequence[float]], list]
 
 
+def _compile(src: str, name: str) -> Callable:
+    namespace: dict = {"nan": math.nan, "inf": math.inf}  # repr of non-finite coefficients
+    exec(compile(src, f"<{name}>", "exec"), namespace)  # noqa: S102
+    return namespace[name]
+
+
+def _terms(row: list[float], var: str) -> list[str]:
+    """A row's nonzero terms ``coef * var_c`` (``var_c`` for 1.0), in column order."""
+    return [f"{var}_{c}" if v == 1.0 else f"{v!r} * {var}_{c}" for c, v in enumerate(row) if v != 0.0]
+
+
+def _unpack(var: str, n: int) -> str:
+    """``    var_0, var_1, ... = var``: locals are cheaper to read than list items."""
+    return f"    {', '.join(f'{var}_{c}' for c in range(n))}, = {var}\n" if n else ""
+
+
+def compile_add_matvec(G: np.ndarray, name: str = "add_matvec") -> Callable[[Sequence[float], Sequence[float]], list]:
+    """``f(p, u) -> p + G u``, each row ``p[r]`` followed by G's terms left to right (a
+    fixed order): ``p = M x`` computed once can serve two inputs ``u``."""
+    G = np.atleast_2d(np.asarray(G, dtype=float))
+    rows = [" + ".join([f"p_{r}", *_terms(row, "u")]) for r, row in enumerate(G.tolist())]
+    return _compile(f"def {name}(p, u):\n" + _unpack("p", G.shape[0]) + _unpack("u", G.shape[1])
+                    + "    return [" + ",\n            ".join(rows) + "]\n", name)
+
+
+#: nonzero coefficients above which :func:`matvec` multiplies with numpy instead of
+#: generated Python (measured: Python ~50 ns a term, numpy ~2 us a call at 10 states,
+#: ~4 us at 30)
+COMPILE_MAX_TERMS = 40
+
+
+def matvec(M: np.ndarray, name: str = "matvec") -> MatVec:
+    """``f(x) -> M x`` (a list of floats), fixed order either way: small or sparse ``M``
+    as :func:`compile_matvec`, large ones as numpy's elementwise product summed along
+    each row (numpy's fixed pairwise order; no BLAS), whichever is faster."""
+    M = np.atleast_2d(np.asarray(M, dtype=float))
+    if np.count_nonzero(M) <= COMPILE_MAX_TERMS:
+        return compile_matvec(M, name)
+    Mc = np.ascontiguousarray(M)
+    asarray, multiply = np.asarray, np.multiply
+
+    def dense(x: Sequence[float]) -> list:
+        return multiply(Mc, asarray(x, dtype=float)).sum(axis=1).tolist()
+
+    return dense
+
+
 def compile_matvec(M: np.ndarray, name: str = "matvec") -> MatVec:
     """``f(x) -> M x`` (a list of floats) as one generated Python function: each row
     the sum of its nonzero terms, left to right, with the coefficients as exact float
     literals (``repr`` round-trips).  Exact zeros are left out and 1.0 not multiplied
     (both exact), so the result is the fixed-order sum on every CPU."""
     M = np.atleast_2d(np.asarray(M, dtype=float))
-    rows = []
-    for r in M.tolist():
-        terms = [f"x[{c}]" if v == 1.0 else f"{v!r} * x[{c}]" for c, v in enumerate(r) if v != 0.0]
-        rows.append(" + ".join(terms) if terms else "0.0")
-    src = f"def {name}(x):\n    return [" + ",\n            ".join(rows) + "]\n"
-    namespace: dict = {"nan": math.nan, "inf": math.inf}  # repr of non-finite coefficients
-    exec(compile(src, f"<{name}>", "exec"), namespace)  # noqa: S102
-    return namespace[name]
+    rows = [" + ".join(_terms(r, "x")) or "0.0" for r in M.tolist()]
+    return _compile(f"def {name}(x):\n" + _unpack("x", M.shape[1])
+                    + "    return [" + ",\n            ".join(rows) + "]\n", name)

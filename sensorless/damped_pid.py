@@ -286,11 +286,11 @@ class DampedPid:
         self.theta_ref_now = x_ref0[j]
         if not self.opt.feedforward:
             tau_ff = 0.0
-        x_next = est.x_next.tolist()
+        x_next = est.x_next_list
         moving = t < self.traj.t_end
         omega_ref_m = x_mid[m] if moving else x_next[m]
         self.tau_fric = self.friction_torque(omega_ref_m)
-        e = float(est.theta[j]) - x_ref0[j]
+        e = est.theta_list[j] - x_ref0[j]
         dx = [a - b for a, b in zip(x_next, x_ref1)]
         xi_new = self.xi + h * e
         Kdx = 0.0

@@ -6,6 +6,7 @@ the loop is collocated (motor angle and velocity), hence stable for any chain.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from typing import Any, Sequence
 
@@ -52,7 +53,7 @@ class VelocityProfile:
         if t >= self.duration:
             T, u, w = self.segments[-1]
             return self.pos0[-1] + 0.5 * (u + w) * T + w * (t - self.duration), w, 0.0
-        i = max(0, int(np.searchsorted(self.starts, t, side="right")) - 1)
+        i = max(0, bisect.bisect_right(self.starts, t) - 1)  # np.searchsorted(side="right")
         T, u, w = self.segments[i]
         tau = t - self.starts[i]
         if u == w:
@@ -89,14 +90,19 @@ class MultiSine:
         vel = (self.amp[:, None] * self.w[:, None]
                * np.cos(self.w[:, None] * tt + self.phase[:, None])).sum(axis=0)
         self.peak_speed = float(np.max(np.abs(vel)))
+        # per step in Python floats (a handful of lines: numpy's per-call cost dominates)
+        self._lines = list(zip(self.w.tolist(), self.phase.tolist(), self.amp.tolist()))
 
     def at(self, t: float) -> tuple[float, float, float]:
         """Angle (rad), velocity (rad/s), acceleration (rad/s^2) at ``t``."""
-        arg = self.w * t + self.phase
-        s = float(np.sum(self.amp * np.sin(arg)))
-        ds = float(np.sum(self.amp * self.w * np.cos(arg)))
-        dds = float(-np.sum(self.amp * self.w ** 2 * np.sin(arg)))
-        return s, ds, dds
+        s = ds = dds = 0.0
+        for w, ph, a in self._lines:  # summed line by line, in order
+            arg = w * t + ph
+            sn = math.sin(arg)
+            s += a * sn
+            ds += a * w * math.cos(arg)
+            dds += a * w ** 2 * sn
+        return s, ds, -dds
 
 
 class MotorLoop:

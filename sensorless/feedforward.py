@@ -90,7 +90,7 @@ class ChainFeedForward:
         # maps theta_n derivatives 0..order+1 to [x, tau]
         self.Mx = fixed_linalg.matmul(np.array(rows), Sz)
         self.n_derivs = self.order + 2
-        self._map = fixed_linalg.compile_matvec(self.Mx, "feedforward")
+        self._map = fixed_linalg.matvec(self.Mx, "feedforward")
 
     def __call__(self, thd: np.ndarray) -> tuple[np.ndarray, float]:
         """``thd``: last load's derivatives 0..order+1 -> (x_ref [theta, omega], tau_m)."""

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -71,7 +71,6 @@ class KalmanTuning:
         return cls(encoder_cpr=encoder_cpr, w_motor=2e-2, w_load=1e-4, w_dm=2e-2)
 
 
-@dataclass
 class ChainEstimates:
     """What an observer reports at sample ``t_k`` (SI units).
 
@@ -83,14 +82,37 @@ class ChainEstimates:
         x_next: predicted chain state ``[theta, omega]`` at t_{k+1}, where the command
             computed now starts to act (one-step delay compensation).
         theta_count: the count angle of the motor (rad), raw measurement.
+
+    The vectors are kept as lists of floats (``theta_list``, ``omega_list``,
+    ``x_next_list``: what the per-step path reads); ``theta``, ``omega``, ``x_next`` are
+    numpy arrays made from them when asked for.
     """
 
-    theta: np.ndarray
-    omega: np.ndarray
-    tau_ext: float
-    d_motor: float
-    x_next: np.ndarray
-    theta_count: float
+    __slots__ = ("theta_list", "omega_list", "tau_ext", "d_motor", "x_next_list", "theta_count")
+
+    def __init__(self, theta: Sequence[float], omega: Sequence[float], tau_ext: float,
+                 d_motor: float, x_next: Sequence[float], theta_count: float) -> None:
+        self.theta_list = theta if isinstance(theta, list) else [float(v) for v in theta]
+        self.omega_list = omega if isinstance(omega, list) else [float(v) for v in omega]
+        self.x_next_list = x_next if isinstance(x_next, list) else [float(v) for v in x_next]
+        self.tau_ext, self.d_motor, self.theta_count = tau_ext, d_motor, theta_count
+
+    @property
+    def theta(self) -> np.ndarray:
+        return np.array(self.theta_list)
+
+    @property
+    def omega(self) -> np.ndarray:
+        return np.array(self.omega_list)
+
+    @property
+    def x_next(self) -> np.ndarray:
+        return np.array(self.x_next_list)
+
+    def __repr__(self) -> str:
+        return (f"ChainEstimates(theta={self.theta_list}, omega={self.omega_list}, "
+                f"tau_ext={self.tau_ext}, d_motor={self.d_motor}, x_next={self.x_next_list}, "
+                f"theta_count={self.theta_count})")
 
 
 def _prior_covariance(Phi: np.ndarray, C: np.ndarray, Qd: np.ndarray, R: float) -> np.ndarray:
@@ -143,9 +165,12 @@ class KalmanChainObserver:
             R = t.sigma_angle ** 2
         P = _prior_covariance(self.Phi, C, Qd, R)
         self.L = P[:, 0] / (float(P[0, 0]) + R)  # P C' / (C P C' + R), C = e_0'
-        # per step: x_next = Phi x + Gam_u [i, tau], one fixed-order sum per row
-        self._advance = fixed_linalg.compile_matvec(np.hstack([self.Phi, self.Gam_u]),
-                                                    "kalman_advance")
+        # per step: x_next = Phi x + Gam_u [i, tau], one fixed-order sum per row.  Phi x
+        # is computed once per step: with the command for the prediction handed to the
+        # law, and (measured-current mode) with the measured current at the next step.
+        self._phi = fixed_linalg.matvec(self.Phi, "kalman_phi")
+        self._add_u = fixed_linalg.compile_add_matvec(self.Gam_u, "kalman_add_u")
+        self._phi_x_post: list[float] | None = None  # Phi x_post, cached
         self._L = self.L.tolist()
         # a priori estimate at the current sample: at rest, the chain deflected by the
         # identified load torque, which is the external torque's start value
@@ -174,20 +199,22 @@ class KalmanChainObserver:
         for ``t_{k+1}`` handed to the law still uses the command (nothing else is known
         of the coming step)."""
         if self.use_measured_current and self.x_post is not None:
-            self.x_pred = self._advance([*self.x_post, s.i_a, self.tau_known_prev])
+            px = self._phi_x_post if self._phi_x_post is not None else self._phi(self.x_post)
+            self.x_pred = self._add_u(px, (s.i_a, self.tau_known_prev))
         y = s.theta_m + 0.5 * self.q  # count angle is floor(theta/q) q: centre it
         nu = y - self.x_pred[0]
         self.innovation = nu
         x = [xp + l * nu for xp, l in zip(self.x_pred, self._L)]
-        x_next = self._advance([*x, float(i_applied), float(tau_known)])
+        px = self._phi(x)
+        x_next = self._add_u(px, (float(i_applied), float(tau_known)))
         if self.use_measured_current:
             self.x_post, self.tau_known_prev = x, float(tau_known)
+            self._phi_x_post = px
         else:
             self.x_pred = x_next
         m, nc = self.m, self.nc
-        return ChainEstimates(theta=np.array(x[:m]), omega=np.array(x[m:nc]),
-                              tau_ext=x[nc + 1], d_motor=x[nc],
-                              x_next=np.array(x_next[:nc]), theta_count=s.theta_m)
+        return ChainEstimates(theta=x[:m], omega=x[m:nc], tau_ext=x[nc + 1], d_motor=x[nc],
+                              x_next=x_next[:nc], theta_count=s.theta_m)
 
     def get_state(self) -> dict[str, Any]:
         """JSON-able state (floats round-trip exactly)."""
@@ -203,4 +230,5 @@ class KalmanChainObserver:
         self.x_pred = x
         self.innovation = float(state["innovation"])
         self.x_post = None if state["x_post"] is None else [float(v) for v in state["x_post"]]
+        self._phi_x_post = None
         self.tau_known_prev = float(state["tau_known_prev"])

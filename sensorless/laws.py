@@ -159,7 +159,7 @@ class PaperPid:
     def step(self, t: float, est: ChainEstimates, s: Sample) -> float:
         ref = float(self.traj.derivatives(t, 0)[0])
         self.theta_ref_now = ref
-        e = ref - float(est.theta[self.j])
+        e = ref - est.theta_list[self.j]
         if self.e_prev is not None:
             self.d = self.a * self.d + (1.0 - self.a) * (e - self.e_prev) / self.h
         self.e_prev = e

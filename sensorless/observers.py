@@ -48,20 +48,19 @@ class RecursiveObserver:
         self.chain, self.dm = chain, dm
         self.phi, self.gam = dm.chain_phi.copy(), dm.chain_gam.copy()
         # x_next = phi [theta, omega] + gam i: one fixed-order sum per row
-        self._predict = fixed_linalg.compile_matvec(np.hstack([self.phi, self.gam[:, None]]),
+        self._predict = fixed_linalg.matvec(np.hstack([self.phi, self.gam[:, None]]),
                                                     "recursive_predict")
 
     def estimate(self, s: Sample, base: ChainEstimates, i_applied: float) -> ChainEstimates:
         """Advance the recursion by one sample and combine it with ``base``."""
-        rec = self.chain.step(s.tau_ref_hat, s.theta_m, s.omega_m).tolist()
-        theta = [float(base.theta[0]), *rec]
-        w_base = base.omega.tolist()
+        rec = self.chain.step_list(s.tau_ref_hat, s.theta_m, s.omega_m)
+        theta = [base.theta_list[0], *rec]
+        w_base = base.omega_list
         omega = [w_base[0]] + [w if math.isfinite(w) else wb
-                               for w, wb in zip(self.chain.omega_hat.tolist(), w_base[1:])]
+                               for w, wb in zip(self.chain.omega_list, w_base[1:])]
         x_next = self._predict([*theta, *omega, float(i_applied)])
-        return ChainEstimates(theta=np.array(theta), omega=np.array(omega), tau_ext=base.tau_ext,
-                              d_motor=base.d_motor, x_next=np.array(x_next),
-                              theta_count=base.theta_count)
+        return ChainEstimates(theta=theta, omega=omega, tau_ext=base.tau_ext,
+                              d_motor=base.d_motor, x_next=x_next, theta_count=base.theta_count)
 
     def get_state(self) -> dict[str, Any]:
         return self.chain.get_state()

@@ -61,6 +61,7 @@ mean velocity): 1e-3 of the motion for forcing up to 35 rad/s, but 0.44 (load 2)
 """
 from __future__ import annotations
 
+import math
 from typing import Any, Sequence
 
 import numpy as np
@@ -228,7 +229,7 @@ class RecursiveChainObserver:
         self._Ad, self._Bd, self._Cd, self._Dd = Ad, Bd, Cd, Dd
         self.n_states = ns
         # per step: [y; x+] = [[Cd, Dd], [Ad, Bd]] [x; u], one fixed-order sum per row
-        self._advance = fixed_linalg.compile_matvec(
+        self._advance = fixed_linalg.matvec(
             np.vstack([np.hstack([Cd, Dd]), np.hstack([Ad, Bd])]), "recursive_advance")
 
     def reset(self) -> None:
@@ -238,8 +239,18 @@ class RecursiveChainObserver:
         ``filter_orders``, or ``B = 0`` on load 1): :attr:`omega_hat` is then NaN.
         """
         self.x: list[float] = [0.0] * self.n_states
-        self.theta_hat = np.zeros(self.n)
-        self.omega_hat = np.zeros(self.n)
+        self.theta_list: list[float] = [0.0] * self.n
+        self.omega_list: list[float] = [0.0] * self.n
+
+    @property
+    def theta_hat(self) -> np.ndarray:
+        """The loads' angles (rad) after the last step."""
+        return np.array(self.theta_list)
+
+    @property
+    def omega_hat(self) -> np.ndarray:
+        """The loads' velocities (rad/s) after the last step (NaN: not available)."""
+        return np.array(self.omega_list)
 
     def step(self, tau_ref_hat: float, theta_m: float, omega_m: float | None = None) -> np.ndarray:
         """One sample: DOB output (N m) and exact count angle (rad) at ``t_k``.
@@ -249,6 +260,11 @@ class RecursiveChainObserver:
         form it is the motor part of :attr:`omega_hat` (None: taken as 0).  Returns
         ``theta_hat`` (rad, n loads); :attr:`omega_hat` holds the velocities (rad/s).
         """
+        return np.array(self.step_list(tau_ref_hat, theta_m, omega_m))
+
+    def step_list(self, tau_ref_hat: float, theta_m: float, omega_m: float | None = None) -> list[float]:
+        """:meth:`step` on Python floats (the per-step path); :attr:`omega_list` holds
+        the velocities."""
         require_finite_input("tau_ref_hat", tau_ref_hat)
         require_finite_input("theta_m", theta_m)
         n = self.n
@@ -259,9 +275,9 @@ class RecursiveChainObserver:
             w = 0.0 if omega_m is None else float(omega_m)
             th = [v + theta_m for v in th]
             om = [v + w for v in om]
-        self.theta_hat = np.array(th)
-        self.omega_hat = np.array(om) if self.velocities_available else np.full(n, np.nan)
-        return self.theta_hat
+        self.theta_list = th
+        self.omega_list = om if self.velocities_available else [math.nan] * n
+        return th
 
     # ---------------------------------------------------------------- analysis
     def chain_response(self, w: float) -> tuple[np.ndarray, np.ndarray]:
@@ -301,8 +317,8 @@ class RecursiveChainObserver:
     def get_state(self) -> dict[str, Any]:
         """JSON-able state (python floats) for a bit-exact restore."""
         return {"x": [float(v) for v in self.x],
-                "theta_hat": [float(v) for v in self.theta_hat],
-                "omega_hat": [float(v) for v in self.omega_hat] if self.velocities_available else []}
+                "theta_hat": list(self.theta_list),
+                "omega_hat": list(self.omega_list) if self.velocities_available else []}
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore :meth:`get_state`'s dict."""
@@ -310,6 +326,6 @@ class RecursiveChainObserver:
         if len(x) != self.n_states:
             raise ParameterError("state.x", len(x), f"needs {self.n_states} values")
         self.x = x
-        self.theta_hat = np.array(state["theta_hat"], dtype=float)
-        self.omega_hat = (np.array(state["omega_hat"], dtype=float) if self.velocities_available
-                          else np.full(self.n, np.nan))
+        self.theta_list = [float(v) for v in state["theta_hat"]]
+        self.omega_list = ([float(v) for v in state["omega_hat"]] if self.velocities_available
+                           else [math.nan] * self.n)

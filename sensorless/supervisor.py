@@ -107,6 +107,9 @@ class SensorlessController:
         self.tau_known = 0.0  # the motor torque the observer is told of (N m)
         #: what the controller has to say (the FMU logs and clears it after each step)
         self.messages: list[str] = []
+        self._handlers: dict[int, Callable[[Sample], float]] = {
+            P_EXP1: self._step_actuator, P_EXP2: self._step_chain,
+            P_CONTROL: self._step_control, P_FORCING: self._step_control}
         if cfg.mode == MODE_CONTROL:
             s = cfg.start
             self._enter_control(IdentifiedModel(
@@ -210,11 +213,9 @@ class SensorlessController:
         self.t_now = s.t
         out = self.out
         out.theta_hat_m = s.theta_m
-        handlers: dict[int, Callable[[Sample], float]] = {
-            P_EXP1: self._step_actuator, P_EXP2: self._step_chain,
-            P_CONTROL: self._step_control, P_FORCING: self._step_control}
+        handler = self._handlers.get(self.phase)
         try:
-            u = handlers[self.phase](s) if self.phase in handlers else 0.0
+            u = handler(s) if handler is not None else 0.0
         except FaultDetected as err:
             self.fault(err.check, err.detail)
             u = 0.0
@@ -261,15 +262,15 @@ class SensorlessController:
         out, obs = self.out, self.observers
         est = obs.step(s, self.u_last, self.tau_known)
         out.tau_ref_hat = s.tau_ref_hat
-        out.theta_hat_kalman = obs.kalman_est.theta[1:].tolist()
-        out.theta_hat_recursive = (obs.recursive_est.theta[1:].tolist() if obs.run_recursive
+        out.theta_hat_kalman = obs.kalman_est.theta_list[1:]
+        out.theta_hat_recursive = (obs.recursive_est.theta_list[1:] if obs.run_recursive
                                    else [math.nan] * self.cfg.n)  # not run: observers = 0
         out.tau_ext_hat = obs.kalman_est.tau_ext
-        out.theta_hat = est.theta[1:].tolist()
+        out.theta_hat = est.theta_list[1:]
         if self.law is None:
             masses = self.model.masses.tolist()
             # the mean angle, correctly rounded (a BLAS dot product is not the same on every CPU)
-            rigid = math.fsum(J * th for J, th in zip(masses, est.theta.tolist())) / math.fsum(masses)
+            rigid = math.fsum(J * th for J, th in zip(masses, est.theta_list)) / math.fsum(masses)
             self.start = ControlStart(self.t_phase, s.t, self.theta_hold, rigid)
             self.law = self._make_law(self.start)
             out.kp_used, out.ki_used, out.kd_used = self.law.gains
