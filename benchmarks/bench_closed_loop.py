@@ -18,9 +18,10 @@ within each round; best of ``--repeat`` rounds. Instantiation is outside the tim
 the first instance of each child warms up untimed.
 
 Then a small robustness sweep (``harness.sweep.run_map``: the mode-2 set-point of
-tests/test_sweep.py, ``--sweep-duration`` s per point, ``--sweep-points`` points over plant.k) on a local Dask cluster of 1 and of
-2 workers: runs per second on a warm cluster (each worker has opened its FMUs on an
-untimed first round), best of ``--repeat``; and each worker's peak RSS.
+tests/test_sweep.py, ``--sweep-duration`` s per point, ``--sweep-points`` points over
+plant.k) on a local Dask cluster of 1 and of 2 workers, both up, rounds alternating:
+runs per second on a warm cluster (each worker has opened its FMUs on an untimed first
+round), best of ``--repeat``; and each worker's peak RSS (``ru_maxrss``, read in the worker).
 
 Run: ``python benchmarks/bench_closed_loop.py [--repeat R] [--mode2-seconds S]``.
 """
@@ -216,9 +217,13 @@ def build_floor(tmp: Path) -> tuple[Path, Path]:
 
 
 # -------------------------------------------------------------------------- sweep
-def sweep_throughput(workers: int, points: int, duration: float, tmp: Path, repeat: int
-                     ) -> tuple[float, dict[str, float], int]:
-    """(best runs/s on a warm cluster of ``workers``, peak RSS MB per worker, failures)."""
+def sweep_throughput(points: int, duration: float, tmp: Path, repeat: int
+                     ) -> dict[int, tuple[float, dict[str, float], int]]:
+    """Per cluster size (1 and 2 workers): best runs/s on a warm cluster, peak RSS MB
+    per worker, failed points. Both clusters stay up and the rounds alternate between
+    them, so that a change in the machine's load hits both alike."""
+    from contextlib import ExitStack
+
     from harness.scenarios import load_scenario
     from harness.sweep import dask_client, run_map
     from harness.sweep_space import parse_vary, sample_points
@@ -229,21 +234,27 @@ def sweep_throughput(workers: int, points: int, duration: float, tmp: Path, repe
     toml = tmp / "sweep_short.toml"
     toml.write_text(SWEEP_SCENARIO)
     scn = load_scenario(toml).with_overrides({"duration": duration})
-    pts = sample_points(scn, parse_vary(["plant.k=0.14:0.19"]), points, 0)
-    todo = list(enumerate(pts))
-    results: list[Any] = []
-    best = math.inf
-    with dask_client(workers=workers) as client:
-        client.wait_for_workers(workers)
-        run_map(scn, todo[:workers], results.append, client=client)  # each opens its FMUs
+    todo = list(enumerate(sample_points(scn, parse_vary(["plant.k=0.14:0.19"]), points, 0)))
+    sizes = (1, 2)
+    results: dict[int, list[Any]] = {w: [] for w in sizes}
+    best = {w: math.inf for w in sizes}
+    with ExitStack() as stack:
+        clients = {w: stack.enter_context(dask_client(workers=w)) for w in sizes}
+        for w, client in clients.items():
+            client.wait_for_workers(w)
+            run_map(scn, todo[:w], results[w].append, client=client)  # each opens its FMUs
         for _ in range(repeat):
-            t0 = time.perf_counter()
-            run_map(scn, todo, results.append, client=client)
-            best = min(best, time.perf_counter() - t0)
-    rss: dict[str, float] = {}
-    for r in results:
-        rss[r.worker] = max(rss.get(r.worker, 0.0), r.peak_rss_mb)
-    return points / best, rss, sum(1 for r in results if r.error)
+            for w, client in clients.items():
+                t0 = time.perf_counter()
+                run_map(scn, todo, results[w].append, client=client)
+                best[w] = min(best[w], time.perf_counter() - t0)
+    out = {}
+    for w in sizes:
+        rss: dict[str, float] = {}
+        for r in results[w]:
+            rss[r.worker] = max(rss.get(r.worker, 0.0), r.peak_rss_mb)
+        out[w] = (points / best[w], rss, sum(1 for r in results[w] if r.error))
+    return out
 
 
 def main() -> None:
@@ -257,6 +268,8 @@ def main() -> None:
     ap.add_argument("--sweep-points", type=int, default=12)
     ap.add_argument("--sweep-duration", type=float, default=4.0,
                     help="simulated seconds per sweep point (default 4)")
+    ap.add_argument("--parts", default="steps,sweep",
+                    help="what to measure: steps, sweep or both (default steps,sweep)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -267,7 +280,8 @@ def main() -> None:
     plant, ctrl = str(ROOT / "dist" / "FlexibleDrive.fmu"), str(ROOT / "dist" / "SensorlessPID.fmu")
     with tempfile.TemporaryDirectory(prefix="bench_closed_loop_") as tmp:
         tmp = Path(tmp)
-        fp, fc = build_floor(tmp)
+        parts = set(args.parts.split(","))
+        fp, fc = build_floor(tmp) if "steps" in parts else (tmp, tmp)
         cases = {"floor": {"kind": "floor", "plant": str(fp), "controller": str(fc),
                            "seconds": args.floor_seconds}}
         for mode in (2, 0):
@@ -277,19 +291,27 @@ def main() -> None:
             cases[f"plain, mode {mode}"] = {"kind": "plain", "mode": mode, "seconds": secs}
             cases[f"libcosim, mode {mode}"] = {"kind": "libcosim", "mode": mode, "seconds": secs}
         best: dict[str, float] = {}
-        for _ in range(args.repeat):  # the cases alternate within each round
+        for _ in range(args.repeat if "steps" in parts else 0):  # cases alternate per round
             for name, case in cases.items():
                 t = in_child(case)
                 if t is not None:
                     best[name] = min(best.get(name, math.inf), t)
-        sweeps = {w: sweep_throughput(w, args.sweep_points, args.sweep_duration, tmp,
-                                      args.repeat) for w in (1, 2)}
+        sweeps = (sweep_throughput(args.sweep_points, args.sweep_duration, tmp, args.repeat)
+                  if "sweep" in parts else {})
 
+    if best:
+        print_steps(best, list(cases), args.mode2_seconds, mode0, args.repeat)
+    if sweeps:
+        print_sweeps(sweeps, args.sweep_points, args.sweep_duration, args.repeat)
+
+
+def print_steps(best: dict[str, float], names: list[str], mode2: float, mode0: float,
+                repeat: int) -> None:
     floor = best.get("floor")
-    print(f"closed loop per 1 ms step, {SCENARIO}'s conditions (mode 2: {args.mode2_seconds:g} s "
-          f"of control; mode 0: {mode0:g} s from the start), best of {args.repeat}")
+    print(f"closed loop per 1 ms step, {SCENARIO}'s conditions (mode 2: {mode2:g} s of "
+          f"control; mode 0: {mode0:g} s from the start), best of {repeat}")
     print(f"{'case':26s} {'us/step':>9s} {'x floor':>8s}")
-    for name in cases:
+    for name in names:
         t = best.get(name)
         us = f"{t * 1e6:9.1f}" if t else "      n/a"
         ratio = f"{t / floor:8.2f}" if t and floor else "     n/a"
@@ -300,15 +322,18 @@ def main() -> None:
         if f and p:
             print(f"mode {mode}: fmpy / plain blocks = {f / p:.2f}"
                   + (f", libcosim / fmpy = {lc / f:.2f}" if lc else ""))
-    print(f"sweep: {args.sweep_points} points of {args.sweep_duration:g} s (mode 2) on a warm "
-          f"local cluster, best of {args.repeat}")
+
+
+def print_sweeps(sweeps: dict[int, tuple[float, dict[str, float], int]], points: int,
+                 duration: float, repeat: int) -> None:
+    print(f"sweep: {points} points of {duration:g} s (mode 2) on a warm local cluster, "
+          f"best of {repeat}")
     for w, (rate, rss, failed) in sweeps.items():
         mem = ", ".join(f"{v:.0f}" for v in rss.values())
         print(f"  {w} worker{'s' if w > 1 else ' '}: {rate:6.2f} runs/s; peak RSS per worker "
               f"{mem} MB" + (f"; {failed} points FAILED" if failed else ""))
     if 1 in sweeps and 2 in sweeps:
         print(f"  2 workers / 1 worker = {sweeps[2][0] / sweeps[1][0]:.2f}x")
-
 
 if __name__ == "__main__":
     main()

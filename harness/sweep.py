@@ -264,12 +264,14 @@ def dask_client(workers: int | None = None, scheduler: str | None = None) -> Ite
     if not log.isEnabledFor(logging.INFO):
         dlog.setLevel(logging.WARNING)
     try:
+        # dashboard ":0": a free port (the scheduler's HTTP server runs even without a
+        # dashboard, on 8787 unless told, warning when another cluster holds it).
         with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                          dashboard_address=None) as cluster, Client(cluster) as client:
-            try:
-                yield client
-            finally:  # our workers: free the FMUs before they exit
-                client.run(close_worker_cosimulations)
+                          dashboard_address=":0") as cluster, Client(cluster) as client:
+            yield client
+            # Our workers, all idle now: free the FMUs before they exit (not after an
+            # interrupt: a task thread may still be stepping them).
+            client.run(close_worker_cosimulations)
     finally:
         dlog.setLevel(saved)
 

@@ -6,7 +6,7 @@ One short mode-2 set-point scenario (6 s simulated) over a grid of the controlle
 scenario checks let through, so two points fail to run) and two samples of the plant's
 ``k``: four points. The local cluster runs them in two goes (``--limit 2``, then the
 rest: the restart skips the two it has); a separately started ``dask scheduler`` with
-one ``dask worker`` on loopback runs them all; both tables must hold the same values and
+one ``dask worker`` on loopback runs them too (three, then the fourth); both tables must hold the same values and
 metrics, and one point's metrics must equal a direct run of it in this process.
 """
 from __future__ import annotations
@@ -153,8 +153,9 @@ def test_local_resumed_and_separate_scheduler_give_the_same_table(
                     raise
                 time.sleep(0.5)
         remote = tmp_path / "remote"
-        assert main(["sweep", str(scenario), *VARY, "--out", str(remote),
-                     "--scheduler", address]) == 1
+        for limit in (["--limit", "3"], []):  # two sweeps on one cluster (the FMUs sent twice)
+            assert main(["sweep", str(scenario), *VARY, "--out", str(remote),
+                         "--scheduler", address, *limit]) == 1
     finally:
         for p in procs[::-1]:
             p.terminate()
