@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from flexdrive_common import fixed_math
 from flexdrive_common import fixed_linalg
 from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError
@@ -257,7 +258,7 @@ class DampedPid:
     def friction_torque(self, omega_ref_m: float) -> float:
         """Identified motor friction at the reference velocity (N m), smoothed sign."""
         mod = self.model
-        return (mod.tau_coulomb * math.tanh(omega_ref_m / self.opt.friction_eps)
+        return (mod.tau_coulomb * fixed_math.tanh(omega_ref_m / self.opt.friction_eps)
                 + mod.b_visc * omega_ref_m)
 
     def step(self, t: float, est: ChainEstimates, s: Sample) -> float:
@@ -303,7 +304,7 @@ class DampedPid:
             # (the motor 0.25 deg p-p, the loads 0.05-0.08 deg).  The sign of what the
             # feedback asks for removes the dead zone the loop sees, not the holding
             # torque (static friction may hold a load torque: it is left out).
-            self.tau_fric = mod.tau_coulomb * math.tanh(
+            self.tau_fric = mod.tau_coulomb * fixed_math.tanh(
                 mod.k_t * u_fb / (self.opt.demand_eps * mod.tau_coulomb))
         u = (tau_ff + self.tau_fric - est.d_motor - est.tau_ext) / mod.k_t + u_fb
         i_max = self.cfg.drive.i_max

@@ -12,6 +12,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from flexdrive_common import fixed_math
 from sensorless.measurement import FirstOrderLag
 
 
@@ -22,7 +23,8 @@ def ramp(tau: float, T: float) -> tuple[float, float, float]:
     if tau >= T:
         return 1.0, 0.0, 0.0
     a = math.pi / T
-    return 0.5 * (1.0 - math.cos(a * tau)), 0.5 * a * math.sin(a * tau), 0.5 * a * a * math.cos(a * tau)
+    sn, cs = fixed_math.sincos(a * tau)  # libm's sin/cos differ between CPUs
+    return 0.5 * (1.0 - cs), 0.5 * a * sn, 0.5 * a * a * cs
 
 
 class VelocityProfile:
@@ -60,13 +62,14 @@ class VelocityProfile:
             return self.pos0[i] + u * tau, u, 0.0
         if self.cycloidal:
             c = 2.0 * math.pi / T  # r = tau/T - sin(2 pi tau/T)/(2 pi)
-            r = tau / T - math.sin(c * tau) / (2.0 * math.pi)
-            dr = (1.0 - math.cos(c * tau)) / T
-            R = tau * tau / (2.0 * T) + (math.cos(c * tau) - 1.0) / (c * 2.0 * math.pi)
+            sn, cs = fixed_math.sincos(c * tau)
+            r = tau / T - sn / (2.0 * math.pi)
+            dr = (1.0 - cs) / T
+            R = tau * tau / (2.0 * T) + (cs - 1.0) / (c * 2.0 * math.pi)
         else:
             a = math.pi / T  # r = (1 - cos(pi tau/T))/2
             r, dr, _ = ramp(tau, T)
-            R = 0.5 * (tau - math.sin(a * tau) / a)
+            R = 0.5 * (tau - fixed_math.sin(a * tau) / a)
         return self.pos0[i] + u * tau + (w - u) * R, u + (w - u) * r, (w - u) * dr
 
 
@@ -88,7 +91,7 @@ class MultiSine:
         self.amp = np.full(n_lines, float(amplitude))
         tt = np.arange(self.N0) * h
         vel = (self.amp[:, None] * self.w[:, None]
-               * np.cos(self.w[:, None] * tt + self.phase[:, None])).sum(axis=0)
+               * fixed_math.sincos_array(self.w[:, None] * tt + self.phase[:, None])[1]).sum(axis=0)
         self.peak_speed = float(np.max(np.abs(vel)))
         # per step in Python floats (a handful of lines: numpy's per-call cost dominates)
         self._lines = list(zip(self.w.tolist(), self.phase.tolist(), self.amp.tolist()))
@@ -98,10 +101,10 @@ class MultiSine:
         s = ds = dds = 0.0
         for w, ph, a in self._lines:  # summed line by line, in order
             arg = w * t + ph
-            sn = math.sin(arg)
+            sn, cs = fixed_math.sincos(arg)
             s += a * sn
-            ds += a * w * math.cos(arg)
-            dds += a * w ** 2 * sn
+            ds += a * w * cs
+            dds += a * (w * w) * sn
         return s, ds, -dds
 
 

@@ -74,7 +74,9 @@ class ChainFeedForward:
         self.order_z = int(Q.degree())
         # z^(j) = sum_l a_l theta_n^(j+l), a_l = k^-n binom(-n, l) (B/k)^l.
         L = n_series if model.B > 0.0 else 1
-        a = [model.k ** (-n) * math.comb(n + l - 1, l) * (-model.B / model.k) ** l for l in range(L)]
+        # powers by repeated products (libm's pow, behind **, differs between CPUs)
+        k_n = 1.0 / math.prod([model.k] * n)
+        a = [k_n * math.comb(n + l - 1, l) * math.prod([-model.B / model.k] * l) for l in range(L)]
         self.order = self.order_z + L - 1  # theta_n derivatives needed
         Sz = np.zeros((self.order_z + 2, self.order + 2))
         for j in range(self.order_z + 2):

@@ -13,9 +13,11 @@ Every result is the same on every CPU: no BLAS or LAPACK call (their kernels rou
 differently from one CPU to the next).  Sums of products are elementwise products summed
 by numpy's fixed-order reductions, the least squares are
 :func:`flexdrive_common.fixed_linalg.lstsq` (Householder QR in fixed order), the
-impedance is the chain's Schur complement eliminated body by body, and the nonlinear fit
-is MINPACK's Levenberg-Marquardt (``least_squares(method='lm')``: its own QR, no BLAS) on
-those residuals.
+impedance is the chain's Schur complement eliminated body by body, complex arithmetic
+is done in real and imaginary parts (numpy's complex multiply, divide and abs, and its
+``exp``, ``log`` and ``power``, have SIMD variants chosen by the CPU's features), and the
+nonlinear fit is MINPACK's Levenberg-Marquardt (``least_squares(method='lm')``: its own
+QR, no BLAS) on those residuals.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from scipy.optimize import least_squares
 from scipy.signal import butter, lfilter, sosfiltfilt
 from scipy.stats import t as student_t
 
+from flexdrive_common import fixed_math
 from flexdrive_common import fixed_linalg
 from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError
@@ -37,6 +40,8 @@ from sensorless.experiments import Records
 Window = tuple[int, int]
 #: Upper end (rad/s) of the band where the rigid-motion assumption holds (Fig. 5).
 PAPER_BAND = 4.0
+#: 10^(1/20), the ratio of fit_impedance's start grid (a literal: the same bits everywhere)
+_DECADE_20 = 1.1220184543019633
 
 
 def stiffness_gamma(J: Sequence[float]) -> float:
@@ -46,19 +51,43 @@ def stiffness_gamma(J: Sequence[float]) -> float:
     return float(np.sum(S ** 2) / S[0] ** 2)
 
 
+# Complex arithmetic in real and imaginary parts: numpy's complex multiply, divide and
+# abs have SIMD variants (chosen by the CPU's features, not by OpenBLAS) that round
+# differently; real multiplies, adds and divides are IEEE-exact on every CPU.
+Parts = tuple[np.ndarray, np.ndarray]
+
+
+def _cmul(a: Parts, b: Parts) -> Parts:
+    return a[0] * b[0] - a[1] * b[1], a[0] * b[1] + a[1] * b[0]
+
+
+def _cdiv(a: Parts, b: Parts) -> Parts:
+    d = b[0] * b[0] + b[1] * b[1]
+    return (a[0] * b[0] + a[1] * b[1]) / d, (a[1] * b[0] - a[0] * b[1]) / d
+
+
+def _impedance_parts(w: np.ndarray, J_m: float, J: Sequence[float], k: float, B: float,
+                     b_visc: float = 0.0) -> Parts:
+    """:func:`driving_point_impedance` as (real, imaginary) parts."""
+    M, D, K = chain_matrices(J_m, J, k, B, b_visc)
+    w = np.asarray(w, dtype=float)
+    n = M.shape[0]
+    # Z = -w^2 M + j w D + K is tridiagonal (a chain, M diagonal): eliminate the loads
+    # from the last one back, elementwise over the frequencies (no LAPACK solve)
+    Y = (K[n - 1, n - 1] - w * w * M[n - 1, n - 1], w * D[n - 1, n - 1])
+    for i in range(n - 2, -1, -1):
+        off = (np.full_like(w, K[i, i + 1]), w * D[i, i + 1])  # Z[i, i+1] = Z[i+1, i]
+        q = _cdiv(_cmul(off, off), Y)
+        Y = (K[i, i] - w * w * M[i, i] - q[0], w * D[i, i] - q[1])
+    return Y
+
+
 def driving_point_impedance(w: np.ndarray, J_m: float, J: Sequence[float], k: float,
                             B: float, b_visc: float = 0.0) -> np.ndarray:
     """Motor torque per motor angle (N m/rad) at ``w`` (rad/s): the Schur complement of
     the chain's dynamic stiffness ``-w^2 M + j w D + K`` (Eq. 1) onto the motor."""
-    M, D, K = chain_matrices(J_m, J, k, B, b_visc)
-    w = np.asarray(w, dtype=float)[:, None, None]
-    Z = -w * w * M + 1j * w * D + K  # (nw, n+1, n+1), tridiagonal (a chain)
-    # eliminate the loads from the last one back (Gaussian elimination of a tridiagonal
-    # matrix, elementwise over the frequencies: no LAPACK solve)
-    Y = Z[:, -1, -1]
-    for i in range(Z.shape[1] - 2, -1, -1):
-        Y = Z[:, i, i] - Z[:, i, i + 1] * Z[:, i + 1, i] / Y
-    return Y
+    re, im = _impedance_parts(w, J_m, J, k, B, b_visc)
+    return re + 1j * im
 
 
 def ols(A: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -119,15 +148,33 @@ def line_spectra(rec: Records, windows: Sequence[Window], lines: np.ndarray,
     the lines repeated (concatenated over windows).  ``i_a[k]`` is held over
     ``(t_{k-1}, t_k]``: centred ``h/2`` before the angle sample, hence ``exp(+j w h/2)``;
     ``Theta`` from the count velocity, ``Omega h / (1 - exp(-j w h))`` (exact)."""
+    (Tr, Ti), (Hr, Hi) = _line_spectra_parts(rec, windows, lines, k_t)
+    return Tr + 1j * Ti, Hr + 1j * Hi, np.concatenate([lines] * len(windows))
+
+
+def _line_spectra_parts(rec: Records, windows: Sequence[Window], lines: np.ndarray,
+                        k_t: float) -> tuple[Parts, Parts]:
+    """:func:`line_spectra`'s ``T`` and ``Theta`` as (real, imaginary) parts."""
     h = rec.h
-    zoh = np.exp(1j * lines * h / 2)
-    T, Th = [], []
+    lines = np.asarray(lines, dtype=float)
+    # sin and cos by fixed_math: numpy's float64 sin/cos call libm, which differs between CPUs
+    sh, ch = fixed_math.sincos_array(lines * h / 2)
+    s1, c1 = fixed_math.sincos_array(lines * h)
+    zoh = (ch, sh)
+    den = (1.0 - c1, s1)  # 1 - exp(-j w h)
+    T: list[Parts] = []
+    Th: list[Parts] = []
     for a, b in windows:
-        E = np.exp(-1j * np.outer(lines, np.arange(a, b) * h))
+        arg = np.outer(lines, np.arange(a, b) * h)
+        s, c = fixed_math.sincos_array(arg)  # exp(-j arg) = c - j s
         # sums of elementwise products (E @ x would be a BLAS product)
-        T.append(k_t * np.sum(E * rec.i_a[None, a:b], axis=1) * zoh)
-        Th.append(np.sum(E * rec.omega_m[None, a:b], axis=1) * h / (1.0 - np.exp(-1j * lines * h)))
-    return np.concatenate(T), np.concatenate(Th), np.concatenate([lines] * len(windows))
+        i_a, w_m = rec.i_a[None, a:b], rec.omega_m[None, a:b]
+        Ti = _cmul((k_t * np.sum(c * i_a, axis=1), -(k_t * np.sum(s * i_a, axis=1))), zoh)
+        Tw = _cdiv((np.sum(c * w_m, axis=1) * h, -np.sum(s * w_m, axis=1) * h), den)
+        T.append(Ti)
+        Th.append(Tw)
+    return ((np.concatenate([t[0] for t in T]), np.concatenate([t[1] for t in T])),
+            (np.concatenate([t[0] for t in Th]), np.concatenate([t[1] for t in Th])))
 
 
 def fit_impedance(T: np.ndarray, Th: np.ndarray, wl: np.ndarray, drive: DriveData,
@@ -137,22 +184,30 @@ def fit_impedance(T: np.ndarray, Th: np.ndarray, wl: np.ndarray, drive: DriveDat
     ``([k, B, s], 95 % half-widths, rms residual in N m)``.  Without ``k_start`` a
     log grid over ``k`` (B = 0, ``c`` solved linearly) gives the start value: the
     controller does not know ``k`` before this fit."""
+    Tp = (np.real(T).astype(float), np.imag(T).astype(float))
+    Hp = (np.real(Th).astype(float), np.imag(Th).astype(float))
     best = (math.inf, 1.0 if k_start is None else float(k_start))
-    for k_try in (np.logspace(-3, 3, 121) if k_start is None else ()):
-        ZT = driving_point_impedance(wl, drive.J_m_nom, drive.J, k_try, 0.0, b_visc) * Th
-        c_try = (float(np.real(np.sum(np.conj(ZT) * T)) / np.real(np.sum(np.conj(ZT) * ZT)))
+    # the log grid 1e-3 .. 1e3, 20 points a decade, as a geometric sequence of exact
+    # products (numpy's power, and libm's pow, have CPU-specific variants)
+    grid = [1e-3]
+    for _ in range(120 if k_start is None else 0):
+        grid.append(grid[-1] * _DECADE_20)
+    grid = grid if k_start is None else []
+    for k_try in grid:
+        ZT = _cmul(_impedance_parts(wl, drive.J_m_nom, drive.J, k_try, 0.0, b_visc), Hp)
+        c_try = (float(np.sum(ZT[0] * Tp[0] + ZT[1] * Tp[1]) / np.sum(ZT[0] * ZT[0] + ZT[1] * ZT[1]))
                  if fit_scale else 1.0)
-        cost = float(np.sum(np.abs(T - c_try * ZT) ** 2))
+        er, ei = Tp[0] - c_try * ZT[0], Tp[1] - c_try * ZT[1]
+        cost = float(np.sum(er * er + ei * ei))
         if cost < best[0]:
             best = (cost, float(k_try))
     k0 = best[1]
-    scale_T = float(np.max(np.abs(T)))
+    scale_T = float(np.sqrt(np.max(Tp[0] * Tp[0] + Tp[1] * Tp[1])))
 
     def residual(p: np.ndarray) -> np.ndarray:
         c = p[2] if fit_scale else 1.0
-        Z = driving_point_impedance(wl, drive.J_m_nom, drive.J, p[0] * k0, p[1] * 1e-5, b_visc)
-        r = (T - c * Z * Th) / scale_T
-        return np.concatenate([r.real, r.imag])
+        ZH = _cmul(_impedance_parts(wl, drive.J_m_nom, drive.J, p[0] * k0, p[1] * 1e-5, b_visc), Hp)
+        return np.concatenate([(Tp[0] - c * ZH[0]) / scale_T, (Tp[1] - c * ZH[1]) / scale_T])
 
     sol = least_squares(residual, np.array([1.0, 0.0, 1.0] if fit_scale else [1.0, 0.0]),
                         method="lm", x_scale="jac")
@@ -184,7 +239,7 @@ def fit_paper_regression(rec: Records, windows: Sequence[Window], J: Sequence[fl
     h, w, tau = rec.h, rec.omega_m, rec.tau_hat
     S = float(sum(J))
     theta_m = rec.theta_m0 + np.cumsum(w) * h  # exact count angle
-    a = math.exp(-g_dist * h)
+    a = fixed_math.exp(-g_dist * h)
     th_f = lfilter([1 - a], [1, -a], theta_m)
     w_f = lfilter([1 - a], [1, -a], w)
     w_end = np.cumsum(tau) * h / S
@@ -212,7 +267,8 @@ def _with_spread(ci: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The covariance assumes white residuals; the closed loop's transients leak into the
     lines systematically.  The forward and backward periods are replicates: their spread
     (``1.96 |a - b| / 2``) is added in quadrature."""
-    return np.hypot(ci, 1.96 * np.abs(a - b) / 2.0)
+    d = 1.96 * np.abs(a - b) / 2.0
+    return np.sqrt(ci * ci + d * d)
 
 
 def fit_chain(rec: Records, windows: Sequence[Window], lines: np.ndarray, drive: DriveData,

@@ -159,10 +159,10 @@ class KalmanChainObserver:
         C[0, 0] = 1.0
         if t.encoder_cpr > 0:
             self.q = 2.0 * math.pi / t.encoder_cpr
-            R = self.q ** 2 / 12.0
+            R = self.q * self.q / 12.0
         else:
             self.q = 0.0
-            R = t.sigma_angle ** 2
+            R = t.sigma_angle * t.sigma_angle
         P = _prior_covariance(self.Phi, C, Qd, R)
         self.L = P[:, 0] / (float(P[0, 0]) + R)  # P C' / (C P C' + R), C = e_0'
         # per step: x_next = Phi x + Gam_u [i, tau], one fixed-order sum per row.  Phi x

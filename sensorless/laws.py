@@ -19,6 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from flexdrive_common import fixed_math
 from flexdrive_common import fixed_linalg
 from sensorless.config import (FF_SHARE, LAW_PAPER, TRAJ_MOVE, TRAJ_SEGMENTS, TRAJ_SINE,
                                ControllerConfig)
@@ -77,8 +78,13 @@ def min_move_time(distance: float, model: IdentifiedModel, i_max: float, r: int)
 
     def peak(T: float) -> float:
         # a fixed-order product (P @ v is a BLAS one: T would depend on the CPU's kernel)
+        # T^j by repeated products (numpy's power with an array exponent has SIMD variants
+        # that round differently from one CPU to the next)
+        Tj = [1.0]
+        for _ in range(ff.n_derivs - 1):
+            Tj.append(Tj[-1] * T)
         with np.errstate(divide="ignore", over="ignore", invalid="ignore"):  # T = 0: nan, as before
-            v = fixed_linalg.matmul(P, q / T ** np.arange(ff.n_derivs))
+            v = fixed_linalg.matmul(P, q / np.array(Tj))
         return abs(distance) * float(np.max(np.abs(v)))
 
     T_hi = T_lo
@@ -149,7 +155,7 @@ class PaperPid:
         self.j = c.controlled_mass
         self.h, self.i_max = cfg.h, cfg.drive.i_max
         self.gains = (c.kp, c.ki, c.kd)
-        self.a = math.exp(-cfg.measurement.g_lpf * self.h)
+        self.a = fixed_math.exp(-cfg.measurement.g_lpf * self.h)
         self.traj = make_reference(cfg, model, start, 2 * model.n + 2)
         self.xi = 0.0
         self.d = 0.0
@@ -206,7 +212,7 @@ class ForcingTest:
     def step(self, t: float, est: ChainEstimates, s: Sample) -> float:
         tau = t - self.t0
         L = len(FORCING_LINES)
-        x = sum(math.sin(w * tau - math.pi * i * (i - 1) / L)
+        x = sum(fixed_math.sin(w * tau - math.pi * i * (i - 1) / L)
                 for i, w in enumerate(FORCING_LINES, start=1))
         J_tot = self.model.J_m + sum(self.model.J)
         wb = 2.0

@@ -20,6 +20,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from flexdrive_common import fixed_math
 from flexdrive_common.errors import InputError, require_positive
 
 
@@ -29,7 +30,7 @@ class FirstOrderLag:
     def __init__(self, g: float, h: float, y0: float = 0.0) -> None:
         require_positive("g", g)
         require_positive("h", h)
-        self.a = math.exp(-g * h)
+        self.a = fixed_math.exp(-g * h)  # libm's exp differs between CPUs
         self.y = float(y0)
 
     def step(self, u: float) -> float:

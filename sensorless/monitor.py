@@ -27,6 +27,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from flexdrive_common import fixed_math
 from flexdrive_common.chain import modal_frequencies
 from flexdrive_common.errors import FlexDriveError, require_positive
 from sensorless.estimates import ChainEstimate
@@ -105,7 +106,7 @@ class Monitor:
         self.lo = self.hi = math.nan  # the count angle's range in the current window
         self.nu_max = cfg.innovation_counts * q if q > 0 else cfg.sigma
         self.at_rest_checks = at_rest_checks
-        self.a = math.exp(-h / cfg.t_window)  # window as a first-order average
+        self.a = fixed_math.exp(-h / cfg.t_window)  # window as a first-order average
         self.run = 0  # samples in a row at one limit
         self.sign = 0.0
         self.duty = 0.0  # averaged share of samples at a limit

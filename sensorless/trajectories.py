@@ -15,6 +15,7 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 from numpy.polynomial import Polynomial
 
+from flexdrive_common import fixed_math
 from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
 
 
@@ -40,6 +41,14 @@ def _horner(coef: list[float], x: float) -> float:
     for c in reversed(coef[:-1]):
         c0 = c + c0 * x
     return c0
+
+
+def _power(x: float, j: int) -> float:
+    """``x ** j`` by repeated products (libm's pow, behind ``**``, differs between CPUs)."""
+    p = 1.0
+    for _ in range(j):
+        p *= x
+    return p
 
 
 class Trajectory(Protocol):
@@ -87,7 +96,7 @@ class SmoothMove:
         tau = (t - self.t0) / self.T
         d = self.theta1 - self.theta0
         for j in range(order + 1):
-            out[j] = d * _horner(self._coefs[j], tau) / self.T ** j
+            out[j] = d * _horner(self._coefs[j], tau) / _power(self.T, j)
         out[0] += self.theta0
         return out
 
@@ -151,11 +160,12 @@ class SineTrajectory:
         while len(self.env) <= order:
             self.env.append(self.env[-1].deriv())
         tau = min(s / self.ramp, 1.0)
-        e = [_horner(self.env[j].coef.tolist(), tau) / self.ramp ** j if (tau < 1.0 or j == 0)
+        e = [_horner(self.env[j].coef.tolist(), tau) / _power(self.ramp, j) if (tau < 1.0 or j == 0)
              else 0.0 for j in range(order + 1)]
         if tau >= 1.0:
             e[0] = 1.0
-        sn = [self.a * self.w ** j * math.sin(self.w * s + j * math.pi / 2) for j in range(order + 1)]
+        sn = [self.a * _power(self.w, j) * fixed_math.sin(self.w * s + j * math.pi / 2)
+              for j in range(order + 1)]
         for j in range(order + 1):
             out[j] += sum(math.comb(j, i) * e[i] * sn[j - i] for i in range(j + 1))
         return out

@@ -1,9 +1,11 @@
-"""Bit-identical traces whatever BLAS/LAPACK kernel OpenBLAS picks (issue 9, item 2).
+"""Bit-identical traces on any x86-64 CPU (issue 9, item 2).
 
-OpenBLAS chooses its kernels per CPU; ``OPENBLAS_CORETYPE`` forces one, so running the
-same thing under several core types in subprocesses is running it on several CPUs.
-Each test first shows that the kernels really differ on this machine (a BLAS dot
-product's bits part), then that the controller's results do not:
+Three things choose code by the CPU: OpenBLAS its kernels (``OPENBLAS_CORETYPE`` forces
+one), numpy its SIMD loops (``NPY_DISABLE_CPU_FEATURES`` turns them off) and glibc's libm
+its FMA variants (``GLIBC_TUNABLES=glibc.cpu.hwcaps=-FMA,...``).  Running the same thing
+under each in subprocesses is running it on several CPUs.  Each test first shows that
+the configurations really compute differently (a probe's bits part), then that the
+controller's results do not:
 
 * the default closed loop (``setpoint_load3``: both FMUs through the harness, mode 0:
   both identification experiments, the fits, then control) writes byte-identical CSVs;
@@ -51,21 +53,41 @@ def _core_types() -> list[str]:
     return kinds
 
 
-KERNELS = _core_types()
+def _configs() -> dict[str, dict[str, str]]:
+    """Environments that make this machine compute as another CPU would: each OpenBLAS
+    core type; numpy without its dispatched SIMD loops (as on a CPU without AVX2/AVX-512);
+    glibc's libm without its FMA/AVX2 variants (as on a CPU without FMA)."""
+    out = {k: {"OPENBLAS_CORETYPE": k} for k in _core_types()}
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    simd = [f for f in __cpu_dispatch__ if __cpu_features__.get(f)]
+    if simd:
+        out["numpy-baseline"] = {"NPY_DISABLE_CPU_FEATURES": " ".join(simd)}
+    out["libm-no-fma"] = {"GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA,-FMA4,-AVX512F"}
+    return out
 
-#: printed by every subprocess first: the bits of a BLAS product under its kernel
+
+CONFIGS = _configs()
+KERNELS = list(CONFIGS)
+
+#: printed by every subprocess first: bits that depend on the BLAS kernel, on numpy's
+#: SIMD loops and on libm's variant
 _PROBE = """
-import hashlib, numpy as np
+import hashlib, math, numpy as np
 _r = np.random.default_rng(5)
 _A, _x = _r.standard_normal((13, 37)), _r.standard_normal(37)
-print("PROBE", hashlib.sha256((_A @ _x).tobytes() + np.convolve(_x, _x[:9]).tobytes()).hexdigest())
+_v = _r.uniform(-50.0, 50.0, 4000)
+print("PROBE", hashlib.sha256((_A @ _x).tobytes() + np.convolve(_x, _x[:9]).tobytes()
+                              + np.log(np.abs(_v)).tobytes() + np.exp(_v / 10).tobytes()
+                              + repr([math.sin(t) for t in _v.tolist()]).encode()).hexdigest())
 """
 
 
 def _env(kernel: str) -> dict[str, str]:
-    env = dict(os.environ, OPENBLAS_CORETYPE=kernel, OPENBLAS_NUM_THREADS="1",
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1",
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    env.pop("OPENBLAS_VERBOSE", None)
+    for name in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "GLIBC_TUNABLES", "OPENBLAS_VERBOSE"):
+        env.pop(name, None)
+    env.update(CONFIGS[kernel])
     return env
 
 
@@ -88,9 +110,13 @@ def _run_all(script: str, args: dict[str, list[str]] | None = None) -> dict[str,
 
 
 def _kernels_differ(results: dict[str, tuple[str, str]]) -> None:
+    """Each configuration computes differently from every other (its probe's bits),
+    or the comparison would show nothing."""
     probes = {k: v[0] for k, v in results.items()}
-    if len(set(probes.values())) < 2:
-        pytest.skip(f"the OpenBLAS kernels {sorted(probes)} give the same bits here: nothing to show")
+    same = [(a, b) for i, a in enumerate(probes) for b in list(probes)[i + 1:] if probes[a] == probes[b]]
+    assert len(set(probes.values())) >= 2, f"{sorted(probes)} compute alike here"
+    if same:  # e.g. two OpenBLAS core types that share kernels on this CPU
+        print(f"configurations computing alike: {same}")
 
 
 @pytest.fixture(scope="module")
