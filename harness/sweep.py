@@ -12,8 +12,9 @@ one at ``scheduler`` (``tcp://host:port``) unchanged. Each worker process opens 
 once and resets the same instances for every later point (:func:`worker_cosimulation`):
 the client reads the FMU files and sends their bytes to every worker once
 (:class:`FmuFile`), each worker copies them into its machine's cache and extracts them
-there. A point that fails returns its error
-text; the sweep goes on.
+there. A point that fails returns its error text; the sweep goes on. A worker process
+that ran FMUs in its task thread ends without finalising its interpreter
+(:func:`_exit_without_finalising`: PythonFMU 0.7 corrupts the heap there).
 
 A scenario's ``[sweep]`` table lists values per start value (zipped columns); each
 point is an independent co-simulation, run as one ``dask.delayed`` task.  The default

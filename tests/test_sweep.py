@@ -173,6 +173,17 @@ def test_local_resumed_and_separate_scheduler_give_the_same_table(
         assert mine == theirs, f"point {i}"
     assert len({other[i]["worker"] for i in other}) == 1  # one worker ran them all
 
+    # Complete: nothing runs again; the summary counts the table, the map is drawn.
+    assert VARY[-1] == "--no-plots"
+    assert main(["sweep", str(scenario), *VARY[:-1], "--out", str(local),
+                 "--axes", "plant.k,controller.g_dist"]) == 1
+    assert "ran 0 points (4 were in the table already)" in capsys.readouterr().out
+    passed = sum(1 for r in table.values() if r["passed"] == "1")
+    summary = (local / "summary.txt").read_text(encoding="utf-8")
+    assert f"pass rate (every target met): {passed}/4" in summary
+    assert "2 ran to the end, 2 failed to run" in summary
+    assert (local / "sweep.png").read_bytes()[:4] == b"\x89PNG"
+
     # One point's metrics are those of a direct run of the scenario at that point.
     row = table[ran[0]]
     point = {"controller.g_dist": int(row["controller.g_dist"]), "plant.k": float(row["plant.k"])}
