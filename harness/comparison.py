@@ -19,6 +19,12 @@ has a positive excess, if it has a non-finite value, if it is missing in the tes
 trace, or if the tested trace does not cover the reference's time span (within the
 time tolerance). Signals the reference lacks are listed (``extra``) but not judged.
 
+Traces are bit-identical on any CPU for the same scenario, seed and package versions
+(``harness.recording`` writes the versions in each file's first line); a comparison
+between files made under different versions of numpy, scipy, fmpy or PythonFMU says so
+in the first line of its summary (:attr:`ComparisonResult.versions_note`): their last
+bits may differ, and a closed loop with an encoder amplifies them.
+
 ``fmpy.util.validate_signal`` is not used: its default band is 10 % of the range, which
 lets regressions through.
 """
@@ -97,6 +103,8 @@ class ComparisonResult:
     extra: list[str] = field(default_factory=list)
     #: why a compared file is partial ("" if both are complete): the comparison fails.
     partial: str = ""
+    #: the package versions that differ between the two files ("" if none, or unknown)
+    versions_note: str = ""
 
     @property
     def passed(self) -> bool:
@@ -112,7 +120,8 @@ class ComparisonResult:
         head = (f"{n - len(bad)} of {n} signals inside their tubes"
                 + (f"; {len(bad)} fail" if bad else ""))
         lines = [head] + [s.describe() for s in bad]
-        return "\n".join(([f"FAIL: {self.partial}"] if self.partial else []) + lines)
+        return "\n".join(([self.versions_note] if self.versions_note else [])
+                         + ([f"FAIL: {self.partial}"] if self.partial else []) + lines)
 
 
 def _sparse_table(values: np.ndarray, op: np.ufunc) -> list[np.ndarray]:
@@ -245,10 +254,24 @@ def compare_files(test: str | Path, reference: str | Path,
                   signals: Sequence[str] | None = None) -> ComparisonResult:
     """:func:`compare_traces` on two CSV files; a partial file (a run that did not
     complete, :mod:`harness.recording`) fails the comparison, which says why."""
-    from harness.recording import read_trace_info
+    from harness.recording import read_trace_info, read_trace_versions
 
     (tt, t_partial), (rt, r_partial) = read_trace_info(test), read_trace_info(reference)
     res = compare_traces(tt, rt, tolerances, default, signals)
     res.partial = "; ".join(f"{path} is a {why}" for path, why in ((test, t_partial),
                                                                    (reference, r_partial)) if why)
+    res.versions_note = versions_note(read_trace_versions(test), read_trace_versions(reference))
     return res
+
+
+def versions_note(test: Mapping[str, str], reference: Mapping[str, str]) -> str:
+    """One line naming the packages whose versions differ between a tested trace and
+    its reference ("" if they agree, or if either file records none: older files)."""
+    if not reference or not test:
+        return ""
+    diff = [f"{name} {reference[name]} -> {test.get(name, 'unknown')}" for name in reference
+            if test.get(name) != reference[name]]
+    if not diff:
+        return ""
+    return ("NOTE: made under other package versions than the reference (" + ", ".join(diff)
+            + "): traces are bit-identical only for the same versions")

@@ -2,11 +2,16 @@
 
 Format (what :class:`CsvTraceWriter` writes and :func:`read_trace` reads)::
 
+    # versions: numpy 2.4.6, scipy 1.16.3, fmpy 0.3.32, pythonfmu 0.7.0
     "time","plant.i_a","plant.theta[1]",...,"controller.i_ref"
     0,0,0,...,0
     0.001,1.2e-05,3.4000000000000001e-09,...
 
-- the first row is the header, every name double-quoted (a ``"`` inside a name is
+- the first line is a comment with the versions of the packages that compute a trace
+  (:func:`package_versions`): the same scenario, seed and versions give the same bytes
+  on any CPU, other versions may not (a comparison says so, :mod:`harness.comparison`);
+  a reader skips leading ``#`` lines (:func:`read_trace_versions` reads this one);
+- then the header, every name double-quoted (a ``"`` inside a name is
   doubled, CSV style), ``time`` first;
 - then one row per communication point, unquoted numbers separated by ``,``, lines
   ending in ``\\n``;
@@ -48,6 +53,50 @@ log = logging.getLogger(__name__)
 
 #: First characters of the marker line of a partial trace.
 PARTIAL_MARK = "# partial trace:"
+#: First characters of the versions line at the top of a trace.
+VERSIONS_MARK = "# versions:"
+#: The packages whose versions a trace records (they compute it).
+VERSIONED_PACKAGES = ("numpy", "scipy", "fmpy", "pythonfmu")
+
+
+def package_versions() -> dict[str, str]:
+    """``{package: version}`` of :data:`VERSIONED_PACKAGES` installed here ("absent" if not)."""
+    from importlib import metadata
+
+    out = {}
+    for name in VERSIONED_PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
+def versions_line(versions: dict[str, str] | None = None) -> str:
+    """The comment line (without its newline) naming ``versions`` (default: these)."""
+    v = package_versions() if versions is None else versions
+    return VERSIONS_MARK + " " + ", ".join(f"{k} {v[k]}" for k in v)
+
+
+def parse_versions_line(line: str) -> dict[str, str]:
+    """Inverse of :func:`versions_line` (``{}`` if ``line`` is not one)."""
+    if not line.startswith(VERSIONS_MARK):
+        return {}
+    out = {}
+    for part in line[len(VERSIONS_MARK):].split(","):
+        name, _, version = part.strip().partition(" ")
+        if name:
+            out[name] = version.strip()
+    return out
+
+
+def read_trace_versions(path: str | Path) -> dict[str, str]:
+    """The versions a trace file records in its first line (``{}``: none, an older file)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            return parse_versions_line(f.readline().rstrip("\n"))
+    except OSError as err:
+        raise RecordingError(f"cannot read {path}: {err}") from err
 
 
 @dataclass(frozen=True)
@@ -103,6 +152,7 @@ class CsvTraceWriter:
             self._f = open(self.partial, "w", encoding="utf-8", newline="\n")
         except OSError as err:
             raise RecordingError(f"cannot write {self.partial}: {err}") from err
+        self._f.write(versions_line() + "\n")
         self._f.write(",".join('"' + n.replace('"', '""') + '"' for n in names) + "\n")
         self._f.flush()
         self._n, self.stop, self._last = 0, None, None
@@ -183,6 +233,8 @@ def read_trace_info(path: str | Path) -> tuple[dict[str, np.ndarray], str]:
     except OSError as err:
         raise RecordingError(f"cannot read {p}: {err}") from err
     lines = text.split("\n")
+    while lines and lines[0].startswith("#"):  # the versions line (and any comment before the header)
+        lines.pop(0)
     if not lines or not lines[0].strip():
         raise RecordingError(f"{p}: empty file, no header")
     names = [n.strip() for n in next(csv.reader([lines[0]]))]

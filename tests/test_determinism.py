@@ -253,3 +253,98 @@ def test_fixed_linalg_agrees_with_lapack() -> None:
         fl.solve(np.ones((3, 3)), np.eye(3))
     with pytest.raises(np.linalg.LinAlgError):  # an unstabilisable mode on the unit circle
         fl.dare(np.diag([1.0, 0.5]), np.array([[0.0], [1.0]]), np.zeros((2, 2)), np.eye(1))
+
+
+# ------------------------------------------------------------------ tubes that can fail (item 3)
+@pytest.fixture(scope="module")
+def default_loop(fmus: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The default closed loop's reference, regenerated here (not in tests/reference), and
+    a rerun of it: two independent runs in subprocesses."""
+    base = tmp_path_factory.mktemp("tubes")
+    procs = [subprocess.Popen([sys.executable, "-c", _CLOSED_LOOP, str(fmus), str(base / d)],
+                              cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for d in ("reference", "rerun")]
+    for p in procs:
+        _, err = p.communicate(timeout=900)
+        assert p.returncode == 0, err[-3000:]
+    return base / "reference" / "setpoint_load3.csv", base / "rerun" / "setpoint_load3.csv"
+
+
+def _write_changed(ref: Path, out: Path, change) -> Path:
+    """``ref`` with ``change(traces, in_control)`` applied, written as a trace file."""
+    from harness.recording import CsvTraceWriter, read_trace_info
+
+    traces, partial = read_trace_info(ref)
+    assert not partial
+    control = traces["controller.phase"] == 4.0
+    assert control.sum() > 100  # the run has a control phase to change
+    change(traces, control)
+    w = CsvTraceWriter(out)
+    names = list(traces)
+    w.begin(names)
+    for row in zip(*(traces[n].tolist() for n in names)):
+        w.write(list(row))
+    w.close()
+    return out
+
+
+def _compare(capsys: pytest.CaptureFixture, run: Path, ref: Path) -> tuple[int, str]:
+    from harness.cli import main
+
+    capsys.readouterr()
+    code = main(["compare", str(run), str(ref), "--scenario", "setpoint_load3"])
+    return code, capsys.readouterr().out
+
+
+DEG = np.pi / 180.0
+REGRESSIONS = {
+    "the command 20 % larger in control":
+        lambda tr, c: tr["controller.i_ref"].__setitem__(c, 1.2 * tr["controller.i_ref"][c]),
+    "the fed-back estimate 0.3 deg off in control":
+        lambda tr, c: tr["controller.theta_hat[3]"].__setitem__(c, tr["controller.theta_hat[3]"][c] + 0.3 * DEG),
+    "tau_ext_hat 0.3 mN m off":
+        lambda tr, c: tr.__setitem__("controller.tau_ext_hat", tr["controller.tau_ext_hat"] + 3e-4),
+    "load 3's true angle 0.03 deg off":
+        lambda tr, c: tr.__setitem__("plant.theta[3]", tr["plant.theta[3]"] + 0.03 * DEG),
+    "load 1's true angle 0.03 deg off in control":
+        lambda tr, c: tr["plant.theta[1]"].__setitem__(c, tr["plant.theta[1]"][c] - 0.03 * DEG),
+}
+
+
+def test_compare_passes_a_rerun_and_catches_regressions(default_loop: tuple[Path, Path],
+                                                        capsys: pytest.CaptureFixture,
+                                                        tmp_path: Path) -> None:
+    """`flexdrive compare` with the closed-loop profile: an untouched rerun passes (it is
+    byte-identical), each regression the issue names fails, on the signal changed."""
+    ref, rerun = default_loop
+    assert rerun.read_bytes() == ref.read_bytes()
+    code, out = _compare(capsys, rerun, ref)
+    assert code == 0 and "19 of 19 signals inside" in out, out
+    copy = _write_changed(ref, tmp_path / "copy.csv", lambda tr, c: None)
+    assert _compare(capsys, copy, ref)[0] == 0  # rewriting alone changes nothing
+    for i, (what, change) in enumerate(REGRESSIONS.items()):
+        bad = _write_changed(ref, tmp_path / f"bad{i}.csv", change)
+        code, out = _compare(capsys, bad, ref)
+        assert code == 1 and "18 of 19 signals inside" in out, f"{what}: {out}"
+
+
+def test_compare_names_other_package_versions(default_loop: tuple[Path, Path],
+                                              capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
+    """The trace files record numpy's, scipy's, fmpy's and PythonFMU's versions; a
+    comparison across other versions says so in its first line (and none otherwise)."""
+    from harness.recording import package_versions, read_trace_versions
+
+    ref, rerun = default_loop
+    here = package_versions()
+    assert read_trace_versions(ref) == here and set(here) == {"numpy", "scipy", "fmpy", "pythonfmu"}
+    lines = rerun.read_text().split("\n")
+    assert lines[0].startswith("# versions: numpy ") and lines[1].startswith('"time",')
+    other = tmp_path / "other.csv"
+    other.write_text("\n".join([lines[0].replace(f"numpy {here['numpy']}", "numpy 1.0.0")] + lines[1:]))
+    code, out = _compare(capsys, other, ref)
+    assert code == 0
+    first = out.splitlines()[0]
+    assert first.startswith("NOTE: made under other package versions") and \
+        f"numpy {here['numpy']} -> 1.0.0" in first, out
+    assert not _compare(capsys, rerun, ref)[1].startswith("NOTE")
