@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -266,6 +267,8 @@ def main() -> None:
                     help="simulated seconds of the mode-0 timing (default: the scenario's)")
     ap.add_argument("--floor-seconds", type=float, default=10.0)
     ap.add_argument("--sweep-points", type=int, default=12)
+    ap.add_argument("--sweep-repeat", type=int, default=5,
+                    help="rounds of the sweep timing (default 5)")
     ap.add_argument("--sweep-duration", type=float, default=4.0,
                     help="simulated seconds per sweep point (default 4)")
     ap.add_argument("--parts", default="steps,sweep",
@@ -296,13 +299,15 @@ def main() -> None:
                 t = in_child(case)
                 if t is not None:
                     best[name] = min(best.get(name, math.inf), t)
-        sweeps = (sweep_throughput(args.sweep_points, args.sweep_duration, tmp, args.repeat)
-                  if "sweep" in parts else {})
+        load0 = os.getloadavg()[0]
+        sweeps = (sweep_throughput(args.sweep_points, args.sweep_duration, tmp,
+                                   args.sweep_repeat) if "sweep" in parts else {})
+        load = (load0, os.getloadavg()[0])
 
     if best:
         print_steps(best, list(cases), args.mode2_seconds, mode0, args.repeat)
     if sweeps:
-        print_sweeps(sweeps, args.sweep_points, args.sweep_duration, args.repeat)
+        print_sweeps(sweeps, args.sweep_points, args.sweep_duration, args.sweep_repeat, load)
 
 
 def print_steps(best: dict[str, float], names: list[str], mode2: float, mode0: float,
@@ -325,9 +330,10 @@ def print_steps(best: dict[str, float], names: list[str], mode2: float, mode0: f
 
 
 def print_sweeps(sweeps: dict[int, tuple[float, dict[str, float], int]], points: int,
-                 duration: float, repeat: int) -> None:
+                 duration: float, repeat: int, load: tuple[float, float]) -> None:
     print(f"sweep: {points} points of {duration:g} s (mode 2) on a warm local cluster, "
-          f"best of {repeat}")
+          f"best of {repeat}; {os.cpu_count()} cores, 1-min load average {load[0]:.1f} "
+          f"before, {load[1]:.1f} after (others' processes share the cores)")
     for w, (rate, rss, failed) in sweeps.items():
         mem = ", ".join(f"{v:.0f}" for v in rss.values())
         print(f"  {w} worker{'s' if w > 1 else ' '}: {rate:6.2f} runs/s; peak RSS per worker "
