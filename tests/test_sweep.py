@@ -97,6 +97,29 @@ def test_a_bad_vary_is_refused_before_anything_runs(scenario: Path, tmp_path: Pa
     assert not out.exists()
 
 
+def test_points_are_seeded_halton_samples_times_the_grid(scenario: Path) -> None:
+    from scipy.stats import qmc
+
+    from harness.scenarios import load_scenario
+    from harness.sweep_space import parse_vary, sample_points
+
+    scn = load_scenario(scenario)
+    varies = parse_vary(["controller.g_dist=50,100", "plant.k=0.14:0.18",
+                         "plant.encoder_cpr=1000:1003"])
+    pts = sample_points(scn, varies, 8, seed=5)
+    assert pts == sample_points(scn, varies, 8, seed=5)
+    assert pts != sample_points(scn, varies, 8, seed=6)
+    assert [p["controller.g_dist"] for p in pts] == [50] * 8 + [100] * 8
+    u = qmc.Halton(d=2, scramble=True, seed=5).random(8)
+    for half in (pts[:8], pts[8:]):
+        assert [p["plant.k"] for p in half] == [0.14 + x * (0.18 - 0.14) for x in u[:, 0]]
+        cpr = [p["plant.encoder_cpr"] for p in half]
+        assert cpr == [1000 + int(x * 4) for x in u[:, 1]]
+        assert all(isinstance(c, int) and 1000 <= c <= 1003 for c in cpr)
+    more = sample_points(scn, varies, 16, seed=5)  # more samples extend the sequence
+    assert more[:8] == pts[:8] and more[16:24] == pts[8:]
+
+
 def test_a_worker_opens_the_fmus_once() -> None:
     from harness.sweep import FmuFile, close_worker_cosimulations, worker_cosimulation
 
