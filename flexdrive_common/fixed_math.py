@@ -50,9 +50,21 @@ def _kcos(r: float) -> float:
 
 
 def sincos(x: float) -> tuple[float, float]:
-    """``(sin x, cos x)`` with one range reduction."""
-    n, r = _reduce(float(x))
-    s, c = _ksin(r), _kcos(r)
+    """``(sin x, cos x)`` with one range reduction (the steps of :func:`_reduce`,
+    :func:`_ksin`, :func:`_kcos` inlined: this is on the per-step path)."""
+    x = float(x)
+    n = round(x * _INVPIO2)
+    r = ((x - n * _PIO2_1) - n * _PIO2_2) - n * _PIO2_2T
+    z = r * r
+    s = r + (z * r) * (-1.66666666666666324348e-01 + z * (8.33333333332248946124e-03 + z * (
+        -1.98412698298579493134e-04 + z * (2.75573137070700676789e-06 + z * (
+            -2.50507602534068634195e-08 + z * 1.58969099521155010221e-10)))))
+    p = z * (4.16666666666666019037e-02 + z * (-1.38888888888741095749e-03 + z * (
+        2.48015872894767294178e-05 + z * (-2.75573143513906633035e-07 + z * (
+            2.08757232129817482790e-09 + z * -1.13596475577881948265e-11)))))
+    hz = 0.5 * z
+    w = 1.0 - hz
+    c = w + (((1.0 - w) - hz) + z * p)
     q = n & 3
     if q == 0:
         return s, c

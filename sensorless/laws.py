@@ -208,12 +208,13 @@ class ForcingTest:
         self.amp, self.i_max = cfg.test.forcing_amplitude, cfg.drive.i_max
         self.model, self.t0, self.theta_hold = model, start.t_phase, start.theta_hold
         self.theta_ref_now = 0.0
+        L = len(FORCING_LINES)  # Schroeder phases, once
+        self._lines = [(w, math.pi * i * (i - 1) / L) for i, w in enumerate(FORCING_LINES, start=1)]
 
     def step(self, t: float, est: ChainEstimates, s: Sample) -> float:
         tau = t - self.t0
+        x = sum(fixed_math.sin(w * tau - ph) for w, ph in self._lines)
         L = len(FORCING_LINES)
-        x = sum(fixed_math.sin(w * tau - math.pi * i * (i - 1) / L)
-                for i, w in enumerate(FORCING_LINES, start=1))
         J_tot = self.model.J_m + sum(self.model.J)
         wb = 2.0
         tau_pd = -J_tot * (wb * wb * (s.theta_m - self.theta_hold) + 1.4 * wb * s.omega_m)
