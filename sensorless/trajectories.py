@@ -73,6 +73,7 @@ class SmoothMove:
             float(theta0), float(theta1), float(t0), float(T), int(r))
         self._polys = [smoothstep(self.r)]
         self._coefs = [self._polys[0].coef.tolist()]
+        self._Tpow = [1.0]  # T^j, as _power computes them
 
     @property
     def t_end(self) -> float:
@@ -93,10 +94,12 @@ class SmoothMove:
         while len(self._polys) <= order:
             self._polys.append(self._polys[-1].deriv())
             self._coefs.append(self._polys[-1].coef.tolist())
+            self._Tpow.append(_power(self.T, len(self._Tpow)))
         tau = (t - self.t0) / self.T
         d = self.theta1 - self.theta0
+        coefs, Tpow = self._coefs, self._Tpow
         for j in range(order + 1):
-            out[j] = d * _horner(self._coefs[j], tau) / _power(self.T, j)
+            out[j] = d * _horner(coefs[j], tau) / Tpow[j]
         out[0] += self.theta0
         return out
 
