@@ -9,10 +9,11 @@ control); control also with ``observers = 0`` (only the fed-back observer runs);
 closed loop of both FMUs through the harness's master (mode 0, realistic sensors; mode 2
 with both settings of ``observers``), so the ratios come from one run on one machine.
 
-Before/after (issue 9, item 1; same machine, shared by other jobs, so +-20 %):
-experiment 1 6.4 -> 3.6 us/step, experiment 2 18.0 -> 6.0, control 66.6 -> ~30
-(``observers = 0``: ~20), Fig. 7 test 30.8 -> ~22; the FMUs through fmpy, mode 0 for
-44 s: 68.7 -> ~50 us/step.
+Before/after (issue 9, items 1-2; the same machine, shared with other jobs: +-20 %):
+experiment 1 6.4 -> 3.8 us/step, experiment 2 18.0 -> 9.0, control 66.6 -> 35 (median
+30; ``observers = 0``: 23), the Fig. 7 test 30.8 -> 38 (its 18 sines now by
+``flexdrive_common.fixed_math``: libm's differ between CPUs); the FMUs through fmpy,
+mode 0 for 44 s: 68.7 -> 51 us/step, mode 2 for 10 s: 102 -> 72 (``observers = 0``: 59).
 """
 from __future__ import annotations
 
