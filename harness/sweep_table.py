@@ -14,19 +14,21 @@ scenario file's digest, ``--set``, the varied names): a restart with others is r
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Mapping, Sequence
+from typing import IO, Any, Iterator, Mapping, Sequence
 
 from harness.errors import HarnessError, RecordingError
 
 #: The files of a sweep in its --out folder.
-TABLE_NAME, SUMMARY_NAME, FIGURE_NAME, MANIFEST_NAME = (
-    "results.csv", "summary.txt", "sweep.png", "sweep.json")
+TABLE_NAME, SUMMARY_NAME, FIGURE_NAME, MANIFEST_NAME, LOCK_NAME = (
+    "results.csv", "summary.txt", "sweep.png", "sweep.json", ".sweep.lock")
 _TAIL = ("worker", "wall_s", "peak_rss_mb", "error")
 
 
@@ -73,6 +75,29 @@ def check_manifest(out_dir: Path, wanted: dict[str, Any]) -> None:
         return
     out_dir.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(wanted, indent=1) + "\n", encoding="utf-8")
+
+
+@contextlib.contextmanager
+def exclusive(out_dir: Path) -> Iterator[None]:
+    """Hold ``out_dir``'s lock while a sweep writes there: a second sweep on the same
+    folder at the same time would run the same points and write them twice."""
+    import fcntl
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with (out_dir / LOCK_NAME).open("a+", encoding="utf-8") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            raise HarnessError(f"another flexdrive sweep (pid {f.read().strip() or '?'}) is "
+                               f"writing {out_dir}: wait for it or use another --out") from None
+        f.truncate(0)
+        f.write(str(os.getpid()))
+        f.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def read_table(path: Path, names: Sequence[str]) -> tuple[list[str], list[dict[str, str]]]:

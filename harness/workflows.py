@@ -265,23 +265,23 @@ def sweep(scenario: str, spec: SweepSpec, out_dir: Path, workers: int | None = N
     for i, p in enumerate(points):  # equal points (integer ranges) run once
         keyed.setdefault(tuple(repr(p[n]) for n in names), (i, p))
 
-    T.check_manifest(out_dir, T.manifest(base.source, base.name, sets, names))
-    table = out_dir / T.TABLE_NAME
-    header, rows = T.read_table(table, names)
-    have = {T.row_key(r, names) for r in rows}
-    todo = [ip for key, ip in keyed.items() if key not in have]
-    skipped = len(keyed) - len(todo)
-    if spec.limit is not None:
-        todo = todo[: spec.limit]
-    log.info("sweep %s: %d points, %d in %s already, %d to run", scn.name, len(keyed),
-             skipped, table, len(todo))
-    writer = T.TableWriter(table, names, list(scn.targets), header)
-    try:
-        run_map(scn, todo, writer.write, workers=workers, scheduler=scheduler)
-    finally:
-        writer.close()
-
-    _, rows = T.read_table(table, names)
+    with T.exclusive(out_dir):
+        T.check_manifest(out_dir, T.manifest(base.source, base.name, sets, names))
+        table = out_dir / T.TABLE_NAME
+        header, rows = T.read_table(table, names)
+        have = {T.row_key(r, names) for r in rows}
+        todo = [ip for key, ip in keyed.items() if key not in have]
+        skipped = len(keyed) - len(todo)
+        if spec.limit is not None:
+            todo = todo[: spec.limit]
+        log.info("sweep %s: %d points, %d in %s already, %d to run", scn.name, len(keyed),
+                 skipped, table, len(todo))
+        writer = T.TableWriter(table, names, list(scn.targets), header)
+        try:
+            run_map(scn, todo, writer.write, workers=workers, scheduler=scheduler)
+        finally:
+            writer.close()
+        _, rows = T.read_table(table, names)
     current = [r for r in rows if T.row_key(r, names) in keyed]
     summary = summarize(scn.name, current, names, list(scn.targets), metric,
                         worse_is_larger(scn.targets, metric), len(keyed))
