@@ -131,6 +131,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         fmu_log.setLevel(saved)
 
 
+def run() -> None:
+    """The ``flexdrive`` console script: :func:`main`, then an exit that skips the
+    interpreter's finalisation (:func:`flexdrive_common.pythonfmu_workarounds.exit_skipping_finalisation`)."""
+    from flexdrive_common.pythonfmu_workarounds import exit_skipping_finalisation
+
+    exit_skipping_finalisation(main())
+
+
 # The commands register themselves (harness.commands uses `subcommand` above).
 from harness import commands as _commands  # noqa: E402,F401
 

@@ -12,8 +12,9 @@ measures and commands (never on the plant's truth).  Each check has a physical b
   than the chain can deflect under the full current (``n k_t i_max / k_hat``) plus
   ``margin``;
 * ``not still``: ``t_settle`` s after the reference has come to rest, the motor's count
-  angle spans more than ``angle_still`` (plus ``still_counts`` counts) within a window of
-  ``t_window`` s (the angle, not the measured velocity: at 2000 counts one count per
+  angle spans more than ``angle_still`` (plus ``still_counts`` counts) within each of
+  ``still_windows`` windows of ``t_window`` s in a row (a load-torque step's response
+  swings once; the angle, not the measured velocity: at 2000 counts one count per
   step reads as 3.1 rad/s, and a motor toggling one count is still);
 * ``innovation``: the observer's innovation (count angle minus its prediction),
   low-passed over ``t_window``, above ``innovation_counts`` counts (or ``sigma`` rad
@@ -45,6 +46,8 @@ class MonitorConfig:
     t_settle: float = 4.0
     angle_still: float = math.radians(1.0)
     still_counts: float = 4.0
+    #: windows in a row: a load-torque step's response swings once, a cycle goes on
+    still_windows: int = 3
     innovation_counts: float = 20.0
     sigma: float = 1e-3
     #: identification: widest relative 95 % interval of k accepted
@@ -54,7 +57,7 @@ class MonitorConfig:
 
     def __post_init__(self) -> None:
         for name in ("t_limit", "duty_limit", "t_window", "margin", "t_settle", "angle_still",
-                     "still_counts", "innovation_counts", "sigma", "k_ci_max"):
+                     "still_counts", "still_windows", "innovation_counts", "sigma", "k_ci_max"):
             require_positive(name, getattr(self, name))
 
 
@@ -104,6 +107,7 @@ class Monitor:
         self.span_max = cfg.angle_still + cfg.still_counts * q
         self.n_window = max(1, int(round(cfg.t_window / h)))
         self.lo = self.hi = math.nan  # the count angle's range in the current window
+        self.swinging = 0  # windows in a row whose span exceeded span_max
         self.nu_max = cfg.innovation_counts * q if q > 0 else cfg.sigma
         self.at_rest_checks = at_rest_checks
         self.a = fixed_math.exp(-h / cfg.t_window)  # window as a first-order average
@@ -146,16 +150,21 @@ class Monitor:
             raise FaultDetected("runaway", f"motor at {theta_m:.4g} rad, {theta_m - theta_ref:+.4g} "
                                 f"rad from the reference {theta_ref:.4g} rad; the chain cannot "
                                 f"deflect more than {self.reach:.3g} rad under the current limit")
-        if t >= t_rest + c.t_settle and self.hi - self.lo > self.span_max:
-            raise FaultDetected("not still", f"{t - t_rest:.2f} s after the reference came to "
-                                f"rest the motor still swings over {math.degrees(self.hi - self.lo):.3g} "
-                                f"deg within {c.t_window:g} s (bound "
-                                f"{math.degrees(self.span_max):.3g} deg)")
+        if self.k % self.n_window == 0:  # a window ends: count the windows it swung in
+            swung = t >= t_rest + c.t_settle and self.hi - self.lo > self.span_max
+            self.swinging = self.swinging + 1 if swung else 0
+            if self.swinging >= c.still_windows:
+                raise FaultDetected("not still", f"{t - t_rest:.2f} s after the reference came "
+                                    f"to rest the motor still swings over "
+                                    f"{math.degrees(self.hi - self.lo):.3g} deg within {c.t_window:g} s, "
+                                    f"{self.swinging} windows in a row (bound "
+                                    f"{math.degrees(self.span_max):.3g} deg)")
 
     def get_state(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in ("run", "sign", "duty", "nu", "k", "lo", "hi")}
+        return {k: getattr(self, k) for k in ("run", "sign", "duty", "nu", "k", "lo", "hi",
+                                              "swinging")}
 
     def set_state(self, st: dict[str, Any]) -> None:
-        self.run, self.k = int(st["run"]), int(st["k"])
+        self.run, self.k, self.swinging = int(st["run"]), int(st["k"]), int(st["swinging"])
         self.sign, self.duty, self.nu, self.lo, self.hi = (
             float(st[k]) for k in ("sign", "duty", "nu", "lo", "hi"))

@@ -48,8 +48,10 @@ def test_header_is_quoted_with_time_first(tmp_path: Path) -> None:
     w.write([0.0, 1.5, 2])
     w.close()
     lines = (tmp_path / "h.csv").read_text().split("\n")
-    assert lines[0] == '"time","plant.theta[1]","odd""name"'
-    assert lines[1] == "0.0,1.5,2" and lines[2] == ""
+    # a comment line with the package versions first, then the quoted header
+    assert lines[0].startswith("# versions: numpy ") and "pythonfmu" in lines[0]
+    assert lines[1] == '"time","plant.theta[1]","odd""name"'
+    assert lines[2] == "0.0,1.5,2" and lines[3] == ""
     assert list(read_trace(tmp_path / "h.csv")) == ["time", "plant.theta[1]", 'odd"name']
     with pytest.raises(RecordingError, match="first column must be 'time'"):
         CsvTraceWriter(tmp_path / "bad.csv").begin(["t", "x"])
