@@ -131,18 +131,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         fmu_log.setLevel(saved)
 
 
-def run() -> None:
-    """The ``flexdrive`` console script: :func:`main`, then an exit that skips the
-    interpreter's finalisation (:func:`flexdrive_common.pythonfmu_workarounds.exit_skipping_finalisation`)."""
+def run(argv: Sequence[str] | None = None) -> NoReturn:
+    """The ``flexdrive`` console script (and ``python -m harness.cli``): :func:`main`, then
+    an exit with its code that skips the interpreter's finalisation
+    (:func:`flexdrive_common.pythonfmu_workarounds.exit_skipping_finalisation`)."""
     from flexdrive_common.pythonfmu_workarounds import exit_skipping_finalisation
 
-    exit_skipping_finalisation(main())
+    exit_skipping_finalisation(main(argv))
 
 
 # The commands register themselves (harness.commands uses `subcommand` above).
 from harness import commands as _commands  # noqa: E402,F401
 
 if __name__ == "__main__":  # `python -m harness.cli`: the commands registered in harness.cli
-    from harness.cli import main as _main
+    from harness.cli import run as _run
 
-    sys.exit(_main())
+    _run()

@@ -217,8 +217,9 @@ def test_failed_initialisation_is_reported_and_recovered(plant_only: CoSimulatio
     assert "invalid parameter k = -1.0" in err.fmu_message and "\n" not in str(err)
     assert not csv_path.exists()      # header only, no stale rows, marked partial
     lines = (tmp_path / "init.partial.csv").read_text().split("\n")
-    assert lines[0] == '"time","plant.theta_m"' and lines[2] == ""
-    assert lines[1].startswith("# partial trace: stopped during initialisation")
+    assert lines[0].startswith("# versions: ")  # the packages the trace was made with
+    assert lines[1] == '"time","plant.theta_m"' and lines[3] == ""
+    assert lines[2].startswith("# partial trace: stopped during initialisation")
     assert len(run(plant_only, 0.1, record=["plant.theta_m"])["time"]) == 101
 
 

@@ -128,13 +128,13 @@ def fmus(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return dest
 
 
+# run() exits with main()'s code, skipping the interpreter's finalisation (where glibc
+# at times aborted a process that had loaded PythonFMU FMUs, after all its output)
 _CLOSED_LOOP = """
 import sys
-from harness.cli import main
-out = sys.argv[2]
-code = main(["run", "setpoint_load3", "--plant", sys.argv[1] + "/FlexibleDrive.fmu",
-             "--controller", sys.argv[1] + "/SensorlessPID.fmu", "--out", out, "--no-progress"])
-assert code == 0, code
+from harness.cli import run
+run(["run", "setpoint_load3", "--plant", sys.argv[1] + "/FlexibleDrive.fmu",
+     "--controller", sys.argv[1] + "/SensorlessPID.fmu", "--out", sys.argv[2], "--no-progress"])
 """
 
 

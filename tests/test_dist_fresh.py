@@ -97,4 +97,7 @@ def test_loader_checks_what_the_code_imports(tmp_path: Path) -> None:
         with zipfile.ZipFile(DIST / spec.filename()) as zf:
             text = zf.read("resources/flexdrive_python.txt").decode()
         modules = next(ln for ln in text.splitlines() if ln.startswith("modules ")).split()[1:]
-        assert "numpy" in modules and any(m.startswith("scipy") for m in modules), modules
+        assert "numpy" in modules, (spec.name, modules)
+        # the plant's per-step path and discretisation need no scipy; the controller's fits do
+        assert any(m.startswith("scipy") for m in modules) == (spec.name == "SensorlessPID"), \
+            (spec.name, modules)
