@@ -181,18 +181,12 @@ def worker_cosimulation(plant: FmuFile, controller: FmuFile | None) -> tuple[Any
 def _exit_without_finalising() -> None:
     """End a process whose PythonFMU FMUs ran outside its main thread (a Dask worker's
     task thread) before the interpreter finalises: PythonFMU 0.7 then corrupts the heap
-    ("free(): corrupted unsorted chunks", SIGABRT), freed instances or not. Runs as the
-    first exit handler: the instances are freed, logs and streams flushed first."""
-    import sys
+    at every exit ("free(): corrupted unsorted chunks", SIGABRT), freed instances or not.
+    Runs as the first exit handler: the instances are freed first."""
+    from flexdrive_common.pythonfmu_workarounds import exit_skipping_finalisation
 
     close_worker_cosimulations()
-    logging.shutdown()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
-    os._exit(0)
+    exit_skipping_finalisation(0)
 
 
 def close_worker_cosimulations() -> int:
