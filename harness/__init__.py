@@ -11,7 +11,10 @@ Where things are (read in this order):
   and marked); :mod:`harness.comparison` tolerance tubes;
 - :mod:`harness.scenarios` the scenario files (:mod:`harness.scenario_fields` their
   fields, tolerance profiles), :mod:`harness.scenario_check` checked against the FMUs,
-  :mod:`harness.runner` one run, :mod:`harness.sweep` a sweep on Dask;
+  :mod:`harness.runner` one run, :mod:`harness.sweep` a scenario's sweep points and the
+  robustness maps on Dask (:mod:`harness.sweep_space` the points,
+  :mod:`harness.sweep_table` the results file, :mod:`harness.sweep_report` summary and
+  map);
 - :mod:`harness.kinds` one module per kind of experiment (metrics, report rows, figure),
   :mod:`harness.report`, :mod:`harness.plots`, :mod:`harness.metrics`;
 - :mod:`harness.workflows` what the commands do, :mod:`harness.cli` and
