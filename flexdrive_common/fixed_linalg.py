@@ -101,10 +101,11 @@ def balance(A: np.ndarray) -> np.ndarray:
     return d
 
 
-def expm(A: np.ndarray) -> np.ndarray:
+def expm(A: np.ndarray, degree: int = _TAYLOR, theta: float = 0.5) -> np.ndarray:
     """Matrix exponential: balanced (:func:`balance`), scaled by ``2^-s`` to a 1-norm of
-    at most 1/2, a degree-16 Taylor polynomial by Horner's rule, squared ``s`` times;
-    every product :func:`matmul`, no solve."""
+    at most ``theta``, a Taylor polynomial of ``degree`` by Horner's rule, squared ``s``
+    times; every product :func:`matmul`, no solve.  (The controller uses degree 16 at
+    1/2, the plant degree 18 at 1: each its own accuracy checks.)"""
     A = np.asarray(A, dtype=float)
     n = A.shape[0]
     if n == 0:
@@ -112,11 +113,11 @@ def expm(A: np.ndarray) -> np.ndarray:
     d = balance(A)
     X = A * d[None, :] / d[:, None]
     nrm = norm1(X)
-    s = max(0, math.frexp(nrm)[1] + 1) if nrm > 0.5 else 0  # nrm 2^-s <= 1/2
+    s = math.frexp(nrm / theta)[1] if nrm > theta else 0  # nrm 2^-s <= theta
     X = X * math.ldexp(1.0, -s)
     eye = np.eye(n)
-    E = eye + X / float(_TAYLOR)
-    for j in range(_TAYLOR - 1, 0, -1):
+    E = eye + X / float(degree)
+    for j in range(degree - 1, 0, -1):
         E = eye + matmul(X, E) / float(j)
     for _ in range(s):
         E = matmul(E, E)

@@ -15,76 +15,23 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+# The fixed-order products, norms and balancing are the project's one implementation
+# (shared with the controller); the names are this module's since the plant's code and
+# tests use them.
+from flexdrive_common.fixed_linalg import balance, expm, matmul as matmul_fixed, norm1
+
 #: Taylor degree and scaled norm bound of :func:`expm_fixed`: the series' tail beyond
 #: degree 18 at norm 1 is below 1/19! ~ 8e-18, under a tenth of the unit round-off.
 _TAYLOR_DEGREE = 18
 _THETA = 1.0
 
 
-def matmul_fixed(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """``A @ B`` as a sum of outer products, added in the order k = 0, 1, ... ."""
-    C = A[:, :1] * B[:1, :]
-    for k in range(1, A.shape[1]):
-        C = C + A[:, k:k + 1] * B[k:k + 1, :]
-    return C
-
-
-def norm1(A: np.ndarray) -> float:
-    """Largest absolute column sum (correctly rounded sums, so order-free)."""
-    return max(math.fsum(abs(float(v)) for v in col) for col in A.T)
-
-
-def balance(A: np.ndarray) -> np.ndarray:
-    """Powers of two ``d`` such that ``A[i, j] d[j] / d[i]`` has comparable row and
-    column norms (the idea of LAPACK's ``gebal``, without permutations).  Scaling by
-    powers of two is exact; the choice uses exact operations only (``frexp``)."""
-    B = np.abs(np.asarray(A, dtype=float))
-    n = B.shape[0]
-    np.fill_diagonal(B, 0.0)
-    d = np.ones(n)
-    for _ in range(20):  # sweeps; converges in a few
-        changed = False
-        for i in range(n):
-            c = math.fsum(B[:, i].tolist())
-            r = math.fsum(B[i, :].tolist())
-            if c == 0.0 or r == 0.0:
-                continue
-            e = math.frexp(r / c)[1] // 2  # f = 2^e brings c f and r / f together
-            f = math.ldexp(1.0, e)
-            if e != 0 and c * f + r / f < 0.95 * (c + r):
-                B[:, i] *= f
-                B[i, :] /= f
-                d[i] *= f
-                changed = True
-        if not changed:
-            break
-    return d
-
-
 def expm_fixed(A: np.ndarray) -> np.ndarray:
-    """Matrix exponential by scaling and squaring of a degree-18 Taylor polynomial.
-
-    ``A`` is balanced (:func:`balance`) and scaled by ``2^-s`` (exact) so that its
-    1-norm is at most 1, the polynomial is evaluated by Horner's rule and squared ``s``
-    times, all with :func:`matmul_fixed`.  No LAPACK solve (a Padé approximant would
-    need one).  Rows of ``A`` that are exactly zero give rows of the identity exactly.
-    """
-    A = np.asarray(A, dtype=float)
-    n = A.shape[0]
-    d = balance(A)
-    A = A * d[None, :] / d[:, None]
-    nrm = norm1(A)
-    s = 0
-    if nrm > _THETA:
-        s = math.frexp(nrm / _THETA)[1]  # nrm / THETA < 2^s
-    X = A * math.ldexp(1.0, -s)
-    eye = np.eye(n)
-    E = eye + X / float(_TAYLOR_DEGREE)
-    for j in range(_TAYLOR_DEGREE - 1, 0, -1):
-        E = eye + matmul_fixed(X, E) / float(j)
-    for _ in range(s):
-        E = matmul_fixed(E, E)
-    return E * d[:, None] / d[None, :]
+    """Matrix exponential (:func:`flexdrive_common.fixed_linalg.expm`) by scaling and
+    squaring of a degree-18 Taylor polynomial at a 1-norm of at most 1: balanced, no
+    LAPACK solve (a Padé approximant would need one), every product in a fixed order.
+    Rows of ``A`` that are exactly zero give rows of the identity exactly."""
+    return expm(A, _TAYLOR_DEGREE, _THETA)
 
 
 def _expm_top(X: np.ndarray, r: int) -> np.ndarray:
