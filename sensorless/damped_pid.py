@@ -323,6 +323,11 @@ class DampedPid:
         self.u_last = u_sat
         return u_sat
 
+    @property
+    def t_rest(self) -> float:
+        """When the reference comes to rest (s)."""
+        return self.traj.t_end
+
     def known_torque(self) -> float:
         """Motor-side torque the observer should model over the coming step (N m): the
         plant's friction as identified, opposing the fed-forward compensation."""

@@ -42,6 +42,11 @@ class ControlLaw(Protocol):
 
     def step(self, t: float, est: ChainEstimates, s: Sample) -> float: ...
 
+    @property
+    def t_rest(self) -> float:
+        """When the reference comes to rest (s); ``inf`` for one that does not."""
+        ...
+
     def known_torque(self) -> float: ...
 
     def get_state(self) -> dict[str, Any]: ...
@@ -177,6 +182,11 @@ class PaperPid:
             self.xi = xi_new
         return u_sat
 
+    @property
+    def t_rest(self) -> float:
+        """When the reference comes to rest (s)."""
+        return self.traj.t_end
+
     def known_torque(self) -> float:
         """Eq. 22 models no friction: the observer is told of none."""
         return 0.0
@@ -203,6 +213,7 @@ class ForcingTest:
     loop (rigid-body bandwidth 2 rad/s) that keeps the drive near where it started."""
 
     gains = (0.0, 0.0, 0.0)
+    t_rest = math.inf  # the forcing never rests
 
     def __init__(self, cfg: ControllerConfig, model: IdentifiedModel, start: ControlStart) -> None:
         self.amp, self.i_max = cfg.test.forcing_amplitude, cfg.drive.i_max

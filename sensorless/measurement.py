@@ -24,6 +24,13 @@ from flexdrive_common import fixed_math
 from flexdrive_common.errors import InputError, require_positive
 
 
+def coulomb_viscous(tau_coulomb: float, b_visc: float, omega: float) -> float:
+    """Friction torque (N m) ``tau_coulomb sign(omega) + b_visc omega`` at ``omega``
+    (rad/s); 0 at rest (the one friction model the observer and the controller use)."""
+    s = 1.0 if omega > 0.0 else (-1.0 if omega < 0.0 else 0.0)
+    return tau_coulomb * s + b_visc * omega
+
+
 class FirstOrderLag:
     """``g/(s+g)`` discretised exactly with the input held over each step."""
 
@@ -164,8 +171,7 @@ class Measurement:
         if self.actuator is None:
             return 0.0
         _, _, tau_c, b = self.actuator
-        s = 1.0 if omega > 0.0 else (-1.0 if omega < 0.0 else 0.0)
-        return tau_c * s + b * omega
+        return coulomb_viscous(tau_c, b, omega)
 
     def step(self, i_a: float, omega_m: float) -> Sample:
         """The sample at ``t = k h`` from the step's inputs; refuses non-finite ones."""

@@ -16,6 +16,7 @@ import numpy as np
 
 from flexdrive_common.chain import chain_state_space, zoh
 from flexdrive_common.errors import require_non_negative, require_positive
+from sensorless.measurement import coulomb_viscous
 
 
 @dataclass(frozen=True)
@@ -68,8 +69,7 @@ class IdentifiedModel:
 
     def friction(self, omega: float) -> float:
         """Identified motor friction torque at ``omega`` (rad/s), N m; 0 at rest."""
-        s = 1.0 if omega > 0.0 else (-1.0 if omega < 0.0 else 0.0)
-        return self.tau_coulomb * s + self.b_visc * omega
+        return coulomb_viscous(self.tau_coulomb, self.b_visc, omega)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form (for the FMU state)."""

@@ -278,8 +278,7 @@ class SensorlessController:
         self.tau_known = self.law.known_torque()
         out.theta_ref_traj = self.law.theta_ref_now
         if self.monitor is not None:
-            t_rest = getattr(getattr(self.law, "traj", None), "t_end", math.inf)
-            self.monitor.step(s.t, u, s.theta_m, self.law.theta_ref_now, t_rest,
+            self.monitor.step(s.t, u, s.theta_m, self.law.theta_ref_now, self.law.t_rest,
                               obs.kalman.innovation)
         return u
 
