@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from harness.cli import say, subcommand
+from harness.naming import sweep_dir
 
 
 def _sweep_args(p: argparse.ArgumentParser) -> None:
@@ -67,8 +68,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     spec = SweepSpec(tuple(args.vary), tuple(args.sets), args.samples, args.seed, args.sampler,
                      args.metric, tuple(a.strip() for a in args.axes.split(",")) if args.axes
                      else None, args.limit, not args.no_plots)
-    stem = Path(args.scenario).stem
-    out = Path(args.out) if args.out else Path("runs") / f"{stem}_sweep"
+    out = Path(args.out) if args.out else sweep_dir(args.scenario)
     res = sweep(args.scenario, spec, out, args.workers, args.scheduler)
     for line in res.summary.lines():
         say(line)

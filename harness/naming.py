@@ -53,6 +53,16 @@ def figure_path(out_dir: str | Path, name: str) -> Path:
     return Path(out_dir) / f"{name}.png"
 
 
+#: The files of a sweep in its --out folder.
+SWEEP_TABLE, SWEEP_SUMMARY, SWEEP_FIGURE, SWEEP_MANIFEST, SWEEP_LOCK = (
+    "results.csv", "summary.txt", "sweep.png", "sweep.json", ".sweep.lock")
+
+
+def sweep_dir(scenario: str | Path) -> Path:
+    """A sweep's default --out folder: ``runs/<scenario's stem>_sweep``."""
+    return Path("runs") / f"{Path(scenario).stem}_sweep"
+
+
 def report_path(out_dir: str | Path) -> Path:
     """The Markdown report."""
     return Path(out_dir) / "report.md"

@@ -25,10 +25,11 @@ from pathlib import Path
 from typing import IO, Any, Iterator, Mapping, Sequence
 
 from harness.errors import HarnessError, RecordingError
+from harness.naming import SWEEP_FIGURE, SWEEP_LOCK, SWEEP_MANIFEST, SWEEP_SUMMARY, SWEEP_TABLE
 
-#: The files of a sweep in its --out folder.
+# The files of a sweep in its --out folder (names built in harness.naming).
 TABLE_NAME, SUMMARY_NAME, FIGURE_NAME, MANIFEST_NAME, LOCK_NAME = (
-    "results.csv", "summary.txt", "sweep.png", "sweep.json", ".sweep.lock")
+    SWEEP_TABLE, SWEEP_SUMMARY, SWEEP_FIGURE, SWEEP_MANIFEST, SWEEP_LOCK)
 _TAIL = ("worker", "wall_s", "peak_rss_mb", "error")
 
 
