@@ -9,9 +9,10 @@ from elementwise IEEE operations (correctly rounded on every CPU) and sums in an
 fixed by the code, never by a kernel: same inputs, same bits.  Sizes are the controller's
 (up to ~25 states), where these are fast enough for one-off computations (milliseconds).
 
-The per-step products are :func:`compile_matvec`: plain Python float expressions, summed
-left to right (CPython neither reorders nor fuses float operations), faster than numpy
-for 10-20 states.
+The per-step products are :func:`matvec`: each row summed left to right over its
+nonzeros, in C (:mod:`flexdrive_common.native`) or, where that cannot be compiled, in
+generated Python with the same operations (CPython neither reorders nor fuses float
+operations): the same bits either way.
 """
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ import math
 from typing import Callable, Sequence
 
 import numpy as np
+
+from flexdrive_common import native
 
 #: Taylor degree of :func:`expm` at scaled 1-norm <= 1/2: tail < 2^-19/19! ~ 2e-23.
 _TAYLOR = 16
@@ -265,7 +268,7 @@ def polymul(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
     return out
 
 
-MatVec = Callable[[Sequence[float]], list]
+MatVec = Callable[..., list]
 
 
 def _compile(src: str, name: str) -> Callable:
@@ -284,43 +287,53 @@ def _unpack(var: str, n: int) -> str:
     return f"    {', '.join(f'{var}_{c}' for c in range(n))}, = {var}\n" if n else ""
 
 
-def compile_add_matvec(G: np.ndarray, name: str = "add_matvec") -> Callable[[Sequence[float], Sequence[float]], list]:
-    """``f(p, u) -> p + G u``, each row ``p[r]`` followed by G's terms left to right (a
-    fixed order): ``p = M x`` computed once can serve two inputs ``u``."""
-    G = np.atleast_2d(np.asarray(G, dtype=float))
-    rows = [" + ".join([f"p_{r}", *_terms(row, "u")]) for r, row in enumerate(G.tolist())]
-    return _compile(f"def {name}(p, u):\n" + _unpack("p", G.shape[0]) + _unpack("u", G.shape[1])
-                    + "    return [" + ",\n            ".join(rows) + "]\n", name)
-
-
-#: nonzero coefficients above which :func:`matvec` multiplies with numpy instead of
-#: generated Python (measured: Python ~50 ns a term, numpy ~2 us a call at 10 states,
-#: ~4 us at 30)
-COMPILE_MAX_TERMS = 40
-
-
-def matvec(M: np.ndarray, name: str = "matvec") -> MatVec:
-    """``f(x) -> M x`` (a list of floats), fixed order either way: small or sparse ``M``
-    as :func:`compile_matvec`, large ones as numpy's elementwise product summed along
-    each row (numpy's fixed pairwise order; no BLAS), whichever is faster."""
-    M = np.atleast_2d(np.asarray(M, dtype=float))
-    if np.count_nonzero(M) <= COMPILE_MAX_TERMS:
-        return compile_matvec(M, name)
-    Mc = np.ascontiguousarray(M)
-    asarray, multiply = np.asarray, np.multiply
-
-    def dense(x: Sequence[float]) -> list:
-        return multiply(Mc, asarray(x, dtype=float)).sum(axis=1).tolist()
-
-    return dense
-
-
-def compile_matvec(M: np.ndarray, name: str = "matvec") -> MatVec:
+def compile_matvec(M: np.ndarray, name: str = "matvec") -> Callable[[Sequence[float]], list]:
     """``f(x) -> M x`` (a list of floats) as one generated Python function: each row
     the sum of its nonzero terms, left to right, with the coefficients as exact float
     literals (``repr`` round-trips).  Exact zeros are left out and 1.0 not multiplied
-    (both exact), so the result is the fixed-order sum on every CPU."""
+    (both exact), so the result is the fixed-order sum on every CPU.  The fallback of
+    :func:`matvec` (about 50 ns a term)."""
     M = np.atleast_2d(np.asarray(M, dtype=float))
     rows = [" + ".join(_terms(r, "x")) or "0.0" for r in M.tolist()]
     return _compile(f"def {name}(x):\n" + _unpack("x", M.shape[1])
                     + "    return [" + ",\n            ".join(rows) + "]\n", name)
+
+
+def matvec(M: np.ndarray, name: str = "matvec") -> MatVec:
+    """``f(*parts) -> M x`` (a list of floats) for ``x`` the concatenation of the parts
+    (floats, or lists or tuples of floats): so ``[x; u]`` needs no list built.
+
+    Each row is its first nonzero term plus the others left to right, exact zeros left
+    out: the C :class:`~flexdrive_common.native` ``Affine`` when it is available (about
+    0.1 us a call plus 1 ns a term), else :func:`compile_matvec` on the joined parts.
+    Both do exactly these operations in this order, so the bits are the same whichever
+    runs, on every CPU (a 1.0 coefficient multiplies in C and not in Python: exact)."""
+    M = np.atleast_2d(np.asarray(M, dtype=float))
+    if native.fastpath is not None:
+        rowptr, col, val = [0], [], []
+        for row in M.tolist():
+            for c, v in enumerate(row):
+                if v != 0.0:
+                    col.append(c)
+                    val.append(v)
+            rowptr.append(len(val))
+        return native.fastpath.Affine(M.shape[1], rowptr, col, val)
+    f = compile_matvec(M, name)
+
+    def joined(*parts: float | Sequence[float]) -> list:
+        x: list[float] = []
+        for p in parts:
+            if isinstance(p, (list, tuple)):
+                x.extend(p)
+            else:
+                x.append(p)
+        return f(x)
+    return joined
+
+
+def add_matvec(G: np.ndarray, name: str = "add_matvec") -> MatVec:
+    """``f(p, u) -> p + G u`` (``p`` a list, ``u`` parts as :func:`matvec`), each row
+    ``p[r]`` followed by G's terms left to right (a fixed order): ``p = M x`` computed
+    once can serve two inputs ``u``.  It is :func:`matvec` of ``[I, G]``."""
+    G = np.atleast_2d(np.asarray(G, dtype=float))
+    return matvec(np.hstack([np.eye(G.shape[0]), G]), name)

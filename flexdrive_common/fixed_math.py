@@ -15,6 +15,8 @@ import math
 
 import numpy as np
 
+from flexdrive_common import native
+
 # pi/2 in three pieces, the first two with 33 significant bits (n * piece exact for |n| < 2^20)
 _INVPIO2 = 6.36619772367581382433e-01
 _PIO2_1 = 1.57079632673412561417e+00
@@ -130,3 +132,9 @@ def tanh(x: float) -> float:
         return x
     e = exp(2.0 * a)
     return math.copysign((e - 1.0) / (e + 1.0), x)
+
+
+_exp_python, _tanh_python = exp, tanh
+if native.fastpath is not None:
+    # the same operations in C (flexdrive_common/fastpath.c): the same bits, 20x faster
+    exp, tanh = native.fastpath.exp, native.fastpath.tanh  # noqa: F811

@@ -49,6 +49,7 @@ import fmpy
 import pythonfmu
 from pythonfmu.builder import FmuBuilder
 
+from flexdrive_common import native
 from flexdrive_common.errors import FlexDriveError
 from flexdrive_common.fmu_facade import UNIT_DEFINITIONS
 from harness import fmu_docs
@@ -131,7 +132,8 @@ def default_specs() -> list[FmuSpec]:
 
 
 def _stage(spec: FmuSpec, stage: Path) -> Path:
-    """Copy the facade and its packages' sources (nothing else) into ``stage``.
+    """Copy the facade and its packages' sources (nothing else) into ``stage``, and
+    compile the C per-step path (:mod:`flexdrive_common.native`) beside its source.
 
     The facade is staged as ``<file stem>.py`` (``FlexibleDrive_n_loads5.py`` for a
     build option): FMUs share the host's ``sys.modules``, and PythonFMU imports the
@@ -145,8 +147,16 @@ def _stage(spec: FmuSpec, stage: Path) -> Path:
         dst = stage / pkg
         dst.mkdir()
         for src in sorted((ROOT / pkg).iterdir()):
-            if src.suffix == ".py" and src.name != Path(spec.script).name or src.name == "README.md":
+            if (src.suffix == ".py" and src.name != Path(spec.script).name
+                    or src.name in ("README.md", native.SOURCE.name)):
                 shutil.copy2(src, dst / src.name)
+        if (dst / native.SOURCE.name).exists():
+            # the C per-step path, compiled for the building Python: hosts without gcc
+            # get it ready-made (others compile it or fall back to Python, same bits)
+            try:
+                native.compile_module(dst / native.built_name(), dst / native.SOURCE.name)
+            except OSError as err:
+                raise BuildError(f"{native.SOURCE.name}: {err}") from err
     return script
 
 

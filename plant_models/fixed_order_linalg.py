@@ -6,7 +6,7 @@ multiply-adds: their last bits differ from one CPU to the next, and a closed loo
 an encoder or Coulomb friction amplifies them (``../shared/NOTES.md``, "Determinism").
 Here every product is an elementwise multiply followed by additions in a fixed order
 (elementwise IEEE operations are correctly rounded on every CPU), and the per-step
-affine map is compiled to plain Python float arithmetic.  Same inputs, same bits.
+affine map is a fixed-order sum (:func:`flexdrive_common.fixed_linalg.matvec`).  Same inputs, same bits.
 """
 from __future__ import annotations
 
@@ -18,7 +18,8 @@ import numpy as np
 # The fixed-order products, norms and balancing are the project's one implementation
 # (shared with the controller); the names are this module's since the plant's code and
 # tests use them.
-from flexdrive_common.fixed_linalg import balance, expm, matmul as matmul_fixed, norm1
+from flexdrive_common import native
+from flexdrive_common.fixed_linalg import balance, expm, matmul as matmul_fixed, matvec, norm1
 
 #: Taylor degree and scaled norm bound of :func:`expm_fixed`: the series' tail beyond
 #: degree 18 at norm 1 is below 1/19! ~ 8e-18, under a tenth of the unit round-off.
@@ -107,41 +108,23 @@ def affine_terms(Phi: np.ndarray, Gamma: np.ndarray) -> Terms:
 
 
 def compile_affine(Phi: np.ndarray, Gamma: np.ndarray) -> AffineMap:
-    """``f(x, u) -> Phi x + Gamma u`` as one generated Python function.
-
-    Each output is a single expression over :func:`affine_terms`, summed left to right
-    with the coefficients as exact float literals (``repr`` round-trips).  For the
-    plant's 8-9 states this is faster than building arrays and calling ``@`` (1.3 us
-    a call), and its bits are the same on every CPU (CPython neither reorders nor
-    fuses float operations).  Compiling costs about 0.5 ms.
-    """
-    return _compile(affine_terms(Phi, Gamma), Phi.shape[1], Gamma.shape[1])
-
-
-def _compile(terms: Terms, nx: int, nu: int) -> AffineMap:
-    names = [f"x{c}" for c in range(nx)] + [f"u{c}" for c in range(nu)]
-    rows = [" + ".join(names[c] if coef is None else f"{coef!r} * {names[c]}"
-                       for c, coef in row) or "0.0" for row in terms]
-    src = ["def affine(x, u):"]
-    if nx:
-        src.append(f"    {', '.join(names[:nx])}, = x")
-    if nu:
-        src.append(f"    {', '.join(names[nx:])}, = u")
-    src.append("    return [" + ",\n            ".join(rows) + "]")
-    namespace: dict = {}
-    exec(compile("\n".join(src), "<compile_affine>", "exec"), namespace)  # noqa: S102
-    return namespace["affine"]
+    """``f(x, u) -> Phi x + Gamma u``: :func:`flexdrive_common.fixed_linalg.matvec` of
+    ``[Phi, Gamma]``, each output summed left to right over :func:`affine_terms` (in C,
+    or in generated Python where C cannot be compiled: the same bits, on every CPU)."""
+    return matvec(np.hstack([Phi, Gamma]), "plant_affine")
 
 
 def lazy_affine(Phi: np.ndarray, Gamma: np.ndarray, install: Callable[[AffineMap], None],
                 compile_after: int = 16) -> AffineMap:
-    """``Phi x + Gamma u`` evaluated term by term (about 8 us a call, no compilation)
-    for its first ``compile_after`` calls, then compiled and handed to ``install``
-    (which puts it where the caller looks it up).  Same terms in the same order as
-    :func:`compile_affine`, so the same bits: for maps that are rarely used (the
-    plant's sub-step maps of rare friction regimes) compiling would cost more."""
+    """:func:`compile_affine` at once where the C path runs (building it is cheap);
+    otherwise ``Phi x + Gamma u`` evaluated term by term (about 8 us a call) for its
+    first ``compile_after`` calls, then compiled and handed to ``install`` (which puts
+    it where the caller looks it up).  Same terms in the same order either way, so
+    the same bits: for maps that are rarely used (the plant's sub-step maps of rare
+    friction regimes) generating Python would cost more than it saves."""
+    if native.fastpath is not None:
+        return compile_affine(Phi, Gamma)
     terms = affine_terms(Phi, Gamma)
-    nx, nu = Phi.shape[1], Gamma.shape[1]
     uses = 0
     compiled: AffineMap | None = None
 
@@ -151,7 +134,7 @@ def lazy_affine(Phi: np.ndarray, Gamma: np.ndarray, install: Callable[[AffineMap
             return compiled(x, u)
         uses += 1
         if uses > compile_after:
-            compiled = _compile(terms, nx, nu)
+            compiled = compile_affine(Phi, Gamma)
             install(compiled)
             return compiled(x, u)
         v = (*x, *u)

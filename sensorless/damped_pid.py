@@ -196,12 +196,16 @@ class DampedPid:
         # per step, as Python floats (no BLAS, no small arrays): the gains, and the
         # deflection at rest under the identified load torque relative to the
         # controlled load's (see step)
-        self._K = self.K.tolist()
-        self._K_pid = self.K_pid[:nc].tolist()
         self._Ki_pid = float(self.K_pid[nc])
         defl = mod.deflection(mod.tau_load)
         self._defl = (defl - defl[self.j]).tolist()
-        self._ref_cache: list[tuple[float, list[float], float]] = []
+        # [K dx, K_pid dx] with dx = x_next - (x_ref + defl) (module docstring), one
+        # fixed-order sum per row over (x_next, x_ref, defl)
+        rows = [self.K] + ([self.K_pid[:nc]] if c.gains_given else [])
+        self._gain_rows = fixed_linalg.matvec(
+            np.array([np.concatenate([g, -g, -g[:self.m]]) for g in rows]), "damped_pid_gains")
+        self._ref_cache: dict[float, tuple[list[float], float]] = {}
+        self._ref_rest: tuple[list[float], float] | None = None
 
     def _design(self, dm: DiscreteModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(K_pid, K, closed-loop eigenvalues)`` (module docstring); refuses gains whose
@@ -245,19 +249,26 @@ class DampedPid:
 
     def _reference(self, t: float) -> tuple[list[float], float]:
         """:meth:`reference` as a list.  The last three evaluations are kept (the next
-        step asks for this step's ``t_{k+1}`` again) and, once the move has ended, one
-        stands for every later time (the reference is then constant)."""
-        t_end = self.traj.t_end
-        for c in self._ref_cache:
-            if c[0] == t or (t >= t_end and c[0] >= t_end):
-                return c[1], c[2]
-        x, tau = self.ff.evaluate(self.traj.derivatives_list(t, self.ff.n_derivs - 1))
-        self._ref_cache = [(t, x, tau), *self._ref_cache[:2]]
-        return x, tau
+        step asks for this step's ``t_{k+1}`` again) and, once the move has ended, the
+        first evaluation at or after its end stands for every later time (the reference
+        is then constant)."""
+        if t >= self.traj.t_end:
+            if self._ref_rest is None:
+                self._ref_rest = self.ff.evaluate(self.traj.derivatives_list(t, self.ff.n_derivs - 1))
+            return self._ref_rest
+        hit = self._ref_cache.get(t)
+        if hit is None:
+            hit = self._ref_cache[t] = self.ff.evaluate(
+                self.traj.derivatives_list(t, self.ff.n_derivs - 1))
+            if len(self._ref_cache) > 3:
+                del self._ref_cache[next(iter(self._ref_cache))]  # the oldest
+        return hit
 
     def friction_torque(self, omega_ref_m: float) -> float:
         """Identified motor friction at the reference velocity (N m), smoothed sign."""
         mod = self.model
+        if mod.tau_coulomb == 0.0:
+            return mod.b_visc * omega_ref_m
         return (mod.tau_coulomb * fixed_math.tanh(omega_ref_m / self.opt.friction_eps)
                 + mod.b_visc * omega_ref_m)
 
@@ -268,37 +279,28 @@ class DampedPid:
         # over that step), evaluated once each; the one at t_k is the last step's t_{k+1}
         # (times from the sample index, so they are the same floats)
         k = s.k
-        t1 = (k + 1) * h
-        x_ref0, _ = self._reference(t)
-        x_ref0 = x_ref0[:]
-        x_ref1, _ = self._reference(t1)
-        x_ref1 = x_ref1[:]
+        j = self.j
+        # the controlled load's reference now (the deflection below is 0 for it)
+        self.theta_ref_now = theta_ref = self._reference(t)[0][j]
+        x_ref1 = self._reference((k + 1) * h)[0]
         x_mid, tau_ff = self._reference((k + 1.5) * h)
+        if not self.opt.feedforward:
+            tau_ff = 0.0
+        x_next = est.x_next_list
         # under a load torque the chain is deflected at rest: the reference state is the
         # controlled load on its reference with every other body where the identified
         # static torque on the last load puts it (the law cancels the torque at the
         # motor).  The identified value, not the observer's live estimate: that one is
         # noisy and its noise, through the energy weights, shook the loads (0.11 deg p-p
         # against 0.034 on the nominal rig).
-        for i, d in enumerate(self._defl):
-            x_ref0[i] += d
-            x_ref1[i] += d
-        j = self.j
-        self.theta_ref_now = x_ref0[j]
-        if not self.opt.feedforward:
-            tau_ff = 0.0
-        x_next = est.x_next_list
-        moving = t < self.traj.t_end
-        omega_ref_m = x_mid[m] if moving else x_next[m]
-        self.tau_fric = self.friction_torque(omega_ref_m)
-        e = est.theta_list[j] - x_ref0[j]
-        dx = [a - b for a, b in zip(x_next, x_ref1)]
+        Kdx = self._gain_rows(x_next, x_ref1, self._defl)
+        e = est.theta_list[j] - theta_ref
         xi_new = self.xi + h * e
-        Kdx = 0.0
-        for g, v in zip(self._K, dx):  # fixed order, Python floats
-            Kdx += g * v
-        u_fb = -Kdx - self.Ki * xi_new - self.Ku * self.v_last
-        if not moving and self.opt.demand_eps > 0.0 and mod.tau_coulomb > 0.0:
+        u_fb = -Kdx[0] - self.Ki * xi_new - self.Ku * self.v_last
+        moving = t < self.traj.t_end
+        if moving or not (self.opt.demand_eps > 0.0 and mod.tau_coulomb > 0.0):
+            self.tau_fric = self.friction_torque(x_mid[m] if moving else x_next[m])
+        else:
             # A stuck motor has no velocity to take friction's sign from, and a quantised
             # observer's velocity flips at random: compensating by it made the loop hunt
             # (the motor 0.25 deg p-p, the loads 0.05-0.08 deg).  The sign of what the
@@ -313,12 +315,7 @@ class DampedPid:
         if u == u_sat or (u > i_max and e < 0) or (u < -i_max and e > 0):
             self.xi = xi_new
         # the LQR's part v (without the fixed PID) as the command's limit left it
-        pid = 0.0
-        if self.pid_given:
-            Kpdx = 0.0
-            for g, v in zip(self._K_pid, dx):
-                Kpdx += g * v
-            pid = -Kpdx - self._Ki_pid * xi_new
+        pid = -Kdx[1] - self._Ki_pid * xi_new if self.pid_given else 0.0
         self.v_last = u_fb - pid + (u_sat - u)
         self.u_last = u_sat
         return u_sat
@@ -341,6 +338,6 @@ class DampedPid:
 
     def set_state(self, st: dict[str, Any]) -> None:
         self.traj = trajectory_from_dict(st["traj"])
-        self._ref_cache = []
+        self._ref_cache, self._ref_rest = {}, None
         for name in ("xi", "u_last", "v_last", "tau_fric", "theta_ref_now"):
             setattr(self, name, float(st[name]))

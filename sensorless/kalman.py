@@ -11,7 +11,7 @@ times ``k_t``, plus a known motor-side torque (the modelled friction).  Measurem
 count angle, ``floor(theta_m / q) q``: the observer adds ``q/2`` and models the rest as
 white noise of variance ``q^2/12`` (uniform quantisation).  Gains from the filter
 Riccati equation solved by :func:`flexdrive_common.fixed_linalg.dare`, and every
-product per step a fixed-order sum (:func:`~flexdrive_common.fixed_linalg.compile_matvec`):
+product per step a fixed-order sum (:func:`~flexdrive_common.fixed_linalg.matvec`):
 the same bits on every CPU.
 """
 from __future__ import annotations
@@ -97,6 +97,15 @@ class ChainEstimates:
         self.x_next_list = x_next if isinstance(x_next, list) else [float(v) for v in x_next]
         self.tau_ext, self.d_motor, self.theta_count = tau_ext, d_motor, theta_count
 
+    @classmethod
+    def of_lists(cls, theta: list[float], omega: list[float], tau_ext: float, d_motor: float,
+                 x_next: list[float], theta_count: float) -> "ChainEstimates":
+        """The per-step constructor: the lists are taken as they are (no checks, no copies)."""
+        est = cls.__new__(cls)
+        est.theta_list, est.omega_list, est.x_next_list = theta, omega, x_next
+        est.tau_ext, est.d_motor, est.theta_count = tau_ext, d_motor, theta_count
+        return est
+
     @property
     def theta(self) -> np.ndarray:
         return np.array(self.theta_list)
@@ -169,9 +178,10 @@ class KalmanChainObserver:
         # is computed once per step: with the command for the prediction handed to the
         # law, and (measured-current mode) with the measured current at the next step.
         self._phi = fixed_linalg.matvec(self.Phi, "kalman_phi")
-        self._add_u = fixed_linalg.compile_add_matvec(self.Gam_u, "kalman_add_u")
+        self._add_u = fixed_linalg.add_matvec(self.Gam_u, "kalman_add_u")
         self._phi_x_post: list[float] | None = None  # Phi x_post, cached
-        self._L = self.L.tolist()
+        # x = x_pred + L nu, row by row xp_r + L_r nu (the same two operations)
+        self._update = fixed_linalg.add_matvec(self.L[:, None], "kalman_update")
         # a priori estimate at the current sample: at rest, the chain deflected by the
         # identified load torque, which is the external torque's start value
         x0 = np.zeros(nx)
@@ -200,21 +210,20 @@ class KalmanChainObserver:
         of the coming step)."""
         if self.use_measured_current and self.x_post is not None:
             px = self._phi_x_post if self._phi_x_post is not None else self._phi(self.x_post)
-            self.x_pred = self._add_u(px, (s.i_a, self.tau_known_prev))
+            self.x_pred = self._add_u(px, s.i_a, self.tau_known_prev)
         y = s.theta_m + 0.5 * self.q  # count angle is floor(theta/q) q: centre it
         nu = y - self.x_pred[0]
         self.innovation = nu
-        x = [xp + l * nu for xp, l in zip(self.x_pred, self._L)]
+        x = self._update(self.x_pred, nu)
         px = self._phi(x)
-        x_next = self._add_u(px, (float(i_applied), float(tau_known)))
+        x_next = self._add_u(px, i_applied, tau_known)
         if self.use_measured_current:
             self.x_post, self.tau_known_prev = x, float(tau_known)
             self._phi_x_post = px
         else:
             self.x_pred = x_next
         m, nc = self.m, self.nc
-        return ChainEstimates(theta=x[:m], omega=x[m:nc], tau_ext=x[nc + 1], d_motor=x[nc],
-                              x_next=x_next[:nc], theta_count=s.theta_m)
+        return ChainEstimates.of_lists(x[:m], x[m:nc], x[nc + 1], x[nc], x_next[:nc], s.theta_m)
 
     def get_state(self) -> dict[str, Any]:
         """JSON-able state (floats round-trip exactly)."""

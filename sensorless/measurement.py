@@ -17,8 +17,7 @@ compared with it (NOTES.md).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from flexdrive_common import fixed_math
 from flexdrive_common.errors import InputError, require_positive
@@ -119,9 +118,9 @@ class CountAngle:
         self.theta, self._c = float(state["theta"]), float(state["c"])
 
 
-@dataclass(frozen=True)
-class Sample:
-    """One step's measurements as every block reads them (SI units).
+class Sample(NamedTuple):
+    """One step's measurements as every block reads them (SI units); a named tuple,
+    immutable and cheap to make once per step.
 
     Attributes:
         k: step counter; the sample is taken at ``t = k h``.
@@ -175,12 +174,16 @@ class Measurement:
 
     def step(self, i_a: float, omega_m: float) -> Sample:
         """The sample at ``t = k h`` from the step's inputs; refuses non-finite ones."""
-        for name, value in (("i_a", i_a), ("omega_m", omega_m)):
-            if not math.isfinite(value):
-                raise InputError(name, value)
+        if not (math.isfinite(i_a) and math.isfinite(omega_m)):
+            raise InputError(*(("i_a", i_a) if not math.isfinite(i_a) else ("omega_m", omega_m)))
+        i_a, omega_m = float(i_a), float(omega_m)
         theta = self.angle.step(omega_m, self.h)
-        tau = self.dob.step(i_a, omega_m, self.friction(omega_m)) if self.dob else 0.0
-        s = Sample(self.k, self.k * self.h, float(i_a), float(omega_m), theta, tau)
+        if self.dob is not None:
+            _, _, tau_c, b = self.actuator
+            tau = self.dob.step(i_a, omega_m, coulomb_viscous(tau_c, b, omega_m))
+        else:
+            tau = 0.0
+        s = Sample(self.k, self.k * self.h, i_a, omega_m, theta, tau)
         self.k += 1
         return s
 

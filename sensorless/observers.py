@@ -14,7 +14,6 @@ from __future__ import annotations
 
 from typing import Any, Protocol
 
-import math
 
 import numpy as np
 
@@ -56,11 +55,13 @@ class RecursiveObserver:
         rec = self.chain.step_list(s.tau_ref_hat, s.theta_m, s.omega_m)
         theta = [base.theta_list[0], *rec]
         w_base = base.omega_list
-        omega = [w_base[0]] + [w if math.isfinite(w) else wb
-                               for w, wb in zip(self.chain.omega_list, w_base[1:])]
-        x_next = self._predict([*theta, *omega, float(i_applied)])
-        return ChainEstimates(theta=theta, omega=omega, tau_ext=base.tau_ext,
-                              d_motor=base.d_motor, x_next=x_next, theta_count=base.theta_count)
+        # the chain's velocities, or the filter's where the chain has none (a path
+        # that is not strictly proper: all NaN)
+        omega = [w_base[0], *(self.chain.omega_list if self.chain.velocities_available
+                              else w_base[1:])]
+        x_next = self._predict(theta, omega, i_applied)
+        return ChainEstimates.of_lists(theta, omega, base.tau_ext, base.d_motor, x_next,
+                                       base.theta_count)
 
     def get_state(self) -> dict[str, Any]:
         return self.chain.get_state()

@@ -228,9 +228,17 @@ class RecursiveChainObserver:
         Ad, Bd, Cd, Dd = fixed_linalg.foh(Ac, Bc, Cc, Dc, self.h)
         self._Ad, self._Bd, self._Cd, self._Dd = Ad, Bd, Cd, Dd
         self.n_states = ns
-        # per step: [y; x+] = [[Cd, Dd], [Ad, Bd]] [x; u], one fixed-order sum per row
+        # per step: [y; x+] = [[Cd, Dd], [Ad, Bd]] [x; u], one fixed-order sum per row,
+        # with two more inputs (theta_m, omega_m) added last, coefficient 1, to the
+        # angle and velocity rows in the deflection form (th_m passes unfiltered): the
+        # same operations as adding them to the outputs afterwards
+        pass_m = np.zeros((2 * n + ns, 2))
+        if not self.lag_motor_angle:
+            pass_m[:n, 0] = 1.0
+            pass_m[n:2 * n, 1] = 1.0
         self._advance = fixed_linalg.matvec(
-            np.vstack([np.hstack([Cd, Dd]), np.hstack([Ad, Bd])]), "recursive_advance")
+            np.hstack([np.vstack([np.hstack([Cd, Dd]), np.hstack([Ad, Bd])]), pass_m]),
+            "recursive_advance")
 
     def reset(self) -> None:
         """Everything at rest, all angles 0 (the start of the simulation).
@@ -265,16 +273,13 @@ class RecursiveChainObserver:
     def step_list(self, tau_ref_hat: float, theta_m: float, omega_m: float | None = None) -> list[float]:
         """:meth:`step` on Python floats (the per-step path); :attr:`omega_list` holds
         the velocities."""
-        require_finite_input("tau_ref_hat", tau_ref_hat)
-        require_finite_input("theta_m", theta_m)
+        if not math.isfinite(tau_ref_hat + theta_m):  # either NaN or infinite
+            require_finite_input("tau_ref_hat", tau_ref_hat)
+            require_finite_input("theta_m", theta_m)
         n = self.n
-        out = self._advance([*self.x, float(theta_m), float(tau_ref_hat)])
+        out = self._advance(self.x, theta_m, tau_ref_hat, theta_m, 0.0 if omega_m is None else omega_m)
         self.x = out[2 * n:]
         th, om = out[:n], out[n:2 * n]
-        if not self.lag_motor_angle:  # th_m passes unfiltered (deflection form)
-            w = 0.0 if omega_m is None else float(omega_m)
-            th = [v + theta_m for v in th]
-            om = [v + w for v in om]
         self.theta_list = th
         self.omega_list = om if self.velocities_available else [math.nan] * n
         return th

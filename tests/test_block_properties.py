@@ -216,7 +216,7 @@ def test_measurement_finite_and_restores(seq, model: IdentifiedModel, actuator: 
             m.set_actuator(model.J_m, model.k_t, model.tau_coulomb, model.b_visc)
         return m
 
-    outs = restore_check(make, lambda m, x: asdict(m.step(*x)), seq, k)
+    outs = restore_check(make, lambda m, x: m.step(*x)._asdict(), seq, k)
     assert_finite(outs)
     angle = CountAngle()
     for j, (o, (i, w)) in enumerate(zip(outs, seq)):

@@ -3,7 +3,8 @@
 Three things choose code by the CPU: OpenBLAS its kernels (``OPENBLAS_CORETYPE`` forces
 one), numpy its SIMD loops (``NPY_DISABLE_CPU_FEATURES`` turns them off) and glibc's libm
 its FMA variants (``GLIBC_TUNABLES=glibc.cpu.hwcaps=-FMA,...``).  Running the same thing
-under each in subprocesses is running it on several CPUs.  Each test first shows that
+under each in subprocesses is running it on several CPUs.  One more configuration is a
+host where the C per-step path is missing (``FLEXDRIVE_NATIVE=0``: the Python fallback).  Each test first shows that
 the configurations really compute differently (a probe's bits part), then that the
 controller's results do not:
 
@@ -63,6 +64,9 @@ def _configs() -> dict[str, dict[str, str]]:
     if simd:
         out["numpy-baseline"] = {"NPY_DISABLE_CPU_FEATURES": " ".join(simd)}
     out["libm-no-fma"] = {"GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA,-FMA4,-AVX512F"}
+    # not a CPU but a host where the C per-step path cannot be compiled: its Python
+    # fallback (flexdrive_common.native) must give the same bits
+    out["python-fallback"] = {"FLEXDRIVE_NATIVE": "0"}
     return out
 
 
@@ -85,7 +89,8 @@ print("PROBE", hashlib.sha256((_A @ _x).tobytes() + np.convolve(_x, _x[:9]).toby
 def _env(kernel: str) -> dict[str, str]:
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1",
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    for name in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "GLIBC_TUNABLES", "OPENBLAS_VERBOSE"):
+    for name in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES", "GLIBC_TUNABLES", "OPENBLAS_VERBOSE",
+                 "FLEXDRIVE_NATIVE"):
         env.pop(name, None)
     env.update(CONFIGS[kernel])
     return env

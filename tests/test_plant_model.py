@@ -13,6 +13,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import eigh
 
+from flexdrive_common import native
 from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
 
 H = 1e-3  # communication step (s)
@@ -756,10 +757,11 @@ def test_fixed_order_expm_matches_scipy() -> None:
     np.testing.assert_allclose(expm_fixed(Y), expm(Y), rtol=0, atol=1e-12 * np.abs(expm(Y)).max())
 
 
-def test_interpreted_and_compiled_maps_give_the_same_bits() -> None:
-    """A sub-step map is evaluated term by term for its first uses, then compiled: the
-    two must agree bit for bit (a trace must not depend on when compilation happens),
-    and both equal Phi x + Gamma u to rounding.  The doubled sub-step matrices agree
+def test_interpreted_and_compiled_maps_give_the_same_bits(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without the C path a sub-step map is evaluated term by term for its first uses,
+    then compiled to Python: the two must agree bit for bit with each other and with
+    the C map (a trace must not depend on when compilation happens, nor on whether C
+    runs), and all equal Phi x + Gamma u to rounding.  The doubled sub-step matrices agree
     with a direct exponential over 32 sub-steps."""
     from plant_models.fixed_order_linalg import compile_affine, lazy_affine, zoh_double
 
@@ -770,17 +772,20 @@ def test_interpreted_and_compiled_maps_give_the_same_bits() -> None:
     Gam[2, :] = 0.0
     Phi[5, 3] = Gam[7, 1] = 0.0
     installed = []
+    in_c = compile_affine(Phi, Gam)
+    assert isinstance(in_c, native.fastpath.Affine)
+    monkeypatch.setattr(native, "fastpath", None)  # the fallback from here on
     lazy = lazy_affine(Phi, Gam, installed.append, compile_after=3)
     fast = compile_affine(Phi, Gam)
     for k in range(5):
         x, u = rng.standard_normal(9).tolist(), rng.standard_normal(4).tolist()
         a, b = lazy(x, u), fast(x, u)
-        assert a == b and all(type(v) is float for v in a)
+        assert a == b == in_c(x, u) and all(type(v) is float for v in a)
         np.testing.assert_allclose(a, Phi @ x + Gam @ u, rtol=1e-14, atol=1e-14)
         assert a[2] == x[2]
     assert len(installed) == 1  # compiled once, at the 4th call; kept and used after
     x, u = rng.standard_normal(9).tolist(), rng.standard_normal(4).tolist()
-    assert lazy(x, u) == installed[0](x, u) == fast(x, u)
+    assert lazy(x, u) == installed[0](x, u) == fast(x, u) == in_c(x, u)
     model = FlexibleDriveModel(DriveParameters(tau_coulomb=TC, current_bandwidth=2000.0))
     P, G = model.discretisation(H / 50, 1)
     for _ in range(5):

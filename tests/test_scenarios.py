@@ -71,10 +71,8 @@ def test_scenario_matches_its_reference(name: str, scenario_runs) -> None:
 #: Targets this product misses today, measured and kept visible (strict: a pass fails,
 #: so the mark goes once the controller meets them).
 KNOWN_MISSES = {
-    "setpoint_soft_joints": "k = 0.12, B 3e-5: the loads keep 0.055 deg p-p > 0.05 (was 0.077 "
-                            "before the friction was compensated by the feedback's demand)",
     "coarse_encoder": "2000 counts and 3x the rig's friction: the motor's limit cycle keeps the "
-                      "loads at 0.097 deg p-p > 0.05 (the final error, 0.02 deg, meets 0.1)",
+                      "loads at 0.068 deg p-p > 0.05 (the final error, 0.036 deg, meets 0.1)",
 }
 
 
