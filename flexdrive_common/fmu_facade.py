@@ -41,6 +41,9 @@ class FacadeBase(Fmi2Slave):
         super().__init__(**kwargs)
         #: variable name -> unit, read by the build to write ``<UnitDefinitions>``.
         self.units: dict[str, str] = {}
+        # value reference -> getter / setter of every Real, for get_real / set_real
+        self._real_get: dict[int, Callable[[], float]] = {}
+        self._real_set: dict[int, Callable[[float], None]] = {}
 
     def add_real(self, name: str, causality: Fmi2Causality, description: str,
                  unit: Optional[str], getter: Callable[[], float],
@@ -49,9 +52,12 @@ class FacadeBase(Fmi2Slave):
         variability = (Fmi2Variability.fixed if causality == Fmi2Causality.parameter
                        else Fmi2Variability.continuous)
         initial = Fmi2Initial.exact if causality == Fmi2Causality.output else None
-        self.register_variable(Real(name, causality=causality, variability=variability,
-                                    description=description, initial=initial,
-                                    getter=getter, setter=setter))
+        var = Real(name, causality=causality, variability=variability,
+                   description=description, initial=initial, getter=getter, setter=setter)
+        self.register_variable(var)
+        self._real_get[var.value_reference] = getter
+        if setter is not None:
+            self._real_set[var.value_reference] = setter
         if unit is not None:
             if unit not in UNIT_DEFINITIONS:
                 raise KeyError(f"unit {unit!r} of {name} has no definition")
@@ -67,6 +73,22 @@ class FacadeBase(Fmi2Slave):
         self.register_variable(Integer(name, causality=causality, variability=variability,
                                        description=description, initial=initial,
                                        getter=getter, setter=setter))
+
+    # fmi2GetReal/fmi2SetReal come here every step (the coupling): PythonFMU's versions
+    # look each variable up and check its type per value; these look the Reals'
+    # functions up directly, and leave anything else (an error) to PythonFMU's.
+    def get_real(self, vrs: list[int]) -> list[float]:
+        try:
+            return [float(self._real_get[vr]()) for vr in vrs]
+        except KeyError:
+            return super().get_real(vrs)
+
+    def set_real(self, vrs: list[int], values: list[float]) -> None:
+        try:
+            for vr, value in zip(vrs, values):
+                self._real_set[vr](value)
+        except KeyError:
+            super().set_real(vrs, values)
 
     def fail(self, err: FlexDriveError, where: str) -> None:
         """Log ``err`` with error status and raise it.

@@ -280,10 +280,16 @@ class DampedPid:
         # (times from the sample index, so they are the same floats)
         k = s.k
         j = self.j
+        moving = t < self.traj.t_end
+        if moving:
+            x_ref0 = self._reference(t)[0]
+            x_ref1 = self._reference((k + 1) * h)[0]
+            x_mid, tau_ff = self._reference((k + 1.5) * h)
+        else:  # at rest: one reference for t_k and every later time
+            x_mid, tau_ff = self._reference(t)
+            x_ref0 = x_ref1 = x_mid
         # the controlled load's reference now (the deflection below is 0 for it)
-        self.theta_ref_now = theta_ref = self._reference(t)[0][j]
-        x_ref1 = self._reference((k + 1) * h)[0]
-        x_mid, tau_ff = self._reference((k + 1.5) * h)
+        self.theta_ref_now = theta_ref = x_ref0[j]
         if not self.opt.feedforward:
             tau_ff = 0.0
         x_next = est.x_next_list
@@ -297,7 +303,6 @@ class DampedPid:
         e = est.theta_list[j] - theta_ref
         xi_new = self.xi + h * e
         u_fb = -Kdx[0] - self.Ki * xi_new - self.Ku * self.v_last
-        moving = t < self.traj.t_end
         if moving or not (self.opt.demand_eps > 0.0 and mod.tau_coulomb > 0.0):
             self.tau_fric = self.friction_torque(x_mid[m] if moving else x_next[m])
         else:
