@@ -59,14 +59,18 @@ class LqrWeights:
     """Weights of the LQR (per unit of the current command squared, 1/A^2).
 
     Attributes:
-        w_energy: chain energy (kinetic + spring) per J of every error state.
+        w_energy: chain energy (kinetic + spring) per J of every error state.  7e4: of
+            100 random rigs (benchmarks/random_rigs.py, seed 7) 2e4 brought 47 % within
+            the final-error and 0.05 deg p-p targets 10 s into control, 5e4 66 %, 7e4 77 %,
+            1e5 65 %, 2e5 49 % (7e4 on 200 rigs: 78 %, 2e4 52 %): more damps the motion
+            the counts drive faster; too much feeds the count noise through.
         w_pos: controlled load's angle error (1/rad^2), product tuning only.
         w_int: integral of the controlled load's error (1/(rad s)^2), product tuning only.
         r_du: weight of the feedback command's change per step (relative to 1 for the
             command itself).
     """
 
-    w_energy: float = 2e4
+    w_energy: float = 7e4
     w_pos: float = 2e3
     w_int: float = 1e4
     r_du: float = 1000.0
@@ -92,6 +96,9 @@ class ControlOptions:
     friction_eps: float = 0.1
     feedforward: bool = True
     demand_eps: float = 0.2
+    dither: float = 0.0
+    dither_period: int = 10
+    dither_replaces: bool = False
 
 
 def _augmented(dm: DiscreteModel, j: int) -> tuple[np.ndarray, np.ndarray]:
@@ -313,7 +320,15 @@ class DampedPid:
             # torque (static friction may hold a load torque: it is left out).
             self.tau_fric = mod.tau_coulomb * fixed_math.tanh(
                 mod.k_t * u_fb / (self.opt.demand_eps * mod.tau_coulomb))
-        u = (tau_ff + self.tau_fric - est.d_motor - est.tau_ext) / mod.k_t + u_fb
+        if not moving and self.opt.dither > 0.0 and mod.tau_coulomb > 0.0:
+            if self.opt.dither_replaces:
+                self.tau_fric = 0.0
+            half = self.opt.dither_period // 2
+            sq = 1.0 if (k // half) % 2 == 0 else -1.0
+            dith = sq * self.opt.dither * mod.tau_coulomb / mod.k_t
+        else:
+            dith = 0.0
+        u = (tau_ff + self.tau_fric - est.d_motor - est.tau_ext) / mod.k_t + u_fb + dith
         i_max = self.cfg.drive.i_max
         u_sat = min(max(u, -i_max), i_max)
         # Anti-windup: integrate only when not saturated (or when it unwinds).

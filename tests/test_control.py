@@ -138,7 +138,7 @@ def test_setpoint_non_default_plants(name: str, plant: dict) -> None:
 
 
 @pytest.mark.xfail(reason="known weakness: with 1 mN m Coulomb friction (5x the rig's) the "
-                          "loads keep 0.16 deg p-p (0.2-0.4 before the friction was "
+                          "loads keep 0.14 deg p-p (0.2-0.4 before the friction was "
                           "compensated by the feedback's demand)", strict=True)
 def test_setpoint_heavy_friction() -> None:
     p = replace(REALISTIC, seed=5, tau_coulomb=1e-3, b_visc=1e-5)

@@ -67,7 +67,10 @@ def longest_at_limit(u: np.ndarray, i_max: float = 2.0) -> float:
 
 @pytest.mark.parametrize("name", list(MISMATCHED))
 def test_mismatched_plant_controlled_or_stopped(name: str) -> None:
-    u, th, log, ctrl = run(MISMATCHED[name])
+    """Controlled (within 1 deg, still) or stopped, never 1 s at the limit; 20 s: with
+    the told k 63 % above the plant's (k 0.1) the loop diverges slowly (the loads
+    swing 0.7 deg at 6 s, 8 deg at 14 s) and the fail-safe stops it at 17 s."""
+    u, th, log, ctrl = run(MISMATCHED[name], T=20.0)
     assert longest_at_limit(u) <= 1.0
     if ctrl.out.fault:
         assert ctrl.out.phase == P_FAULT
@@ -81,8 +84,8 @@ def test_mismatched_plant_controlled_or_stopped(name: str) -> None:
         assert abs(err) <= 1.0 and p2p <= 0.05, (err, p2p)
     if name in ("nominal", "J3 x1.5"):  # robust margins: controlled, no fault
         assert not ctrl.out.fault, log
-    if name in ("k 0.06", "J3 x3"):  # the issue's cases: they ran away
-        assert ctrl.out.fault, "a plant 2.7x softer / a load 3x heavier was not stopped"
+    if name == "k 0.06":  # one of the issue's cases that ran away (J3 x3 is now controlled)
+        assert ctrl.out.fault, "a plant 2.7x softer was not stopped"
 
 
 def test_the_paper_law_on_load_3_is_stopped() -> None:

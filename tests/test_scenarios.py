@@ -70,10 +70,7 @@ def test_scenario_matches_its_reference(name: str, scenario_runs) -> None:
 
 #: Targets this product misses today, measured and kept visible (strict: a pass fails,
 #: so the mark goes once the controller meets them).
-KNOWN_MISSES = {
-    "coarse_encoder": "2000 counts and 3x the rig's friction: the motor's limit cycle keeps the "
-                      "loads at 0.068 deg p-p > 0.05 (the final error, 0.036 deg, meets 0.1)",
-}
+KNOWN_MISSES: dict[str, str] = {}
 
 
 @pytest.mark.parametrize("name", [
