@@ -70,8 +70,11 @@ def run_one(args: tuple[int, dict, dict]) -> dict:
     p2p = math.degrees(float(np.ptp(th, axis=0).max()))
     k_err = 100.0 * (c.out.k_hat / plant["k"] - 1.0) if c.out.k_hat else math.nan
     final_max = 0.1 if plant["encoder_cpr"] == 2000 else 0.05
-    ok = (not c.out.fault and abs(k_err) <= 0.5 and abs(err) <= final_max and p2p <= 0.05)
-    return dict(i=i, ok=ok, err=err, p2p=p2p, k_err=k_err, fault=bool(c.out.fault),
+    still = not c.out.fault and abs(err) <= final_max and p2p <= 0.05
+    ok = still and abs(k_err) <= 0.5
+    told_scale = 100.0 * (sum(ctrl["J"]) / sum(plant["J"]) - 1.0)
+    return dict(i=i, ok=ok, still=still, err=err, p2p=p2p, k_err=k_err, fault=bool(c.out.fault),
+                told_scale_pct=told_scale,
                 why=(c.messages or [""])[0][:120], plant=plant, load=j)
 
 
@@ -99,6 +102,19 @@ def main() -> None:
         v = np.abs([r[key] for r in res if math.isfinite(r[key])])
         print(f"  |{key}|: median {np.median(v):.4f}, 95th percentile {np.percentile(v, 95):.4f}, "
               f"worst {v.max():.4f}")
+    n_still = sum(1 for r in res if r["still"])
+    print(f"{n_still} of {len(res)} rigs ({100.0 * n_still / len(res):.1f} %) meet the final-error "
+          "and p-p targets without a fault (k_hat aside)")
+    # k_hat's scale is the told inertias' (tests/test_identification.py: a plant scaled as
+    # a whole is invisible from the motor side): its error against their sum's error
+    ok = [r for r in res if math.isfinite(r["k_err"])]
+    k_err = np.array([r["k_err"] for r in ok])
+    told = np.array([r["told_scale_pct"] for r in ok])
+    net = np.abs(k_err - told)
+    print(f"k_hat error against the told inertias' error (sum, %): correlation "
+          f"{np.corrcoef(k_err, told)[0, 1]:.2f}; k_hat error net of it: median {np.median(net):.3f} %, "
+          f"95th percentile {np.percentile(net, 95):.3f} %, within 0.5 % in "
+          f"{100.0 * np.mean(net <= 0.5):.0f} % of the rigs")
 
 
 if __name__ == "__main__":

@@ -92,6 +92,36 @@ def test_stiffness_within_half_percent_and_in_ci(name: str) -> None:
     assert abs(model.k_t / p.k_t - 1) < 0.003, model.k_t
 
 
+def test_a_scaled_plant_is_invisible_from_the_motor() -> None:
+    """Why k_hat cannot beat the inertias the controller is told: scaling every
+    inertia, k, B, k_t and every friction of a plant by the same c leaves its equations
+    (divided by c) and so its currents and counts as they were.  Both experiments on
+    the rig and on the rig scaled by 1.02 (the controller told the rig's inertias for
+    both) record the same motor-side signals and identify the same k_hat, so on the
+    scaled plant k_hat is 2 % low: the told inertias set the scale (benchmarks/
+    random_rigs.py: with each told within 2 %, k_hat's error follows their sum's)."""
+    c = 1.02
+    base = DriveParameters(**REAL)
+    scaled = replace(base, J_m=c * base.J_m, J=tuple(c * j for j in base.J), k=c * base.k,
+                     B=c * base.B, k_t=c * base.k_t, tau_coulomb=c * base.tau_coulomb,
+                     b_visc=c * base.b_visc)
+    drive = DriveData(J=DEFAULT_J)
+    out = []
+    for p in (base, scaled):
+        plant = FlexibleDriveModel(p)
+        e1, m1 = ActuatorExperiment(drive), Measurement(G_DIST, H)
+        _run(e1, plant, m1)
+        act = fit_actuator(e1.records(), e1.plateaus, e1.J_total)
+        e2, m2 = chain_experiment(drive, act, MULTISINE, theta_m0=m1.angle.value)
+        _run(e2, plant, m2)
+        out.append((e2.records(), chain_fit(e2, drive, act), act))
+    (r0, ch0, a0), (r1, ch1, a1) = out
+    assert np.max(np.abs(r1.omega_m - r0.omega_m)) <= 1e-9 * np.max(np.abs(r0.omega_m))
+    assert abs(ch1.k_hat / ch0.k_hat - 1) < 1e-6 and abs(a1.k_t / a0.k_t - 1) < 1e-6
+    assert abs(ch0.k_hat / base.k - 1) < 0.005  # the rig itself: identified
+    assert abs(ch1.k_hat / scaled.k - (1 / c)) < 0.005  # its scaled copy: 2 % low
+
+
 @pytest.mark.parametrize("name", ["realistic", "load+1mNm", "load-1mNm", "friction"])
 def test_load_torque_is_an_unknown_of_the_fit(name: str) -> None:
     """Experiment 1's momentum balance carries a constant load-side torque as its own
