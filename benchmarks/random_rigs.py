@@ -72,7 +72,7 @@ def run_one(args: tuple[int, dict, dict]) -> dict:
     final_max = 0.1 if plant["encoder_cpr"] == 2000 else 0.05
     still = not c.out.fault and abs(err) <= final_max and p2p <= 0.05
     ok = still and abs(k_err) <= 0.5
-    told_scale = 100.0 * (sum(ctrl["J"]) / sum(plant["J"]) - 1.0)
+    told_scale = 100.0 * (sum(ctrl.get("J", plant["J"])) / sum(plant["J"]) - 1.0)
     return dict(i=i, ok=ok, still=still, err=err, p2p=p2p, k_err=k_err, fault=bool(c.out.fault),
                 told_scale_pct=told_scale,
                 why=(c.messages or [""])[0][:120], plant=plant, load=j)

@@ -96,9 +96,6 @@ class ControlOptions:
     friction_eps: float = 0.1
     feedforward: bool = True
     demand_eps: float = 0.2
-    dither: float = 0.0
-    dither_period: int = 10
-    dither_replaces: bool = False
 
 
 def _augmented(dm: DiscreteModel, j: int) -> tuple[np.ndarray, np.ndarray]:
@@ -320,15 +317,7 @@ class DampedPid:
             # torque (static friction may hold a load torque: it is left out).
             self.tau_fric = mod.tau_coulomb * fixed_math.tanh(
                 mod.k_t * u_fb / (self.opt.demand_eps * mod.tau_coulomb))
-        if not moving and self.opt.dither > 0.0 and mod.tau_coulomb > 0.0:
-            if self.opt.dither_replaces:
-                self.tau_fric = 0.0
-            half = self.opt.dither_period // 2
-            sq = 1.0 if (k // half) % 2 == 0 else -1.0
-            dith = sq * self.opt.dither * mod.tau_coulomb / mod.k_t
-        else:
-            dith = 0.0
-        u = (tau_ff + self.tau_fric - est.d_motor - est.tau_ext) / mod.k_t + u_fb + dith
+        u = (tau_ff + self.tau_fric - est.d_motor - est.tau_ext) / mod.k_t + u_fb
         i_max = self.cfg.drive.i_max
         u_sat = min(max(u, -i_max), i_max)
         # Anti-windup: integrate only when not saturated (or when it unwinds).
