@@ -1,6 +1,6 @@
 /* flexdrive_common._fastpath: the per-step affine maps of both FMUs in C.
  *
- * One type, Affine: a fixed matrix M (its nonzero coefficients, row by row, in column
+ * Affine: a fixed matrix M (its nonzero coefficients, row by row, in column
  * order) and a call  f(part, part, ...) -> list  that returns M x for x the
  * concatenation of the parts (each a float or a list/tuple of floats).
  *
@@ -11,6 +11,8 @@
  * compiles this file with -ffp-contract=off and without -ffast-math (no FMA, no
  * reassociated sums; x86-64 has no FMA in its baseline anyway).  So the bits are those
  * of the Python fallback, on any CPU (../shared/NOTES.md, "Determinism").
+ *
+ * Horner: polynomials evaluated at one x as sensorless.trajectories._horner does.
  *
  * exp and tanh are flexdrive_common.fixed_math's, operation for operation (fdlibm's
  * reduction and rational approximation, the same constants as decimal literals, which C
@@ -203,6 +205,101 @@ static PyTypeObject AffineType = {
 };
 
 
+/* --- Horner: polynomials (ascending coefficients) at one x, each as
+ * sensorless.trajectories._horner evaluates it: c = a[-1]; c = a[i] + c * x downwards. */
+typedef struct {
+    PyObject_HEAD
+    vectorcallfunc vectorcall;
+    Py_ssize_t count;
+    Py_ssize_t *start; /* count + 1 offsets into coef */
+    double *coef;
+} HornerObject;
+
+static void Horner_dealloc(HornerObject *self) {
+    PyMem_Free(self->start);
+    PyMem_Free(self->coef);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static PyObject *Horner_vectorcall(PyObject *callable, PyObject *const *args, size_t nargsf,
+                                   PyObject *kwnames) {
+    HornerObject *self = (HornerObject *)callable;
+    if (PyVectorcall_NARGS(nargsf) != 1 || (kwnames != NULL && PyTuple_GET_SIZE(kwnames) > 0)) {
+        PyErr_SetString(PyExc_TypeError, "Horner takes one argument, x");
+        return NULL;
+    }
+    double x = PyFloat_AsDouble(args[0]);
+    if (x == -1.0 && PyErr_Occurred()) return NULL;
+    PyObject *out = PyList_New(self->count);
+    if (out == NULL) return NULL;
+    for (Py_ssize_t p = 0; p < self->count; ++p) {
+        Py_ssize_t lo = self->start[p], k = self->start[p + 1] - 1;
+        double c = self->coef[k];
+        for (--k; k >= lo; --k) c = self->coef[k] + c * x;
+        PyObject *f = PyFloat_FromDouble(c);
+        if (f == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyList_SET_ITEM(out, p, f);
+    }
+    return out;
+}
+
+/* Horner(polys): a list of coefficient lists, each ascending and not empty. */
+static PyObject *Horner_new(PyTypeObject *type, PyObject *args, PyObject *kwds) {
+    PyObject *polys;
+    static char *kwlist[] = {"polys", NULL};
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "O!", kwlist, &PyList_Type, &polys)) return NULL;
+    Py_ssize_t count = PyList_GET_SIZE(polys), total = 0;
+    for (Py_ssize_t p = 0; p < count; ++p) {
+        PyObject *c = PyList_GET_ITEM(polys, p);
+        if (!PyList_Check(c) || PyList_GET_SIZE(c) == 0) {
+            PyErr_SetString(PyExc_ValueError, "Horner: each polynomial is a non-empty list");
+            return NULL;
+        }
+        total += PyList_GET_SIZE(c);
+    }
+    HornerObject *self = (HornerObject *)type->tp_alloc(type, 0);
+    if (self == NULL) return NULL;
+    self->vectorcall = Horner_vectorcall;
+    self->count = count;
+    self->start = PyMem_Malloc(sizeof(Py_ssize_t) * (size_t)(count + 1));
+    self->coef = PyMem_Malloc(sizeof(double) * (size_t)(total > 0 ? total : 1));
+    if (!self->start || !self->coef) {
+        Py_DECREF(self);
+        return PyErr_NoMemory();
+    }
+    Py_ssize_t k = 0;
+    for (Py_ssize_t p = 0; p < count; ++p) {
+        PyObject *c = PyList_GET_ITEM(polys, p);
+        self->start[p] = k;
+        for (Py_ssize_t i = 0; i < PyList_GET_SIZE(c); ++i) {
+            double v = PyFloat_AsDouble(PyList_GET_ITEM(c, i));
+            if (v == -1.0 && PyErr_Occurred()) {
+                Py_DECREF(self);
+                return NULL;
+            }
+            self->coef[k++] = v;
+        }
+    }
+    self->start[count] = k;
+    return (PyObject *)self;
+}
+
+static PyTypeObject HornerType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "flexdrive_common._fastpath.Horner",
+    .tp_doc = PyDoc_STR("Horner(polys): f(x) -> [p(x) for p in polys], each by Horner's rule "
+                        "from the highest coefficient down"),
+    .tp_basicsize = sizeof(HornerObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_VECTORCALL,
+    .tp_new = Horner_new,
+    .tp_dealloc = (destructor)Horner_dealloc,
+    .tp_call = PyVectorcall_Call,
+    .tp_vectorcall_offset = offsetof(HornerObject, vectorcall),
+};
+
 /* --- fixed_math.exp and fixed_math.tanh, the same operations in the same order */
 static const double LN2_HI = 6.93147180369123816490e-01, LN2_LO = 1.90821492927058770002e-10,
                     INVLN2 = 1.44269504088896338700e+00;
@@ -272,13 +369,16 @@ static struct PyModuleDef fastpath_module = {
 };
 
 PyMODINIT_FUNC PyInit__fastpath(void) {
-    if (PyType_Ready(&AffineType) < 0) return NULL;
+    if (PyType_Ready(&AffineType) < 0 || PyType_Ready(&HornerType) < 0) return NULL;
     PyObject *m = PyModule_Create(&fastpath_module);
     if (m == NULL) return NULL;
     Py_INCREF(&AffineType);
+    Py_INCREF(&HornerType);
     if (PyModule_AddObject(m, "Affine", (PyObject *)&AffineType) < 0 ||
+        PyModule_AddObject(m, "Horner", (PyObject *)&HornerType) < 0 ||
         PyModule_AddStringConstant(m, "SOURCE_SHA", FASTPATH_SOURCE_SHA) < 0) {
         Py_DECREF(&AffineType);
+        Py_DECREF(&HornerType);
         Py_DECREF(m);
         return NULL;
     }

@@ -10,12 +10,12 @@ vanishing derivatives at both ends, so the feed-forward (which needs derivative
 from __future__ import annotations
 
 import math
-from typing import Any, Protocol, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 from numpy.polynomial import Polynomial
 
-from flexdrive_common import fixed_math
+from flexdrive_common import fixed_math, native
 from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
 
 
@@ -41,6 +41,15 @@ def _horner(coef: list[float], x: float) -> float:
     for c in reversed(coef[:-1]):
         c0 = c + c0 * x
     return c0
+
+
+def _horner_rows(coefs: list[list[float]]) -> Callable[[float], list[float]]:
+    """``f(x) -> [_horner(c, x) for c in coefs]``: in C where it runs (the same
+    operations, :mod:`flexdrive_common.native`), else in Python."""
+    if native.fastpath is not None:
+        return native.fastpath.Horner([list(c) for c in coefs])
+    rows = [list(c) for c in coefs]
+    return lambda x: [_horner(c, x) for c in rows]
 
 
 def _power(x: float, j: int) -> float:
@@ -74,6 +83,7 @@ class SmoothMove:
         self._polys = [smoothstep(self.r)]
         self._coefs = [self._polys[0].coef.tolist()]
         self._Tpow = [1.0]  # T^j, as _power computes them
+        self._eval: dict[int, Callable[[float], list[float]]] = {}  # order -> derivatives 0..order
 
     @property
     def t_end(self) -> float:
@@ -91,15 +101,17 @@ class SmoothMove:
         if t <= self.t0:
             out[0] = self.theta0
             return out
-        while len(self._polys) <= order:
-            self._polys.append(self._polys[-1].deriv())
-            self._coefs.append(self._polys[-1].coef.tolist())
-            self._Tpow.append(_power(self.T, len(self._Tpow)))
+        ev = self._eval.get(order)
+        if ev is None:
+            while len(self._polys) <= order:
+                self._polys.append(self._polys[-1].deriv())
+                self._coefs.append(self._polys[-1].coef.tolist())
+                self._Tpow.append(_power(self.T, len(self._Tpow)))
+            ev = self._eval[order] = _horner_rows(self._coefs[:order + 1])
         tau = (t - self.t0) / self.T
         d = self.theta1 - self.theta0
-        coefs, Tpow = self._coefs, self._Tpow
-        for j in range(order + 1):
-            out[j] = d * _horner(coefs[j], tau) / Tpow[j]
+        Tpow = self._Tpow
+        out = [d * v / Tpow[j] for j, v in enumerate(ev(tau))]
         out[0] += self.theta0
         return out
 

@@ -136,3 +136,22 @@ def test_the_fmus_carry_the_c_path_of_this_source(fmu: str) -> None:
         src = zf.read("resources/flexdrive_common/fastpath.c")
     assert f"resources/flexdrive_common/{native.built_name()}" in names
     assert src == native.SOURCE.read_bytes()
+
+
+def test_horner_equals_the_trajectories_python_horner_bit_for_bit() -> None:
+    """The move's derivative polynomials (sensorless.trajectories) in C and in Python."""
+    from sensorless.trajectories import _horner, smoothstep
+
+    p = smoothstep(8)
+    polys = [p.coef.tolist()]
+    for _ in range(9):
+        p = p.deriv()
+        polys.append(p.coef.tolist())
+    rng = np.random.default_rng(6)
+    polys += [rng.standard_normal(int(n)).tolist() for n in rng.integers(1, 20, 30)]
+    f = fastpath.Horner(polys)
+    for x in np.concatenate([rng.uniform(0.0, 1.0, 2000), rng.uniform(-3.0, 3.0, 200),
+                             [0.0, -0.0, 1.0, 0.5]]).tolist():
+        assert _bits(f(x)) == _bits([_horner(c, x) for c in polys])
+    with pytest.raises(ValueError, match="non-empty"):
+        fastpath.Horner([[1.0], []])
