@@ -108,8 +108,10 @@ def run_scenario(scn: Scenario, csv_path: str | Path | None = None, *,
 
 def check_reference(scn: Scenario, traces: Mapping[str, np.ndarray],
                     reference: str | Path | None = None) -> ComparisonResult:
-    """Compare ``traces`` with the scenario's reference file inside its tolerances."""
-    from harness.recording import read_trace_info
+    """Compare ``traces`` (made here, now) with the scenario's reference file inside its
+    tolerances; the result notes package versions other than the reference's."""
+    from harness.comparison import versions_note
+    from harness.recording import package_versions, read_trace_info, read_trace_versions
 
     path = Path(reference) if reference is not None else scn.reference_path()
     if not path.is_file():
@@ -117,4 +119,6 @@ def check_reference(scn: Scenario, traces: Mapping[str, np.ndarray],
     ref, partial = read_trace_info(path)
     if partial:
         raise HarnessError(f"reference {path} is a {partial}")
-    return compare_traces(traces, ref, scn.tolerances, scn.default_tolerance)
+    res = compare_traces(traces, ref, scn.tolerances, scn.default_tolerance)
+    res.versions_note = versions_note(package_versions(), read_trace_versions(path))
+    return res

@@ -114,3 +114,25 @@ def test_catches_a_half_percent_offset_and_a_5ms_shift(recorded) -> None:
             r = res.signals[sig]
             assert r.max_excess > 0 and r.first_time is not None and r.max_time is not None
         assert len(failing) >= 12, (name, res.summary())
+
+
+def test_run_check_names_other_package_versions(tmp_path) -> None:
+    """`flexdrive run --check` (harness.runner.check_reference) compares a trace made
+    now with the reference: it says so when the reference was made under other versions."""
+    from harness.recording import package_versions, read_trace_info
+    from harness.runner import check_reference
+    from harness.scenarios import load_scenario
+
+    scn = load_scenario("setpoint_load3")
+    ref = scn.reference_path()
+    traces, _ = read_trace_info(ref)
+    same = check_reference(scn, traces, ref)
+    assert same.passed and same.versions_note == ""
+    numpy_now = package_versions()["numpy"]
+    lines = ref.read_text().split("\n")
+    assert f"numpy {numpy_now}" in lines[0]
+    other = tmp_path / "other.csv"
+    other.write_text("\n".join([lines[0].replace(f"numpy {numpy_now}", "numpy 1.0.0")] + lines[1:]))
+    res = check_reference(scn, traces, other)
+    assert res.passed and f"numpy 1.0.0 -> {numpy_now}" in res.versions_note
+    assert res.summary().splitlines()[0] == res.versions_note
