@@ -30,6 +30,7 @@ import shutil
 import stat
 import subprocess
 import sys
+import warnings
 import zipfile
 from html.parser import HTMLParser
 from xml.etree import ElementTree as ET
@@ -482,16 +483,31 @@ def fmpy_cli() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "fmpy.cli"]
 
 
+def run_fmpy_cli(*args: str) -> subprocess.CompletedProcess:
+    """``fmpy ARGS`` in a child process.  A known problem (README, "Known problems"): a
+    process that ran PythonFMU FMUs is now and then aborted by glibc during the
+    interpreter's finalisation, after all its work ("corrupted double-linked list",
+    SIGABRT; seen once in a CI run, in 0 of 100 runs by hand).  Our own command line
+    and workers skip that finalisation; fmpy's cannot, so a child killed by a signal is
+    run again (at most twice) with a warning carrying its stderr."""
+    for attempt in range(3):
+        proc = subprocess.run([*fmpy_cli(), *args], capture_output=True, text=True,
+                              timeout=300, cwd=ROOT)
+        if proc.returncode >= 0 or attempt == 2:
+            return proc
+        warnings.warn(f"fmpy {args[0]} killed by signal {-proc.returncode} (attempt "
+                      f"{attempt + 1}): {proc.stderr.strip()[-300:]}")
+    return proc
+
+
 def test_fmpy_cli_defaults_plant_runs_correctly(tmp_path: Path) -> None:
     """fmpy's defaults widen the step to 32 ms for 20 s: the plant takes any step, and
     its zero-order hold is exact, so a constant current gives the same samples as with
     1 ms steps (to rounding)."""
     wide, fine = tmp_path / "wide.csv", tmp_path / "fine.csv"
     for out, extra in ((wide, []), (fine, ["--output-interval", "1e-3"])):
-        proc = subprocess.run([*fmpy_cli(), "simulate", str(DIST / "FlexibleDrive.fmu"),
-                               "--stop-time", "20", "--start-values", "i_ref", "0.1", *extra,
-                               "--output-file", str(out)],
-                              capture_output=True, text=True, timeout=300, cwd=ROOT)
+        proc = run_fmpy_cli("simulate", str(DIST / "FlexibleDrive.fmu"), "--stop-time", "20",
+                            "--start-values", "i_ref", "0.1", *extra, "--output-file", str(out))
         assert proc.returncode == 0, proc.stdout + proc.stderr
     a, b = (fmpy.read_csv(str(p)) for p in (wide, fine))
     assert a["time"][-1] == pytest.approx(20.0) and len(a) > 500
@@ -510,9 +526,8 @@ def test_fmpy_cli_defaults_controller_fails_naming_the_step(tmp_path: Path) -> N
     CSV and exit 0 (the controller facade's refusal; the loader passes PythonFMU's
     error messages to the host with logging off)."""
     out = tmp_path / "out.csv"
-    proc = subprocess.run([*fmpy_cli(), "simulate", "dist/SensorlessPID.fmu", "--stop-time", "20",
-                           "--output-file", str(out)],
-                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    proc = run_fmpy_cli("simulate", "dist/SensorlessPID.fmu", "--stop-time", "20",
+                        "--output-file", str(out))
     text = proc.stdout + proc.stderr
     assert proc.returncode != 0, f"fmpy exited 0 ({out.read_text().count(chr(10)) if out.exists() else 0} lines):\n{text[-2000:]}"
     assert re.search(r"0\.032\b", text) and "sample_time" in text and "0.001" in text, text[-2000:]
@@ -520,9 +535,8 @@ def test_fmpy_cli_defaults_controller_fails_naming_the_step(tmp_path: Path) -> N
 
 def test_fmpy_cli_with_the_sample_time_runs_the_controller(tmp_path: Path) -> None:
     out = tmp_path / "out.csv"
-    proc = subprocess.run([*fmpy_cli(), "simulate", "dist/SensorlessPID.fmu", "--stop-time", "2",
-                           "--output-interval", "1e-3", "--output-file", str(out)],
-                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    proc = run_fmpy_cli("simulate", "dist/SensorlessPID.fmu", "--stop-time", "2",
+                        "--output-interval", "1e-3", "--output-file", str(out))
     assert proc.returncode == 0, proc.stdout + proc.stderr
     with open(out, newline="") as f:  # fmpy.read_csv cannot read Boolean columns
         rows = list(csv.DictReader(f))
