@@ -478,20 +478,18 @@ def test_ecos_without_numpy_reports_and_does_not_crash(work: Path) -> None:
 
 
 # ---------------------------------------------------------------- fmpy's command line
-def fmpy_cli() -> list[str]:
-    exe = Path(sys.executable).parent / "fmpy"
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "fmpy.cli"]
-
-
 def run_fmpy_cli(*args: str) -> subprocess.CompletedProcess:
-    """``fmpy ARGS`` in a child process.  A known problem (README, "Known problems"): a
-    process that ran PythonFMU FMUs is now and then aborted by glibc during the
-    interpreter's finalisation, after all its work ("corrupted double-linked list",
-    SIGABRT; seen once in a CI run, in 0 of 100 runs by hand).  Our own command line
-    and workers skip that finalisation; fmpy's cannot, so a child killed by a signal is
-    run again (at most twice) with a warning carrying its stderr."""
+    """``fmpy ARGS`` in a child process: fmpy's own command line (``fmpy.cli.main``)
+    through tests/fmpy_cli_child.py, which ends without the interpreter's
+    finalisation.  A known problem (README, "Known problems"): a process that ran
+    PythonFMU FMUs is now and then aborted by glibc there, after all its work
+    ("corrupted double-linked list", SIGABRT; in the clean-clone CI runs of one session
+    in up to a third of the `fmpy` processes, in 0 of about 100 started by hand).  A
+    child killed by a signal all the same is run again (at most twice) with a warning
+    carrying its stderr."""
+    child = [sys.executable, str(ROOT / "tests" / "fmpy_cli_child.py")]
     for attempt in range(3):
-        proc = subprocess.run([*fmpy_cli(), *args], capture_output=True, text=True,
+        proc = subprocess.run([*child, *args], capture_output=True, text=True,
                               timeout=300, cwd=ROOT)
         if proc.returncode >= 0 or attempt == 2:
             return proc
