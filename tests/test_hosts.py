@@ -478,7 +478,7 @@ def test_ecos_without_numpy_reports_and_does_not_crash(work: Path) -> None:
 
 
 # ---------------------------------------------------------------- fmpy's command line
-def run_fmpy_cli(*args: str) -> subprocess.CompletedProcess:
+def run_fmpy_cli(*args: str, retry: bool = True) -> subprocess.CompletedProcess:
     """``fmpy ARGS`` in a child process: fmpy's own command line (``fmpy.cli.main``)
     through tests/fmpy_cli_child.py, which ends without the interpreter's
     finalisation.  A known problem (README, "Known problems"): a process that ran
@@ -486,12 +486,13 @@ def run_fmpy_cli(*args: str) -> subprocess.CompletedProcess:
     ("corrupted double-linked list", SIGABRT; in the clean-clone CI runs of one session
     in up to a third of the `fmpy` processes, in 0 of about 100 started by hand).  A
     child killed by a signal all the same is run again (at most twice) with a warning
-    carrying its stderr."""
+    carrying its stderr; not with ``retry`` False (a run that must fail: after an
+    fmi2Fatal the abort is frequent, see the README)."""
     child = [sys.executable, str(ROOT / "tests" / "fmpy_cli_child.py")]
     for attempt in range(3):
         proc = subprocess.run([*child, *args], capture_output=True, text=True,
                               timeout=300, cwd=ROOT)
-        if proc.returncode >= 0 or attempt == 2:
+        if proc.returncode >= 0 or attempt == 2 or not retry:
             return proc
         warnings.warn(f"fmpy {args[0]} killed by signal {-proc.returncode} (attempt "
                       f"{attempt + 1}): {proc.stderr.strip()[-300:]}")
@@ -525,7 +526,7 @@ def test_fmpy_cli_defaults_controller_fails_naming_the_step(tmp_path: Path) -> N
     error messages to the host with logging off)."""
     out = tmp_path / "out.csv"
     proc = run_fmpy_cli("simulate", "dist/SensorlessPID.fmu", "--stop-time", "20",
-                        "--output-file", str(out))
+                        "--output-file", str(out), retry=False)
     text = proc.stdout + proc.stderr
     assert proc.returncode != 0, f"fmpy exited 0 ({out.read_text().count(chr(10)) if out.exists() else 0} lines):\n{text[-2000:]}"
     assert re.search(r"0\.032\b", text) and "sample_time" in text and "0.001" in text, text[-2000:]
