@@ -136,5 +136,5 @@ def tanh(x: float) -> float:
 
 _exp_python, _tanh_python = exp, tanh
 if native.fastpath is not None:
-    # the same operations in C (flexdrive_common/fastpath.c): the same bits, 20x faster
+    # the same operations in C (flexdrive_common/fastpath.c): the same bits, a third of the time
     exp, tanh = native.fastpath.exp, native.fastpath.tanh  # noqa: F811

@@ -2,7 +2,7 @@
 
 :data:`fastpath` is the extension module, or None when it cannot be had; then the
 pure-Python fallback of :mod:`flexdrive_common.fixed_linalg` runs, with the same
-arithmetic in the same order (same bits, about ten times slower per step), and
+arithmetic in the same order (same bits; the plain closed loop about 2.2 times slower), and
 :data:`reason` says why.  Where it comes from, first found:
 
 1. ``FLEXDRIVE_NATIVE=0`` in the environment: nothing (the fallback, for checks);
