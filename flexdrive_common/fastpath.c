@@ -48,6 +48,17 @@ static void Affine_dealloc(AffineObject *self) {
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
+/* list[i] = v (a new float); -1 with an exception, the list then released. */
+static int set_float(PyObject *list, Py_ssize_t i, double v) {
+    PyObject *f = PyFloat_FromDouble(v);
+    if (f == NULL) {
+        Py_DECREF(list);
+        return -1;
+    }
+    PyList_SET_ITEM(list, i, f);
+    return 0;
+}
+
 /* Write one part into x[*n...]; -1 with an exception on a bad part or too many values. */
 static int put_part(AffineObject *self, PyObject *part, Py_ssize_t *n) {
     if (PyFloat_CheckExact(part)) {
@@ -110,12 +121,7 @@ static PyObject *Affine_vectorcall(PyObject *callable, PyObject *const *args, si
             s = val[k] * x[col[k]];
             for (++k; k < end; ++k) s += val[k] * x[col[k]];
         }
-        PyObject *f = PyFloat_FromDouble(s);
-        if (f == NULL) {
-            Py_DECREF(out);
-            return NULL;
-        }
-        PyList_SET_ITEM(out, r, f);
+        if (set_float(out, r, s) < 0) return NULL;
     }
     return out;
 }
@@ -236,12 +242,7 @@ static PyObject *Horner_vectorcall(PyObject *callable, PyObject *const *args, si
         Py_ssize_t lo = self->start[p], k = self->start[p + 1] - 1;
         double c = self->coef[k];
         for (--k; k >= lo; --k) c = self->coef[k] + c * x;
-        PyObject *f = PyFloat_FromDouble(c);
-        if (f == NULL) {
-            Py_DECREF(out);
-            return NULL;
-        }
-        PyList_SET_ITEM(out, p, f);
+        if (set_float(out, p, c) < 0) return NULL;
     }
     return out;
 }

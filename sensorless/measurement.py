@@ -178,11 +178,7 @@ class Measurement:
             raise InputError(*(("i_a", i_a) if not math.isfinite(i_a) else ("omega_m", omega_m)))
         i_a, omega_m = float(i_a), float(omega_m)
         theta = self.angle.step(omega_m, self.h)
-        if self.dob is not None:
-            _, _, tau_c, b = self.actuator
-            tau = self.dob.step(i_a, omega_m, coulomb_viscous(tau_c, b, omega_m))
-        else:
-            tau = 0.0
+        tau = self.dob.step(i_a, omega_m, self.friction(omega_m)) if self.dob is not None else 0.0
         s = Sample(self.k, self.k * self.h, i_a, omega_m, theta, tau)
         self.k += 1
         return s

@@ -94,13 +94,10 @@ class SmoothMove:
 
     def derivatives_list(self, t: float, order: int) -> list[float]:
         """:meth:`derivatives` as Python floats (the per-step path)."""
-        out = [0.0] * (order + 1)
         if self.T <= 0.0 or t >= self.t0 + self.T:
-            out[0] = self.theta1
-            return out
+            return [self.theta1] + [0.0] * order
         if t <= self.t0:
-            out[0] = self.theta0
-            return out
+            return [self.theta0] + [0.0] * order
         ev = self._eval.get(order)
         if ev is None:
             while len(self._polys) <= order:
