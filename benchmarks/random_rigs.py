@@ -78,6 +78,26 @@ def run_one(args: tuple[int, dict, dict]) -> dict:
                 why=(c.messages or [""])[0][:120], plant=plant, load=j)
 
 
+#: Coulomb friction (N m) above which a rig counts as high-friction in the breakdown:
+#: the misses gather there (the motor's stick-slip against the count noise's command).
+HIGH_FRICTION = 4e-4
+
+
+def print_classes(res: list[dict]) -> None:
+    """Final-error and p-p pass rates by encoder resolution and by Coulomb friction
+    (below / above :data:`HIGH_FRICTION`): where the misses are."""
+    def rate(group: list[dict]) -> str:
+        n = sum(r["still"] for r in group)
+        return f"{n}/{len(group)} ({100.0 * n / len(group):.0f} %)" if group else "-"
+
+    for cpr in (2000, 4000, 8000):
+        g = [r for r in res if r["plant"]["encoder_cpr"] == cpr]
+        lo = [r for r in g if r["plant"]["tau_coulomb"] <= HIGH_FRICTION]
+        hi = [r for r in g if r["plant"]["tau_coulomb"] > HIGH_FRICTION]
+        print(f"  {cpr} counts: {rate(g)} still; friction <= {1e3 * HIGH_FRICTION:g} mN m "
+              f"{rate(lo)}, above {rate(hi)}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--draws", type=int, default=200)
@@ -105,6 +125,7 @@ def main() -> None:
     n_still = sum(1 for r in res if r["still"])
     print(f"{n_still} of {len(res)} rigs ({100.0 * n_still / len(res):.1f} %) meet the final-error "
           "and p-p targets without a fault (k_hat aside)")
+    print_classes(res)
     # k_hat's scale is the told inertias' (tests/test_identification.py: a plant scaled as
     # a whole is invisible from the motor side): its error against their sum's error
     ok = [r for r in res if math.isfinite(r["k_err"])]
