@@ -7,7 +7,8 @@ Ranges: k 0.11-0.25 N m/rad, B 4e-6-3e-5 N m s/rad, each load inertia +-15 % wit
 controller told it within 2 %, k_t +-8 % and J_m +-15 % against the data sheet, Coulomb
 friction up to 0.6 mN m, viscous up to 8e-6 N m s/rad, a static load torque within
 +-1 mN m, encoder 2000, 4000 or 8000 counts, current noise 1-4 mA, current loop ideal,
-800 or 3000 rad/s, any load controlled.  Targets: k_hat within 0.5 %, final error within
+800 or 3000 rad/s, any load controlled.  Targets: k_hat within 0.5 % (of the true k,
+and of what the told inertias allow: :func:`sensorless.fits.told_stiffness`), final error within
 0.05 deg (0.1 deg at 2000 counts: half a count is 0.09 deg), every load within 0.05 deg
 peak-to-peak over the last second, no fault.
 
@@ -47,6 +48,7 @@ def run_one(args: tuple[int, dict, dict]) -> dict:
     from sensorless.config import ControllerConfig
     from sensorless.supervisor import SensorlessController
     from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
+    from sensorless.fits import told_stiffness
 
     i, plant, ctrl = args
     cfg = ControllerConfig.from_parameters(ctrl)
@@ -72,9 +74,13 @@ def run_one(args: tuple[int, dict, dict]) -> dict:
     final_max = 0.1 if plant["encoder_cpr"] == 2000 else 0.05
     still = not c.out.fault and abs(err) <= final_max and p2p <= 0.05
     ok = still and abs(k_err) <= 0.5
-    told_scale = 100.0 * (sum(ctrl.get("J", plant["J"])) / sum(plant["J"]) - 1.0)
+    # what k_hat can reach with the inertias the controller is told (fits.told_stiffness)
+    pl = p.p
+    k_told = told_stiffness(np.array(c.chain.lines), pl.J_m, pl.J, pl.k, pl.B, pl.b_visc, cfg.drive)
+    k_err_told = 100.0 * (c.out.k_hat / k_told - 1.0) if c.out.k_hat else math.nan
     return dict(i=i, ok=ok, still=still, err=err, p2p=p2p, k_err=k_err, fault=bool(c.out.fault),
-                told_scale_pct=told_scale,
+                k_told_pct=100.0 * (k_told / plant["k"] - 1.0), k_err_told=k_err_told,
+                ok_told=still and abs(k_err_told) <= 0.5,
                 why=(c.messages or [""])[0][:120], plant=plant, load=j)
 
 
@@ -127,15 +133,18 @@ def main() -> None:
           "and p-p targets without a fault (k_hat aside)")
     print_classes(res)
     # k_hat's scale is the told inertias' (tests/test_identification.py: a plant scaled as
-    # a whole is invisible from the motor side): its error against their sum's error
-    ok = [r for r in res if math.isfinite(r["k_err"])]
-    k_err = np.array([r["k_err"] for r in ok])
-    told = np.array([r["told_scale_pct"] for r in ok])
-    net = np.abs(k_err - told)
-    print(f"k_hat error against the told inertias' error (sum, %): correlation "
-          f"{np.corrcoef(k_err, told)[0, 1]:.2f}; k_hat error net of it: median {np.median(net):.3f} %, "
-          f"95th percentile {np.percentile(net, 95):.3f} %, within 0.5 % in "
-          f"{100.0 * np.mean(net <= 0.5):.0f} % of the rigs")
+    # a whole is invisible from the motor side): k_hat against what they allow
+    ok = [r for r in res if math.isfinite(r["k_err_told"])]
+    told = np.array([r["k_told_pct"] for r in ok])
+    net = np.abs([r["k_err_told"] for r in ok])
+    print(f"the stiffness the told inertias allow (noise-free fit) is off the true k by "
+          f"median {np.median(np.abs(told)):.3f} %, worst {np.max(np.abs(told)):.3f} %; k_hat "
+          f"against it: median {np.median(net):.3f} %, 95th percentile "
+          f"{np.percentile(net, 95):.3f} %, worst {net.max():.3f} %, within 0.5 % in "
+          f"{100.0 * np.mean(net <= 0.5):.1f} % of the rigs")
+    n_told = sum(r["ok_told"] for r in res)
+    print(f"{n_told} of {len(res)} rigs ({100.0 * n_told / len(res):.1f} %) meet every target "
+          "with k_hat judged against what the told inertias allow")
 
 
 if __name__ == "__main__":

@@ -225,6 +225,19 @@ def fit_impedance(T: np.ndarray, Th: np.ndarray, wl: np.ndarray, drive: DriveDat
             np.array([ci[0] * k0, ci[1] * 1e-5, s_ci]), rms)
 
 
+def told_stiffness(wl: np.ndarray, J_m: float, J: Sequence[float], k: float, B: float,
+                   b_visc: float, drive: DriveData) -> float:
+    """The stiffness (N m/rad) the impedance fit finds on a plant told only ``drive``'s
+    inertias, without noise: :func:`fit_impedance` on the exact driving-point impedance
+    of the true chain (``J_m``, ``J``, ``k``, ``B``, ``b_visc``) at the lines ``wl``
+    (rad/s), with the torque scale free as in experiment 2.  A plant scaled as a whole
+    is invisible from the motor (tests/test_identification.py), so this, not the true
+    ``k``, is what ``k_hat`` can reach: the benchmark and the tests measure the
+    identification's own error against it."""
+    Z = driving_point_impedance(wl, J_m, J, k, B, b_visc)
+    return float(fit_impedance(Z, np.ones_like(Z), wl, drive, b_visc, True)[0][0])
+
+
 def fit_paper_regression(rec: Records, windows: Sequence[Window], J: Sequence[float],
                          g_dist: float, band: float | None = PAPER_BAND
                          ) -> tuple[np.ndarray, np.ndarray]:

@@ -14,7 +14,8 @@ import pytest
 from sensorless.config import DriveData, IdentificationConfig
 from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
 from sensorless.experiments import ActuatorExperiment, ChainExperiment
-from sensorless.fits import driving_point_impedance, fit_actuator, fit_chain, stiffness_gamma
+from sensorless.fits import (driving_point_impedance, fit_actuator, fit_chain, stiffness_gamma,
+                             told_stiffness)
 from sensorless.measurement import FirstOrderLag, Measurement
 from plant_models.flexible_drive_model import DEFAULT_J, DriveParameters, FlexibleDriveModel
 from plain_loops import chain_experiment
@@ -38,6 +39,10 @@ PLANTS = {
     # a cheap drive: a 2000-count encoder and 3x the rig's Coulomb friction
     "coarse": (DriveParameters(**{**REAL, "encoder_cpr": 2000, "tau_coulomb": 6e-4}), DEFAULT_J),
 }
+#: a rig whose load inertias the controller is told 2 % off each (as the random rigs'
+#: range allows), with its k_t 5 % and J_m 10 % off the data sheet
+TOLD_OFF = (DriveParameters(**REAL, k_t=0.0406 * 1.05, J_m=2.09e-5 * 1.1),
+            (DEFAULT_J[0] * 1.02, DEFAULT_J[1] * 0.98, DEFAULT_J[2] * 1.02))
 
 
 G_DIST = 100.0
@@ -67,7 +72,8 @@ _CACHE: dict[tuple, tuple] = {}
 def identified(name: str, excitation: int = MULTISINE):
     key = (name, excitation)
     if key not in _CACHE:
-        p, J = PLANTS[name] if name in PLANTS else (DriveParameters(), DEFAULT_J)
+        p, J = (TOLD_OFF if name == "told_off" else PLANTS[name] if name in PLANTS
+                else (DriveParameters(), DEFAULT_J))
         drive = DriveData(J=J)
         plant = FlexibleDriveModel(p)
         e1, m1 = ActuatorExperiment(drive), Measurement(G_DIST, H)
@@ -120,6 +126,19 @@ def test_a_scaled_plant_is_invisible_from_the_motor() -> None:
     assert abs(ch1.k_hat / ch0.k_hat - 1) < 1e-6 and abs(a1.k_t / a0.k_t - 1) < 1e-6
     assert abs(ch0.k_hat / base.k - 1) < 0.005  # the rig itself: identified
     assert abs(ch1.k_hat / scaled.k - (1 / c)) < 0.005  # its scaled copy: 2 % low
+
+
+def test_stiffness_is_as_exact_as_the_told_inertias_allow() -> None:
+    """With the load inertias told 2 % off (+, -, +), k_hat is off the true k by more
+    than 0.5 %, and within 0.1 % of the stiffness the fit finds on the exact, noise-free
+    impedance of the same plant with the same told inertias (fits.told_stiffness): the
+    error is what the controller is told, not the identification's.  Over 200 random
+    rigs (benchmarks/random_rigs.py, seed 3) k_hat is within 0.26 % of it, median
+    0.055 %."""
+    p, drive, _, act, _, e2, ch, _ = identified("told_off")
+    k_told = told_stiffness(e2.lines_w, p.J_m, p.J, p.k, p.B, p.b_visc, drive)
+    assert abs(k_told / p.k - 1) > 0.005, k_told  # the told inertias' share: > 0.5 %
+    assert abs(ch.k_hat / k_told - 1) < 0.001, (ch.k_hat, k_told)
 
 
 @pytest.mark.parametrize("name", ["realistic", "load+1mNm", "load-1mNm", "friction"])
