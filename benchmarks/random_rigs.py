@@ -70,16 +70,16 @@ def run_one(args: tuple[int, dict, dict]) -> dict:
     j = cfg.control.controlled_mass
     err = math.degrees(float(th[:, j - 1].mean()) - cfg.control.theta_ref)
     p2p = math.degrees(float(np.ptp(th, axis=0).max()))
-    k_err = 100.0 * (c.out.k_hat / plant["k"] - 1.0) if c.out.k_hat else math.nan
+    pl = p.p  # the plant's parameters, defaults filled in
+    k_err = 100.0 * (c.out.k_hat / pl.k - 1.0) if c.out.k_hat else math.nan
     final_max = 0.1 if plant["encoder_cpr"] == 2000 else 0.05
     still = not c.out.fault and abs(err) <= final_max and p2p <= 0.05
     ok = still and abs(k_err) <= 0.5
     # what k_hat can reach with the inertias the controller is told (fits.told_stiffness)
-    pl = p.p
     k_told = told_stiffness(np.array(c.chain.lines), pl.J_m, pl.J, pl.k, pl.B, pl.b_visc, cfg.drive)
     k_err_told = 100.0 * (c.out.k_hat / k_told - 1.0) if c.out.k_hat else math.nan
     return dict(i=i, ok=ok, still=still, err=err, p2p=p2p, k_err=k_err, fault=bool(c.out.fault),
-                k_told_pct=100.0 * (k_told / plant["k"] - 1.0), k_err_told=k_err_told,
+                k_told_pct=100.0 * (k_told / pl.k - 1.0), k_err_told=k_err_told,
                 ok_told=still and abs(k_err_told) <= 0.5,
                 why=(c.messages or [""])[0][:120], plant=plant, load=j)
 

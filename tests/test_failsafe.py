@@ -9,6 +9,7 @@ current limit for more than 1 s in a row.  The nominal rig never faults.
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -86,6 +87,47 @@ def test_mismatched_plant_controlled_or_stopped(name: str) -> None:
         assert not ctrl.out.fault, log
     if name == "k 0.06":  # one of the issue's cases that ran away (J3 x3 is now controlled)
         assert ctrl.out.fault, "a plant 2.7x softer was not stopped"
+
+
+def run_identified(plant: dict, T: float = 44.0, **par) -> tuple[np.ndarray, np.ndarray, list[str], SensorlessController]:
+    """Mode 0 (both experiments, then control of load 3 at 90 deg) for ``T`` s; returns
+    (commands A, true angles rad, log, controller)."""
+    ctrl = SensorlessController(ControllerConfig.from_parameters(
+        {"mode": 0, "controlled_mass": 3, "theta_ref": math.pi / 2, **par}))
+    p = FlexibleDriveModel(DriveParameters(**{**REAL, **plant}))
+    y, u, us, th, log = p.outputs, 0.0, [], [], []
+    for _ in range(int(round(T / H))):
+        o = ctrl.step(y.i_a, y.omega_m)
+        log += ctrl.messages
+        ctrl.messages.clear()
+        y = p.step(u, 0.0, H)
+        u = o.i_ref
+        us.append(u)
+        th.append(y.theta.copy())
+    return np.array(us), np.array(th), log, ctrl
+
+
+@pytest.mark.parametrize("bandwidth", [250.0, 200.0])
+def test_slow_current_loop_controlled_or_stopped(bandwidth: float) -> None:
+    """The lowest current-loop bandwidth the controller tolerates (README, fmu_src/README):
+    at 250 rad/s every target holds (k_hat 0.5 %, 0.05 deg, 0.05 deg p-p, 10 s into
+    control); at 200 rad/s experiment 2's loop is too slow for its lines, k_hat comes out
+    7 % low, and the fail-safe refuses the identification: the motor is released at the
+    end of experiment 2, never held at the current limit."""
+    u, th, log, ctrl = run_identified({"current_bandwidth": bandwidth})
+    assert longest_at_limit(u) <= 1.0
+    if bandwidth == 250.0:
+        assert not ctrl.out.fault, log
+        assert abs(ctrl.out.k_hat / 0.1627 - 1) <= 0.005, ctrl.out.k_hat
+        err = math.degrees(th[-1000:, 2].mean() - math.pi / 2)
+        p2p = math.degrees(np.ptp(th[-1000:], axis=0).max())
+        assert abs(err) <= 0.05 and p2p <= 0.05, (err, p2p)
+    else:
+        assert ctrl.out.fault and ctrl.out.phase == P_FAULT
+        assert len(log) == 1 and "identification" in log[0], log
+        t_fault = float(re.search(r"fault at t = ([0-9.]+) s", log[0]).group(1))
+        assert 30.0 < t_fault < 40.0  # when experiment 2 ends
+        assert np.all(u[int(round(t_fault / H)) + 1:] == 0.0)
 
 
 def test_the_paper_law_on_load_3_is_stopped() -> None:
