@@ -40,7 +40,14 @@ START = {"mode": 2, "k_hat_start": 0.1627, "tau_coulomb_start": 1.85e-4}
 
 def run(plant: dict, T: float = 15.0, **par) -> tuple[np.ndarray, np.ndarray, list[str], SensorlessController]:
     """Mode 2 on load 3 (90 deg), returns (commands A, true angles rad, log, controller)."""
-    ctrl = SensorlessController(ControllerConfig.from_parameters({**START, **par}))
+    return closed_loop({**START, **par}, plant, T)
+
+
+def closed_loop(parameters: dict, plant: dict, T: float
+                ) -> tuple[np.ndarray, np.ndarray, list[str], SensorlessController]:
+    """The controller of these FMU ``parameters`` on the rig changed by ``plant`` for
+    ``T`` s; returns (commands A, true angles rad, log, controller)."""
+    ctrl = SensorlessController(ControllerConfig.from_parameters(parameters))
     p = FlexibleDriveModel(DriveParameters(**{**REAL, **plant}))
     y, u, us, th, log = p.outputs, 0.0, [], [], []
     for _ in range(int(round(T / H))):
@@ -89,24 +96,6 @@ def test_mismatched_plant_controlled_or_stopped(name: str) -> None:
         assert ctrl.out.fault, "a plant 2.7x softer was not stopped"
 
 
-def run_identified(plant: dict, T: float = 44.0, **par) -> tuple[np.ndarray, np.ndarray, list[str], SensorlessController]:
-    """Mode 0 (both experiments, then control of load 3 at 90 deg) for ``T`` s; returns
-    (commands A, true angles rad, log, controller)."""
-    ctrl = SensorlessController(ControllerConfig.from_parameters(
-        {"mode": 0, "controlled_mass": 3, "theta_ref": math.pi / 2, **par}))
-    p = FlexibleDriveModel(DriveParameters(**{**REAL, **plant}))
-    y, u, us, th, log = p.outputs, 0.0, [], [], []
-    for _ in range(int(round(T / H))):
-        o = ctrl.step(y.i_a, y.omega_m)
-        log += ctrl.messages
-        ctrl.messages.clear()
-        y = p.step(u, 0.0, H)
-        u = o.i_ref
-        us.append(u)
-        th.append(y.theta.copy())
-    return np.array(us), np.array(th), log, ctrl
-
-
 @pytest.mark.parametrize("bandwidth", [250.0, 200.0])
 def test_slow_current_loop_controlled_or_stopped(bandwidth: float) -> None:
     """The lowest current-loop bandwidth the controller tolerates (README, fmu_src/README):
@@ -114,7 +103,9 @@ def test_slow_current_loop_controlled_or_stopped(bandwidth: float) -> None:
     control); at 200 rad/s experiment 2's loop is too slow for its lines, k_hat comes out
     7 % low, and the fail-safe refuses the identification: the motor is released at the
     end of experiment 2, never held at the current limit."""
-    u, th, log, ctrl = run_identified({"current_bandwidth": bandwidth})
+    # mode 0: both experiments, then control of load 3 at 90 deg
+    u, th, log, ctrl = closed_loop({"mode": 0, "controlled_mass": 3, "theta_ref": math.pi / 2},
+                                   {"current_bandwidth": bandwidth}, 44.0)
     assert longest_at_limit(u) <= 1.0
     if bandwidth == 250.0:
         assert not ctrl.out.fault, log
