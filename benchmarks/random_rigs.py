@@ -75,9 +75,11 @@ def run_one(args: tuple[int, dict, dict]) -> dict:
     final_max = 0.1 if plant["encoder_cpr"] == 2000 else 0.05
     still = not c.out.fault and abs(err) <= final_max and p2p <= 0.05
     ok = still and abs(k_err) <= 0.5
-    # what k_hat can reach with the inertias the controller is told (fits.told_stiffness)
-    k_told = told_stiffness(np.array(c.chain.lines), pl.J_m, pl.J, pl.k, pl.B, pl.b_visc, cfg.drive)
-    k_err_told = 100.0 * (c.out.k_hat / k_told - 1.0) if c.out.k_hat else math.nan
+    # what k_hat can reach with the inertias the controller is told (fits.told_stiffness);
+    # nothing to compare where no chain was identified
+    k_told = (told_stiffness(np.array(c.chain.lines), pl.J_m, pl.J, pl.k, pl.B, pl.b_visc, cfg.drive)
+              if c.chain is not None and c.out.k_hat else math.nan)
+    k_err_told = 100.0 * (c.out.k_hat / k_told - 1.0) if math.isfinite(k_told) else math.nan
     return dict(i=i, ok=ok, still=still, err=err, p2p=p2p, k_err=k_err, fault=bool(c.out.fault),
                 k_told_pct=100.0 * (k_told / pl.k - 1.0), k_err_told=k_err_told,
                 ok_told=still and abs(k_err_told) <= 0.5,
@@ -128,15 +130,15 @@ def main() -> None:
         v = np.abs([r[key] for r in res if math.isfinite(r[key])])
         print(f"  |{key}|: median {np.median(v):.4f}, 95th percentile {np.percentile(v, 95):.4f}, "
               f"worst {v.max():.4f}")
-    n_still = sum(1 for r in res if r["still"])
+    n_still = sum(r["still"] for r in res)
     print(f"{n_still} of {len(res)} rigs ({100.0 * n_still / len(res):.1f} %) meet the final-error "
           "and p-p targets without a fault (k_hat aside)")
     print_classes(res)
     # k_hat's scale is the told inertias' (tests/test_identification.py: a plant scaled as
     # a whole is invisible from the motor side): k_hat against what they allow
-    ok = [r for r in res if math.isfinite(r["k_err_told"])]
-    told = np.array([r["k_told_pct"] for r in ok])
-    net = np.abs([r["k_err_told"] for r in ok])
+    identified = [r for r in res if math.isfinite(r["k_err_told"])]
+    told = np.array([r["k_told_pct"] for r in identified])
+    net = np.abs([r["k_err_told"] for r in identified])
     print(f"the stiffness the told inertias allow (noise-free fit) is off the true k by "
           f"median {np.median(np.abs(told)):.3f} %, worst {np.max(np.abs(told)):.3f} %; k_hat "
           f"against it: median {np.median(net):.3f} %, 95th percentile "
