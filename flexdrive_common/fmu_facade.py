@@ -20,6 +20,7 @@ from flexdrive_common.pythonfmu_workarounds import survive_fatal
 #: SI units of the contract, as FMI ``<BaseUnit>`` exponents.
 UNIT_DEFINITIONS: dict[str, dict[str, int]] = {
     "s": {"s": 1},
+    "Hz": {"s": -1},
     "rad": {"rad": 1},
     "rad/s": {"rad": 1, "s": -1},
     "A": {"A": 1},

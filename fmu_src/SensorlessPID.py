@@ -41,6 +41,15 @@ _REALS = (
     ("trajectory_freq", "rad/s", "angular frequency of the sine trajectory (trajectory = 2)"),
     ("forcing_amplitude", "A", "> 0: replace control by the Fig. 7 estimation test, a multi-sine "
                                "current through the resonances of this peak amplitude"),
+    ("dither", None, "law 0, once at rest and the motor hunts: the motor's amplitude (encoder "
+                    "counts) of a sinusoidal dither the feedback does not see, so the motor "
+                    "slides instead of sticking and slipping; 0 off (and off with an ideal "
+                    "encoder)"),
+    ("dither_freq", "Hz", "the dither's frequency, above twice the chain's highest mode; the "
+                          "period is rounded to whole samples"),
+    ("dither_trigger", None, "the dither starts once the motor, 1 s after arriving, spans more "
+                             "than this many counts in each of two 0.25 s windows in a row (it "
+                             "hunts); 0: from the moment of rest"),
 )
 #: Integer parameters: (name, description).
 _INTEGERS = (

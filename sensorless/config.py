@@ -178,6 +178,16 @@ class ControlConfig:
         trajectory_freq: angular frequency of the sine (rad/s).
         fail_safe: 1 the controller checks that its model fits and stops itself where it
             does not (:mod:`sensorless.monitor`); 0 never (to measure a law as it is).
+        dither: law 0, once the reference has come to rest: the motor's amplitude of a
+            sinusoidal dither (encoder counts; 0 off, and off with an ideal encoder), so
+            the motor never sticks in its friction and its count keeps crossing edges
+            (:mod:`sensorless.dither`).
+        dither_freq: the dither's frequency (Hz), above twice the chain's highest mode;
+            the period is rounded to a whole number of samples.
+        dither_trigger: the dither starts once the motor, 1 s after the reference came
+            to rest, spans more than this many counts within each of two 0.25 s windows
+            in a row (it hunts; a motor that sits toggles one count edge), and runs on;
+            0: it runs from the moment of rest.
     """
 
     control_law: int = LAW_PRODUCT
@@ -190,9 +200,15 @@ class ControlConfig:
     trajectory_time: float = 2.0
     trajectory_freq: float = 2.0
     fail_safe: int = 1
+    dither: float = 2.0
+    dither_freq: float = 50.0
+    dither_trigger: float = 1.5
 
     def __post_init__(self) -> None:
         _choice("fail_safe", self.fail_safe, {0: "off", 1: "on"})
+        require_non_negative("dither", self.dither)
+        require_positive("dither_freq", self.dither_freq)
+        require_non_negative("dither_trigger", self.dither_trigger)
         _choice("control_law", self.control_law, {LAW_PRODUCT: "the product's",
                                                   LAW_PAPER: "Eq. 22 as printed"})
         if not math.isfinite(self.theta_ref):

@@ -46,6 +46,7 @@ from flexdrive_common import fixed_linalg
 from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError
 from sensorless.config import ControllerConfig
+from sensorless.dither import HuntDetector, RestDither
 from sensorless.feedforward import ChainFeedForward
 from sensorless.kalman import ChainEstimates
 from sensorless.laws import ControlStart, make_reference
@@ -88,7 +89,13 @@ class ControlOptions:
         feedforward: False drops the model-based feed-forward torque (for comparison).
         demand_eps: once arrived, the Coulomb friction is compensated in the direction
             the feedback asks for, ``tau_c tanh(k_t u_fb / (demand_eps tau_c))``; 0: by
-            the sign of the observer's predicted motor velocity, as while moving.
+            the sign of the observer's predicted motor velocity, as while moving.  With
+            the dither running, always by the predicted velocity (the motor slides).
+        hunt_after: how long after the reference came to rest (s) the hunting detector
+            (:class:`~sensorless.dither.HuntDetector`) starts to look.
+        hunt_window: its window (s); two in a row must span more than
+            ``dither_trigger`` counts.  200 random rigs (seed 3): 0.25 s windows 181
+            still, 0.5 s 180 (and the 5x friction rig 0.050 deg p-p, against 0.025).
     """
 
     weights: LqrWeights = field(default_factory=LqrWeights)
@@ -96,6 +103,8 @@ class ControlOptions:
     friction_eps: float = 0.1
     feedforward: bool = True
     demand_eps: float = 0.2
+    hunt_after: float = 1.0
+    hunt_window: float = 0.25
 
 
 def _augmented(dm: DiscreteModel, j: int) -> tuple[np.ndarray, np.ndarray]:
@@ -205,9 +214,24 @@ class DampedPid:
         self._defl = (defl - defl[self.j]).tolist()
         # [K dx, K_pid dx] with dx = x_next - (x_ref + defl) (module docstring), one
         # fixed-order sum per row over (x_next, x_ref, defl)
+        # once at rest, the dither (sensorless.dither) and its response x_d on the
+        # identified chain, which the gains do not see: [K (x_next - x_d) ...]
+        q = cfg.drive.count
+        self.dither = (RestDither(dm, c.dither, c.dither_freq, q, self.traj.t_end)
+                       if c.dither > 0.0 and q > 0.0 and math.isfinite(self.traj.t_end) else None)
+        # ... started when the motor hunts at rest (dither_trigger > 0): a motor that
+        # sits in its count is best left alone (the dither's count toggling costs the
+        # nominal rig 0.01 deg p-p), one that hunts is not
+        self.hunt = (HuntDetector(q, c.dither_trigger, self.traj.t_end + self.opt.hunt_after,
+                                  max(1, int(round(self.opt.hunt_window / cfg.h))))
+                     if self.dither is not None and c.dither_trigger > 0.0 else None)
+        self.dithering = self.dither is not None and self.hunt is None
         rows = [self.K] + ([self.K_pid[:nc]] if c.gains_given else [])
         self._gain_rows = fixed_linalg.matvec(
             np.array([np.concatenate([g, -g, -g[:self.m]]) for g in rows]), "damped_pid_gains")
+        self._gain_rows_d = fixed_linalg.matvec(
+            np.array([np.concatenate([g, -g, -g[:self.m], -g]) for g in rows]),
+            "damped_pid_gains_dither")
         self._ref_cache: dict[float, tuple[list[float], float]] = {}
         self._ref_rest: tuple[list[float], float] | None = None
 
@@ -303,11 +327,23 @@ class DampedPid:
         # motor).  The identified value, not the observer's live estimate: that one is
         # noisy and its noise, through the energy weights, shook the loads (0.11 deg p-p
         # against 0.034 on the nominal rig).
-        Kdx = self._gain_rows(x_next, x_ref1, self._defl)
+        if not moving and not self.dithering and self.hunt is not None:
+            if self.hunt.step(t, k, s.theta_m):
+                self.dithering = True
+                self.dither.start(t)
+        if moving or not self.dithering:
+            dither = 0.0
+            Kdx = self._gain_rows(x_next, x_ref1, self._defl)
+        else:
+            dither = self.dither.step(t, k)
+            Kdx = self._gain_rows_d(x_next, x_ref1, self._defl, self.dither.x_d)
         e = est.theta_list[j] - theta_ref
         xi_new = self.xi + h * e
         u_fb = -Kdx[0] - self.Ki * xi_new - self.Ku * self.v_last
-        if moving or not (self.opt.demand_eps > 0.0 and mod.tau_coulomb > 0.0):
+        if (moving or self.dithering
+                or not (self.opt.demand_eps > 0.0 and mod.tau_coulomb > 0.0)):
+            # while moving, and at rest with the dither (the motor slides: its predicted
+            # velocity, dither included, has a sign)
             self.tau_fric = self.friction_torque(x_mid[m] if moving else x_next[m])
         else:
             # A stuck motor has no velocity to take friction's sign from, and a quantised
@@ -317,7 +353,7 @@ class DampedPid:
             # torque (static friction may hold a load torque: it is left out).
             self.tau_fric = mod.tau_coulomb * fixed_math.tanh(
                 mod.k_t * u_fb / (self.opt.demand_eps * mod.tau_coulomb))
-        u = (tau_ff + self.tau_fric - est.d_motor - est.tau_ext) / mod.k_t + u_fb
+        u = (tau_ff + self.tau_fric - est.d_motor - est.tau_ext) / mod.k_t + u_fb + dither
         i_max = self.cfg.drive.i_max
         u_sat = min(max(u, -i_max), i_max)
         # Anti-windup: integrate only when not saturated (or when it unwinds).
@@ -343,10 +379,18 @@ class DampedPid:
     def get_state(self) -> dict[str, Any]:
         return {"traj": self.traj.to_dict(), "xi": self.xi,
                 "u_last": self.u_last, "v_last": self.v_last,
-                "tau_fric": self.tau_fric, "theta_ref_now": self.theta_ref_now}
+                "tau_fric": self.tau_fric, "theta_ref_now": self.theta_ref_now,
+                "dithering": self.dithering,
+                "dither_start": self.dither.t_start if self.dither is not None else None,
+                "hunt": self.hunt.get_state() if self.hunt is not None else None}
 
     def set_state(self, st: dict[str, Any]) -> None:
         self.traj = trajectory_from_dict(st["traj"])
         self._ref_cache, self._ref_rest = {}, None
         for name in ("xi", "u_last", "v_last", "tau_fric", "theta_ref_now"):
             setattr(self, name, float(st[name]))
+        self.dithering = bool(st["dithering"])
+        if self.dither is not None:
+            self.dither.start(float(st["dither_start"]))
+        if self.hunt is not None:
+            self.hunt.set_state(st["hunt"])

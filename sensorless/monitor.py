@@ -98,13 +98,17 @@ class Monitor:
         h: sample time (s).
         q: one encoder count (rad), 0 for an ideal encoder.
         at_rest_checks: False for the estimation test (the forcing is intended).
+        dither: the motor's dither amplitude at rest (rad, :mod:`sensorless.dither`):
+            the ``not still`` bound grows by 2.5 x it (its p-p, and a quarter for the
+            model's error in the motor's impedance).
     """
 
     def __init__(self, model: IdentifiedModel, i_max: float, h: float, q: float,
-                 cfg: MonitorConfig = MonitorConfig(), at_rest_checks: bool = True) -> None:
+                 cfg: MonitorConfig = MonitorConfig(), at_rest_checks: bool = True,
+                 dither: float = 0.0) -> None:
         self.cfg, self.i_max, self.h = cfg, float(i_max), float(h)
         self.reach = model.n * model.k_t * i_max / model.k + cfg.margin
-        self.span_max = cfg.angle_still + cfg.still_counts * q
+        self.span_max = cfg.angle_still + cfg.still_counts * q + 2.5 * dither
         self.n_window = max(1, int(round(cfg.t_window / h)))
         self.lo = self.hi = math.nan  # the count angle's range in the current window
         self.swinging = 0  # windows in a row whose span exceeded span_max

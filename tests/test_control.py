@@ -137,15 +137,16 @@ def test_setpoint_non_default_plants(name: str, plant: dict) -> None:
     assert p2p <= TARGET, math.degrees(p2p)
 
 
-@pytest.mark.xfail(reason="known weakness: with 1 mN m Coulomb friction (5x the rig's) the "
-                          "loads keep 0.14 deg p-p (0.2-0.4 before the friction was "
-                          "compensated by the feedback's demand)", strict=True)
-def test_setpoint_heavy_friction() -> None:
+@pytest.mark.parametrize("j", [1, 2, 3])
+def test_setpoint_heavy_friction(j: int) -> None:
+    """5x the rig's Coulomb friction (1 mN m): the loads end still on target.  Without
+    the dither at rest (``dither`` 0) the motor's stick-slip kept them 0.14 deg p-p."""
     p = replace(REALISTIC, seed=5, tau_coulomb=1e-3, b_visc=1e-5)
-    cfg = config(controlled_mass=2, theta_ref=math.pi / 2, trajectory_time=2.0)
+    cfg = config(controlled_mass=j, theta_ref=math.pi / 2, trajectory_time=2.0)
     run = closed_loop(p, identified(p), cfg, T=8.0)
-    err, p2p, _, _ = setpoint_metrics(run, 2, math.pi / 2)
-    assert abs(err) <= TARGET and p2p <= TARGET
+    err, p2p, _, _ = setpoint_metrics(run, j, math.pi / 2)
+    assert abs(err) <= TARGET, math.degrees(err)
+    assert p2p <= TARGET, math.degrees(p2p)
 
 
 def test_start_later_from_ringing_state() -> None:

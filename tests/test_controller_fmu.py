@@ -181,8 +181,9 @@ CONTRACT = {  # INTERFACE.md, Controller table: name -> (causality, unit); None 
     **{f"theta_hat[{i}]": ("output", "rad") for i in (1, 2, 3)},
     **{f"J[{i}]": ("parameter", "kg.m2") for i in (1, 2, 3)},
 }
-#: Reals without a physical unit (none: kp, ki, kd are gains in A/rad, A/(rad s), A s/rad).
-DIMENSIONLESS: set[str] = set()
+#: Reals without a physical unit: amplitudes in encoder counts (kp, ki, kd are gains in
+#: A/rad, A/(rad s), A s/rad).
+DIMENSIONLESS: set[str] = {"dither", "dither_trigger"}
 
 
 def test_units_descriptions_and_contract(ctrl_dir: Path) -> None:

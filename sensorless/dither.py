@@ -1,0 +1,153 @@
+"""Dither at rest: a small periodic motor motion, well above the chain's modes, that
+keeps a hunting motor sliding once the reference has come to rest (issue "real rigs",
+item 3: a drive that holds still when it has arrived).
+
+Why.  Once arrived, a motor with Coulomb friction may stick and slip against the
+command the count noise drives (at 5x the rig's friction a limit cycle of 20 counts a
+second, the loads 0.11-0.12 deg p-p), or walk across its counts.  A sinusoidal motor
+motion of a few counts at a frequency the chain does not follow (the first load moves
+0.2-0.5 % of the motor's amplitude at 50 Hz, the others 1e-4 of it) changes that: the
+motor never sticks, so the Coulomb friction is a known square wave in the direction of
+the (predicted) motor velocity, compensated as while moving, and the loop sees no dead
+zone.
+
+When.  Only once the motor hunts (:class:`HuntDetector`; ``dither_trigger``): a motor
+that sits in its count is best left alone.  The dither's own count toggling is not
+free: the averaged quantiser of a sine of 2 counts still ripples by ~0.05 count (the
+Bessel term ``J0(4 pi)``), and on the nominal rig an always-on dither doubles the loads'
+residual (0.012 -> 0.02 deg p-p).  200 random rigs (``benchmarks/random_rigs.py``, seed
+3): 152 end still without the dither, 186 with it always on, 181 with it started when
+the motor hunts (README, "Dither at rest").
+
+The feedback must not fight it: the dither's periodic steady-state response on the
+identified chain (``x_d``, the same discrete model the observer runs, exact at the
+samples for the held input) is subtracted from the observer's prediction before the
+gains, so the law acts on the motion the dither does not explain.  The steady state,
+not a simulation from rest: the rigid mode would integrate the start into a drift, and
+the chain's nearly undamped modes would keep the start's transient for ever, which
+the loop would then reproduce on the loads (200 rigs: 185 against 186).
+
+The period is a whole number of steps (``round(1 / (f h))``), so the sequence repeats
+exactly; the amplitude ramps in over ``t_ramp`` so the arrival is not kicked (the
+response is scaled with it: the ramp is slow against the period).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from flexdrive_common import fixed_linalg, fixed_math
+from flexdrive_common.chain import modal_frequencies
+from flexdrive_common.errors import ParameterError
+from sensorless.model import DiscreteModel
+
+
+class RestDither:
+    """The dither command and its response on the identified chain.
+
+    Args:
+        dm: the identified model, discretised (its chain part drives ``x_d``).
+        counts: the motor's amplitude (counts of the encoder).
+        freq: frequency (Hz); the period is rounded to a whole number of steps.
+        q: one count (rad).
+        t_start: when the reference comes to rest (s): the ramp starts there.
+        t_ramp: ramp-in time (s).
+    """
+
+    def __init__(self, dm: DiscreteModel, counts: float, freq: float, q: float, t_start: float,
+                 t_ramp: float = 0.3) -> None:
+        mod, h = dm.model, dm.h
+        self.period = n = int(round(1.0 / (freq * h)))
+        if n < 4:
+            raise ParameterError("dither_freq", freq, f"a period of {n} steps at h = {h:g} s: "
+                                 "at least 4 are needed")
+        w = 2.0 * math.pi / (n * h)
+        w_top = float(np.max(modal_frequencies(mod.J_m, mod.J, mod.k)))
+        if w < 2.0 * w_top:
+            raise ParameterError("dither_freq", freq, f"must be above twice the identified "
+                                 f"chain's highest mode, {w_top / (2.0 * math.pi):.3g} Hz")
+        # periodic response to u_n = sin(w n h): x_n = Xr sin(w n h) + Xi cos(w n h), with
+        # (z I - Phi) (Xr + j Xi) = Gam at z = exp(j w h), solved as one real system
+        # (fixed order: the same bits on every CPU)
+        nc = dm.nc
+        c, s_ = fixed_math.cos(w * h), fixed_math.sin(w * h)
+        A = np.zeros((2 * nc, 2 * nc))
+        A[:nc, :nc] = A[nc:, nc:] = c * np.eye(nc) - dm.chain_phi
+        A[:nc, nc:] = -s_ * np.eye(nc)
+        A[nc:, :nc] = s_ * np.eye(nc)
+        X = fixed_linalg.solve(A, np.concatenate([dm.chain_gam, np.zeros(nc)]))
+        Xr, Xi = X[:nc], X[nc:]
+        gain = math.hypot(float(Xr[0]), float(Xi[0]))  # motor angle per A of dither
+        #: amplitude of the dither current (A)
+        self.amplitude = counts * q / gain
+        #: the motor's amplitude the dither is designed for (rad)
+        self.motor_amplitude = counts * q
+        sc = [fixed_math.sincos(2.0 * math.pi * i / n) for i in range(n)]
+        self.table = [si for si, _ in sc]
+        # the response at t_i per A, one list per phase i (the state before u_i acts)
+        self.response = [(Xr * si + Xi * ci).tolist() for si, ci in sc]
+        self.t_start, self.t_ramp = float(t_start), float(t_ramp)
+        self.x_d: list[float] = [0.0] * nc  # the dither's response at t_{k+1}
+
+    def start(self, t: float) -> None:
+        """Start (the ramp) at ``t`` (s)."""
+        self.t_start = float(t)
+
+    def step(self, t: float, k: int) -> float:
+        """Sample ``k`` (time ``t``, s): ``x_d`` becomes the response at ``t_{k+1}``;
+        returns the dither (A) for ``[t_{k+1}, t_{k+2}]``."""
+        ramp = (t - self.t_start) / self.t_ramp if self.t_ramp > 0.0 else 1.0
+        scale = self.amplitude * (1.0 if ramp >= 1.0 else max(ramp, 0.0))
+        i = (k + 1) % self.period
+        self.x_d = [scale * v for v in self.response[i]]
+        return scale * self.table[i]
+
+
+class HuntDetector:
+    """Tells a motor that hunts at rest from one that sits: the count's span within
+    fixed windows of ``n_window`` samples, from ``t_from`` (s) on.  A motor that sits
+    toggles one count edge (a span of 1 count per window on the rig, 2000 to 8000
+    counts, with or without friction); one in a friction limit cycle spans 20 counts
+    and more per second (5x the rig's friction at 8000 counts), and one that walks
+    (the random rigs' misses) 2-3.
+
+    Args:
+        q: one count (rad).
+        counts: the span (counts) that is hunting.
+        t_from: when to start looking (s): after the arrival's transient.
+        n_window: window length (samples).
+        windows: windows in a row that must span more (one wider window is a
+            settling motor's last count change).
+    """
+
+    def __init__(self, q: float, counts: float, t_from: float, n_window: int,
+                 windows: int = 2) -> None:
+        self.span = counts * q
+        self.t_from, self.n_window = float(t_from), int(n_window)
+        self.lo = self.hi = math.nan
+        self.hunting = False
+        self.run = 0  # windows in a row that spanned more
+        self.windows = int(windows)
+
+    def step(self, t: float, k: int, theta_count: float) -> bool:
+        """One sample (index ``k``, time ``t``, the count angle in rad); True from the
+        end of the ``windows``-th window in a row that spanned more than ``counts`` on."""
+        if self.hunting or t < self.t_from:
+            return self.hunting
+        if not self.lo == self.lo:
+            self.lo = self.hi = theta_count
+        self.lo, self.hi = min(self.lo, theta_count), max(self.hi, theta_count)
+        if (k + 1) % self.n_window == 0:  # the window ends
+            self.run = self.run + 1 if self.hi - self.lo > self.span else 0
+            self.hunting = self.run >= self.windows
+            self.lo = self.hi = math.nan
+        return self.hunting
+
+    def get_state(self) -> dict[str, Any]:
+        return {"lo": self.lo, "hi": self.hi, "hunting": self.hunting, "run": self.run}
+
+    def set_state(self, st: dict[str, Any]) -> None:
+        self.lo, self.hi, self.hunting = float(st["lo"]), float(st["hi"]), bool(st["hunting"])
+        self.run = int(st["run"])

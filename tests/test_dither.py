@@ -1,0 +1,191 @@
+"""The dither at rest (sensorless.dither): its response model, its amplitude on the true
+plant, its refusals, its state, and what it does for a drive with heavy friction.
+
+Independent truths: scipy's discrete simulation of the identified chain (the response
+the feedback must not see), the plant's true motor angle (the amplitude), and the same
+closed loop with the dither off (the friction case it exists for)."""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from flexdrive_common.errors import ParameterError
+from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
+from sensorless.config import ControllerConfig
+from sensorless.dither import HuntDetector, RestDither
+from sensorless.model import DiscreteModel, IdentifiedModel
+from sensorless.supervisor import SensorlessController
+
+H = 1e-3
+Q2000 = 2.0 * math.pi / 2000
+
+
+def _model(p: DriveParameters) -> IdentifiedModel:
+    return IdentifiedModel(J_m=p.J_m, J=p.J, k=p.k, B=p.B, k_t=p.k_t)
+
+
+def test_response_is_the_identified_chains_periodic_steady_state() -> None:
+    """``x_d`` is a periodic solution of the identified chain driven by the dither:
+    ``x_{n+1} = chain_phi x_n + chain_gam u_n`` over a whole period (checked with numpy's
+    products, not the fixed-order solve it comes from), with no rigid drift (the
+    momentum over a period is zero) and the motor at ``counts`` counts."""
+    dm = DiscreteModel(_model(DriveParameters()), H, 100.0)
+    d = RestDither(dm, 2.0, 50.0, Q2000, t_start=0.0, t_ramp=0.0)
+    assert d.period == 20
+    xs, us = [], []
+    for k in range(-1, d.period + 1):
+        us.append(d.step(k * H, k))
+        xs.append(list(d.x_d))  # the state at t_{k+1}, before us[-1] acts
+    X, U = np.array(xs), np.array(us)
+    pred = X[:-1] @ dm.chain_phi.T + U[:-1, None] * dm.chain_gam[None, :]
+    np.testing.assert_allclose(pred, X[1:], rtol=0, atol=1e-12 * np.abs(X).max())
+    np.testing.assert_array_equal(X[0], X[d.period])  # periodic, bit for bit
+    masses = np.array([dm.model.J_m, *dm.model.J])
+    m = dm.m
+    momentum = X[:d.period, m:] @ masses  # per sample; its mean is the rigid drift
+    assert abs(float(np.sum(momentum))) < 1e-12 * float(np.abs(momentum).max())
+    # the motor's amplitude: the fundamental through 20 samples
+    ph = 2 * np.pi * np.arange(d.period) / d.period
+    amp = 2 / d.period * abs(np.sum(X[:d.period, 0] * np.exp(-1j * ph)))
+    assert amp == pytest.approx(2.0 * Q2000, rel=1e-9)
+
+
+@pytest.mark.parametrize("k", [0.11, 0.25])
+def test_the_motor_moves_by_the_counts_and_the_loads_do_not(k: float) -> None:
+    """On the true plant (no friction, ideal current loop), the dither alone moves the
+    motor by ``counts`` counts (the fundamental at 50 Hz, within 1 %), the first load by
+    what its spring passes, ``k / (J_1 w^2 - k)`` of that (0.2-0.5 %, within 5 %), and the
+    others by less than 1e-4 of it."""
+    p = DriveParameters(k=k)
+    d = RestDither(DiscreteModel(_model(p), H, 100.0), 2.0, 50.0, Q2000, t_start=0.0,
+                   t_ramp=0.2)
+    plant = FlexibleDriveModel(p)
+    u, x = 0.0, []
+    for i in range(3000):
+        plant.step(u, 0.0, H)
+        u = d.step(i * H, i)
+        x.append(plant.x[:4].copy())  # the true angles, motor first
+    x = np.array(x[2000:])
+    t = np.arange(len(x))
+    # least squares: a line (the rigid motion the ramp left) and the 50 Hz fundamental
+    A = np.column_stack([np.ones_like(t), t, np.sin(2 * np.pi * t / d.period),
+                         np.cos(2 * np.pi * t / d.period)])
+    coef = np.linalg.lstsq(A, x, rcond=None)[0]
+    amp = np.hypot(coef[2], coef[3])
+    assert amp[0] == pytest.approx(2.0 * Q2000, rel=0.01)
+    w2 = (2 * np.pi * 50.0) ** 2
+    assert amp[1] == pytest.approx(amp[0] * k / (p.J[0] * w2 - k), rel=0.05)
+    assert amp[2:].max() < 1e-4 * amp[0]
+
+
+def test_refuses_a_frequency_the_chain_follows() -> None:
+    dm = DiscreteModel(_model(DriveParameters()), H, 100.0)
+    with pytest.raises(ParameterError, match="dither_freq"):
+        RestDither(dm, 2.0, 10.0, Q2000, 0.0)
+    with pytest.raises(ParameterError, match="dither_freq"):
+        RestDither(dm, 2.0, 400.0, Q2000, 0.0)  # 2.5 steps a period
+    with pytest.raises(ParameterError, match="dither"):
+        ControllerConfig.from_parameters({"dither": -1.0})
+
+
+#: 5x the rig's Coulomb friction (1 mN m), the rig's encoder and current noise
+RIG = DriveParameters(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=1e-3, b_visc=1e-5,
+                      seed=5)
+
+
+def _closed_loop(plant_p: DriveParameters, par: dict, T: float,
+                 save_at: float | None = None) -> tuple[np.ndarray, list, SensorlessController, dict]:
+    """Mode 2 on the true k, B (the friction 20 % low), controlling load 2 unless ``par``
+    says otherwise; the true angles per step, the commands, the controller, and (at
+    ``save_at`` s) the saved states."""
+    cfg = ControllerConfig.from_parameters({
+        "mode": 2, "k_hat_start": plant_p.k, "B_hat_start": plant_p.B,
+        "tau_coulomb_start": 0.8 * plant_p.tau_coulomb, "b_visc_start": plant_p.b_visc,
+        "encoder_cpr": plant_p.encoder_cpr, **{"controlled_mass": 2, **par}})
+    ctrl, plant = SensorlessController(cfg), FlexibleDriveModel(plant_p)
+    u, th, us, saved = 0.0, [], [], {}
+    for i in range(int(round(T / H))):
+        if save_at is not None and i == int(round(save_at / H)):
+            saved = json.loads(json.dumps({"c": ctrl.get_state(), "p": plant.get_state(), "u": u}))
+        y = plant.outputs
+        u_next = ctrl.step(y.i_a, y.omega_m).i_ref
+        plant.step(u, 0.0, H)
+        u = u_next
+        th.append(plant.outputs.theta)
+        us.append(u)
+    return np.array(th), us, ctrl, saved
+
+
+@pytest.mark.parametrize("j", [1, 3])
+def test_heavy_friction_needs_the_dither(j: int) -> None:
+    """5x the rig's friction, 6 s after a 2 s move (mode 2, the true chain, the friction
+    identified 20 % low): still with the dither (<= 0.05 deg p-p on every load, the
+    controlled one within 0.05 deg); the same loop without it is not: the motor's
+    stick-slip keeps the loads 0.11-0.12 deg p-p."""
+    ref = math.pi / 2
+    p2p = {}
+    for dither in (2.0, 0.0):
+        th, _, ctrl, _ = _closed_loop(RIG, {"dither": dither, "controlled_mass": j}, T=8.0)
+        assert not ctrl.out.fault, ctrl.messages
+        last = th[-1000:]
+        p2p[dither] = math.degrees(float(np.ptp(last, axis=0).max()))
+        if dither:
+            assert abs(math.degrees(last[:, j - 1].mean() - ref)) <= 0.05
+    assert p2p[2.0] <= 0.05, p2p
+    assert p2p[0.0] > 0.05, p2p
+
+
+def test_restored_mid_dither_continues_bit_for_bit() -> None:
+    """Saved with the dither running (started by the hunting motor), restored into a
+    fresh controller: the same commands bit for bit."""
+    th, us, ctrl, saved = _closed_loop(RIG, {}, T=6.0, save_at=5.0)
+    assert saved["c"]["law"]["dithering"] and ctrl.law.dither.t_start < 5.0
+    cfg = ctrl.cfg
+    ctrl = SensorlessController(cfg)
+    ctrl.set_state(saved["c"])
+    plant = FlexibleDriveModel(RIG)
+    plant.set_state(saved["p"])
+    u, again = saved["u"], []
+    for _ in range(1000):
+        y = plant.outputs
+        u_next = ctrl.step(y.i_a, y.omega_m).i_ref
+        plant.step(u, 0.0, H)
+        u = u_next
+        again.append(u)
+    assert again == us[5000:]
+
+
+def test_a_motor_that_sits_gets_no_dither() -> None:
+    """The rig with its sensors and friction: the motor sits in its count once arrived,
+    the dither never starts, and the commands are those of ``dither`` 0 bit for bit."""
+    rig = DriveParameters(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=5)
+    for j in (1, 3):
+        _, us, ctrl, _ = _closed_loop(rig, {"controlled_mass": j}, T=10.0)
+        _, us0, _, _ = _closed_loop(rig, {"controlled_mass": j, "dither": 0.0}, T=10.0)
+        assert not ctrl.law.dithering
+        assert us == us0
+
+
+def test_hunt_detector() -> None:
+    """A count toggling one edge is sitting; one that spans 2 counts in two 0.25 s
+    windows in a row hunts, from the end of the second; one wide window is not enough;
+    nothing counts before ``t_from``."""
+    q = Q2000
+    def run(counts: list[int], t_from: float = 0.0) -> int | None:
+        d = HuntDetector(q, 1.5, t_from, 250)
+        for k, c in enumerate(counts):
+            if d.step(k * H, k, c * q):
+                return k
+        return None
+    toggle = [k % 2 for k in range(3000)]
+    assert run(toggle) is None
+    walk = [int(2.5 + 2.5 * math.sin(2 * math.pi * k / 200)) for k in range(3000)]
+    assert run(walk) == 499  # the end of the second window
+    once = toggle[:600] + [3] + toggle[601:]
+    assert run(once) is None
+    assert run(walk, t_from=1.0) == 1499  # windows [1000, 1250), [1250, 1500)
