@@ -80,7 +80,9 @@ def run_one(args: tuple[int, dict, dict]) -> dict:
     k_told = (told_stiffness(np.array(c.chain.lines), pl.J_m, pl.J, pl.k, pl.B, pl.b_visc, cfg.drive)
               if c.chain is not None and c.out.k_hat else math.nan)
     k_err_told = 100.0 * (c.out.k_hat / k_told - 1.0) if math.isfinite(k_told) else math.nan
+    dithered = bool(getattr(c.law, "dithering", False))  # the dither at rest ran
     return dict(i=i, ok=ok, still=still, err=err, p2p=p2p, k_err=k_err, fault=bool(c.out.fault),
+                dithered=dithered,
                 k_told_pct=100.0 * (k_told / pl.k - 1.0), k_err_told=k_err_told,
                 ok_told=still and abs(k_err_told) <= 0.5,
                 why=(c.messages or [""])[0][:120], plant=plant, load=j)
@@ -134,6 +136,10 @@ def main() -> None:
     print(f"{n_still} of {len(res)} rigs ({100.0 * n_still / len(res):.1f} %) meet the final-error "
           "and p-p targets without a fault (k_hat aside)")
     print_classes(res)
+    dith = [r for r in res if r["dithered"]]
+    print(f"the dither at rest started in {len(dith)} rigs (the motor hunted); "
+          f"{sum(r['still'] for r in dith)} of them end still, "
+          f"{sum(r['still'] for r in res if not r['dithered'])} of the other {len(res) - len(dith)}")
     # k_hat's scale is the told inertias' (tests/test_identification.py: a plant scaled as
     # a whole is invisible from the motor side): k_hat against what they allow
     identified = [r for r in res if math.isfinite(r["k_err_told"])]
