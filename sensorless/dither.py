@@ -88,7 +88,12 @@ class RestDither:
         self.table = [si for si, _ in sc]
         # the response at t_i per A, one list per phase i (the state before u_i acts)
         self.response = [(Xr * si + Xi * ci).tolist() for si, ci in sc]
-        self.t_start, self.t_ramp = float(t_start), float(t_ramp)
+        # the same products at full amplitude (scale * v with scale = amplitude), made once
+        a = self.amplitude
+        self.table_full = [a * v for v in self.table]
+        self.response_full = [[a * v for v in r] for r in self.response]
+        self.t_ramp = float(t_ramp)
+        self.start(t_start)
         self.x_d: list[float] = [0.0] * nc  # the dither's response at t_{k+1}
 
     def start(self, t: float) -> None:
@@ -98,9 +103,12 @@ class RestDither:
     def step(self, t: float, k: int) -> float:
         """Sample ``k`` (time ``t``, s): ``x_d`` becomes the response at ``t_{k+1}``;
         returns the dither (A) for ``[t_{k+1}, t_{k+2}]``."""
-        ramp = (t - self.t_start) / self.t_ramp if self.t_ramp > 0.0 else 1.0
-        scale = self.amplitude * (1.0 if ramp >= 1.0 else max(ramp, 0.0))
         i = (k + 1) % self.period
+        ramp = (t - self.t_start) / self.t_ramp if self.t_ramp > 0.0 else 1.0
+        if ramp >= 1.0:  # the per-step path: the tables at full amplitude
+            self.x_d = self.response_full[i]
+            return self.table_full[i]
+        scale = self.amplitude * max(ramp, 0.0)
         self.x_d = [scale * v for v in self.response[i]]
         return scale * self.table[i]
 
