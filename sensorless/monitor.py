@@ -120,24 +120,34 @@ class Monitor:
         self.duty = 0.0  # averaged share of samples at a limit
         self.nu = 0.0  # averaged |innovation|
         self.k = 0
+        self._at_limit = self.i_max * (1.0 - 1e-9)
+        # warm once k h >= t_window (the same test as a product, made once)
+        self._k_warm = next(k for k in range(1, 10 ** 9) if k * self.h >= cfg.t_window)
 
     def step(self, t: float, u: float, theta_m: float, theta_ref: float, t_rest: float,
              innovation: float) -> None:
         """One sample; raises :class:`FaultDetected`.  ``t_rest``: when the reference
         came (or comes) to rest (s), ``inf`` for a trajectory that does not."""
         c, a = self.cfg, self.a
-        self.k += 1
-        at = abs(u) >= self.i_max * (1.0 - 1e-9)
-        s = math.copysign(1.0, u) if at else 0.0
-        self.run = self.run + 1 if (at and s == self.sign) else (1 if at else 0)
+        self.k = k = self.k + 1
+        at = abs(u) >= self._at_limit
+        if at:
+            s = 1.0 if u > 0.0 else -1.0  # copysign for a non-zero u at the limit
+            self.run = self.run + 1 if s == self.sign else 1
+        else:
+            s = 0.0
+            self.run = 0
         self.sign = s
         self.duty = a * self.duty + (1.0 - a) * (1.0 if at else 0.0)
         # the count angle's span over consecutive windows of t_window
-        if self.k % self.n_window == 1 or self.n_window == 1 or not self.lo == self.lo:
+        if k % self.n_window == 1 or self.n_window == 1 or not self.lo == self.lo:
             self.lo = self.hi = theta_m
-        self.lo, self.hi = min(self.lo, theta_m), max(self.hi, theta_m)
+        elif theta_m < self.lo:
+            self.lo = theta_m
+        elif theta_m > self.hi:
+            self.hi = theta_m
         self.nu = a * self.nu + (1.0 - a) * abs(innovation)
-        warm = self.k * self.h >= c.t_window
+        warm = k >= self._k_warm
         if self.run * self.h >= c.t_limit:
             raise FaultDetected("current limit", f"i_ref at {s * self.i_max:+g} A for "
                                 f"{self.run * self.h:.3f} s in a row (limit {c.t_limit:g} s)")

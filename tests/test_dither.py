@@ -121,16 +121,18 @@ def _closed_loop(plant_p: DriveParameters, par: dict, T: float,
     return np.array(th), us, ctrl, saved
 
 
-@pytest.mark.parametrize("j", [1, 3])
-def test_heavy_friction_needs_the_dither(j: int) -> None:
+@pytest.mark.parametrize("seed,j", [(5, 1), (6, 3), (7, 2)])
+def test_heavy_friction_needs_the_dither(seed: int, j: int) -> None:
     """5x the rig's friction, 6 s after a 2 s move (mode 2, the true chain, the friction
     identified 20 % low): still with the dither (<= 0.05 deg p-p on every load, the
-    controlled one within 0.05 deg); the same loop without it is not: the motor's
-    stick-slip keeps the loads 0.11-0.12 deg p-p."""
+    controlled one within 0.05 deg; 0.028-0.047 deg over loads 1-3 and seeds 5-7); the
+    same loop without it is not: the motor's stick-slip keeps the loads 0.11-0.15 deg
+    p-p."""
     ref = math.pi / 2
     p2p = {}
+    rig = replace(RIG, seed=seed)
     for dither in (2.0, 0.0):
-        th, _, ctrl, _ = _closed_loop(RIG, {"dither": dither, "controlled_mass": j}, T=8.0)
+        th, _, ctrl, _ = _closed_loop(rig, {"dither": dither, "controlled_mass": j}, T=8.0)
         assert not ctrl.out.fault, ctrl.messages
         last = th[-1000:]
         p2p[dither] = math.degrees(float(np.ptp(last, axis=0).max()))
