@@ -11,7 +11,9 @@
   runs it.
 
 Each on the default scenario's conditions (``setpoint_load3``: realistic sensors, seed
-11): mode 2 (control only: a 90 deg move of load 3, then holding) and mode 0 (both
+11): mode 2 (control only: a 90 deg move of load 3, then holding; told no friction, the
+motor hunts once arrived and the dither at rest starts: timed too with ``dither`` 0, so
+its cost is a ratio in the same run) and mode 0 (both
 off-line experiments, the identification, then control: 44 s). Every timing runs in a
 fresh child process (PythonFMU FMUs share the host's modules), the cases alternating
 within each round; best of ``--repeat`` rounds. Instantiation is outside the timing;
@@ -87,14 +89,15 @@ PASS_CTRL = textwrap.dedent('''\
     ''')
 
 
-def conditions(mode: int) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The default scenario's plant and controller start values (seed given), in ``mode``."""
+def conditions(mode: int, extra: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The default scenario's plant and controller start values (seed given), in ``mode``,
+    with the controller parameters ``extra`` on top."""
     from harness.scenarios import load_scenario
 
     scn = load_scenario(SCENARIO)
     plant = dict(scn.plant)
     plant.setdefault("seed", scn.seed)
-    return plant, {**scn.controller, "mode": mode}
+    return plant, {**scn.controller, "mode": mode, **(extra or {})}
 
 
 def scenario_duration() -> float:
@@ -104,11 +107,12 @@ def scenario_duration() -> float:
 
 
 # ------------------------------------------------------------------ child modes
-def child_fmpy(plant: str, controller: str, mode: int, seconds: float) -> float:
+def child_fmpy(plant: str, controller: str, mode: int, seconds: float,
+               extra: dict[str, Any] | None = None) -> float:
     """Seconds per step of the stepping loop on the harness master."""
     from harness.master import CoSimulation
 
-    p_start, c_start = conditions(mode) if mode >= 0 else ({}, {})
+    p_start, c_start = conditions(mode, extra) if mode >= 0 else ({}, {})
     with CoSimulation(plant, controller) as sim:
         sim.run(0.2, plant_start=p_start, controller_start=c_start,
                 record=["plant.i_a"], progress=False)  # untimed: imports, first instance
@@ -117,12 +121,12 @@ def child_fmpy(plant: str, controller: str, mode: int, seconds: float) -> float:
     return res.wall_time / res.steps_done
 
 
-def child_plain(mode: int, seconds: float) -> float:
+def child_plain(mode: int, seconds: float, extra: dict[str, Any] | None = None) -> float:
     from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
     from sensorless.config import ControllerConfig
     from sensorless.supervisor import SensorlessController
 
-    p_start, c_start = conditions(mode)
+    p_start, c_start = conditions(mode, extra)
     n = round(seconds / H)
 
     def run(n: int) -> float:
@@ -190,11 +194,12 @@ def in_child(case: dict[str, Any]) -> float | None:
 def run_child(case: dict[str, Any]) -> None:
     kind = case["kind"]
     if kind == "fmpy":
-        t = child_fmpy(case["plant"], case["controller"], case["mode"], case["seconds"])
+        t = child_fmpy(case["plant"], case["controller"], case["mode"], case["seconds"],
+                       case.get("extra"))
     elif kind == "floor":
         t = child_fmpy(case["plant"], case["controller"], -1, case["seconds"])
     elif kind == "plain":
-        t = child_plain(case["mode"], case["seconds"])
+        t = child_plain(case["mode"], case["seconds"], case.get("extra"))
     elif kind == "libcosim":
         t = child_libcosim(case["mode"], case["seconds"])
     else:
@@ -293,6 +298,10 @@ def main() -> None:
                                            "mode": mode, "seconds": secs}
             cases[f"plain, mode {mode}"] = {"kind": "plain", "mode": mode, "seconds": secs}
             cases[f"libcosim, mode {mode}"] = {"kind": "libcosim", "mode": mode, "seconds": secs}
+        # what the dither at rest costs when it runs (mode 2 is told no friction: the motor
+        # hunts once arrived and the dither starts): the same run with it off
+        for kind in ("fmpy", "plain"):
+            cases[f"{kind}, mode 2, dither 0"] = {**cases[f"{kind}, mode 2"], "extra": {"dither": 0.0}}
         best: dict[str, float] = {}
         for _ in range(args.repeat if "steps" in parts else 0):  # cases alternate per round
             for name, case in cases.items():

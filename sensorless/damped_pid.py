@@ -314,7 +314,7 @@ class DampedPid:
             x_ref1 = self._reference((k + 1) * h)[0]
             x_mid, tau_ff = self._reference((k + 1.5) * h)
         else:  # at rest: one reference for t_k and every later time
-            x_mid, tau_ff = self._reference(t)
+            x_mid, tau_ff = self._ref_rest if self._ref_rest is not None else self._reference(t)
             x_ref0 = x_ref1 = x_mid
         # the controlled load's reference now (the deflection below is 0 for it)
         self.theta_ref_now = theta_ref = x_ref0[j]
