@@ -212,10 +212,8 @@ class DampedPid:
         self._Ki_pid = float(self.K_pid[nc])
         defl = mod.deflection(mod.tau_load)
         self._defl = (defl - defl[self.j]).tolist()
-        # [K dx, K_pid dx] with dx = x_next - (x_ref + defl) (module docstring), one
-        # fixed-order sum per row over (x_next, x_ref, defl)
         # once at rest, the dither (sensorless.dither) and its response x_d on the
-        # identified chain, which the gains do not see: [K (x_next - x_d) ...]
+        # identified chain, which the gains do not see
         q = cfg.drive.count
         self.dither = (RestDither(dm, c.dither, c.dither_freq, q, self.traj.t_end)
                        if c.dither > 0.0 and q > 0.0 and math.isfinite(self.traj.t_end) else None)
@@ -226,12 +224,15 @@ class DampedPid:
                                   max(1, int(round(self.opt.hunt_window / cfg.h))))
                      if self.dither is not None and c.dither_trigger > 0.0 else None)
         self.dithering = self.dither is not None and self.hunt is None
+        # [K dx, K_pid dx] with dx = x_next - (x_ref + defl) (module docstring), one
+        # fixed-order sum per row over (x_next, x_ref, defl), and with the dither
+        # running over (x_next, x_ref, defl, x_d)
         rows = [self.K] + ([self.K_pid[:nc]] if c.gains_given else [])
         self._gain_rows = fixed_linalg.matvec(
             np.array([np.concatenate([g, -g, -g[:self.m]]) for g in rows]), "damped_pid_gains")
-        self._gain_rows_d = fixed_linalg.matvec(
+        self._gain_rows_d = (fixed_linalg.matvec(
             np.array([np.concatenate([g, -g, -g[:self.m], -g]) for g in rows]),
-            "damped_pid_gains_dither")
+            "damped_pid_gains_dither") if self.dither is not None else None)
         self._ref_cache: dict[float, tuple[list[float], float]] = {}
         self._ref_rest: tuple[list[float], float] | None = None
 

@@ -41,6 +41,7 @@ import numpy as np
 from flexdrive_common import fixed_linalg, fixed_math
 from flexdrive_common.chain import modal_frequencies
 from flexdrive_common.errors import ParameterError
+from sensorless.measurement import CountSpan
 from sensorless.model import DiscreteModel
 
 
@@ -82,8 +83,6 @@ class RestDither:
         gain = math.hypot(float(Xr[0]), float(Xi[0]))  # motor angle per A of dither
         #: amplitude of the dither current (A)
         self.amplitude = counts * q / gain
-        #: the motor's amplitude the dither is designed for (rad)
-        self.motor_amplitude = counts * q
         sc = [fixed_math.sincos(2.0 * math.pi * i / n) for i in range(n)]
         self.table = [si for si, _ in sc]
         # the response at t_i per A, one list per phase i (the state before u_i acts)
@@ -134,7 +133,7 @@ class HuntDetector:
                  windows: int = 2) -> None:
         self.span = counts * q
         self.t_from, self.n_window = float(t_from), int(n_window)
-        self.lo = self.hi = math.nan
+        self.window = CountSpan()
         self.hunting = False
         self.run = 0  # windows in a row that spanned more
         self.windows = int(windows)
@@ -144,18 +143,15 @@ class HuntDetector:
         end of the ``windows``-th window in a row that spanned more than ``counts`` on."""
         if self.hunting or t < self.t_from:
             return self.hunting
-        if not self.lo == self.lo:
-            self.lo = self.hi = theta_count
-        self.lo, self.hi = min(self.lo, theta_count), max(self.hi, theta_count)
+        self.window.add(theta_count)
         if (k + 1) % self.n_window == 0:  # the window ends
-            self.run = self.run + 1 if self.hi - self.lo > self.span else 0
+            self.run = self.run + 1 if self.window.close() > self.span else 0
             self.hunting = self.run >= self.windows
-            self.lo = self.hi = math.nan
         return self.hunting
 
     def get_state(self) -> dict[str, Any]:
-        return {"lo": self.lo, "hi": self.hi, "hunting": self.hunting, "run": self.run}
+        return {**self.window.get_state(), "hunting": self.hunting, "run": self.run}
 
     def set_state(self, st: dict[str, Any]) -> None:
-        self.lo, self.hi, self.hunting = float(st["lo"]), float(st["hi"]), bool(st["hunting"])
-        self.run = int(st["run"])
+        self.window.set_state(st)
+        self.hunting, self.run = bool(st["hunting"]), int(st["run"])

@@ -118,6 +118,37 @@ class CountAngle:
         self.theta, self._c = float(state["theta"]), float(state["c"])
 
 
+class CountSpan:
+    """The range of the count angle (rad) over a window of samples: :meth:`add` each
+    sample, :meth:`close` at the window's end (the fail-safe's "not still" check and the
+    dither's hunting detector both judge a motor by it)."""
+
+    __slots__ = ("lo", "hi")
+
+    def __init__(self) -> None:
+        self.lo = self.hi = math.nan
+
+    def add(self, theta: float) -> None:
+        if not self.lo == self.lo:  # the window's first sample
+            self.lo = self.hi = theta
+        elif theta < self.lo:
+            self.lo = theta
+        elif theta > self.hi:
+            self.hi = theta
+
+    def close(self) -> float:
+        """The window's span (rad); the next :meth:`add` starts a new window."""
+        span = self.hi - self.lo
+        self.lo = self.hi = math.nan
+        return span
+
+    def get_state(self) -> dict[str, Any]:
+        return {"lo": self.lo, "hi": self.hi}
+
+    def set_state(self, st: dict[str, Any]) -> None:
+        self.lo, self.hi = float(st["lo"]), float(st["hi"])
+
+
 class Sample(NamedTuple):
     """One step's measurements as every block reads them (SI units); a named tuple,
     immutable and cheap to make once per step.

@@ -32,6 +32,7 @@ from flexdrive_common import fixed_math
 from flexdrive_common.chain import modal_frequencies
 from flexdrive_common.errors import FlexDriveError, require_positive
 from sensorless.estimates import ChainEstimate
+from sensorless.measurement import CountSpan
 from sensorless.model import IdentifiedModel
 
 
@@ -110,7 +111,7 @@ class Monitor:
         self.reach = model.n * model.k_t * i_max / model.k + cfg.margin
         self.span_max = cfg.angle_still + cfg.still_counts * q + 2.5 * dither
         self.n_window = max(1, int(round(cfg.t_window / h)))
-        self.lo = self.hi = math.nan  # the count angle's range in the current window
+        self.window = CountSpan()  # the count angle's range in the current window
         self.swinging = 0  # windows in a row whose span exceeded span_max
         self.nu_max = cfg.innovation_counts * q if q > 0 else cfg.sigma
         self.at_rest_checks = at_rest_checks
@@ -140,12 +141,7 @@ class Monitor:
         self.sign = s
         self.duty = a * self.duty + (1.0 - a) * (1.0 if at else 0.0)
         # the count angle's span over consecutive windows of t_window
-        if k % self.n_window == 1 or self.n_window == 1 or not self.lo == self.lo:
-            self.lo = self.hi = theta_m
-        elif theta_m < self.lo:
-            self.lo = theta_m
-        elif theta_m > self.hi:
-            self.hi = theta_m
+        self.window.add(theta_m)
         self.nu = a * self.nu + (1.0 - a) * abs(innovation)
         warm = k >= self._k_warm
         if self.run * self.h >= c.t_limit:
@@ -164,21 +160,22 @@ class Monitor:
             raise FaultDetected("runaway", f"motor at {theta_m:.4g} rad, {theta_m - theta_ref:+.4g} "
                                 f"rad from the reference {theta_ref:.4g} rad; the chain cannot "
                                 f"deflect more than {self.reach:.3g} rad under the current limit")
-        if self.k % self.n_window == 0:  # a window ends: count the windows it swung in
-            swung = t >= t_rest + c.t_settle and self.hi - self.lo > self.span_max
+        if k % self.n_window == 0:  # a window ends: count the windows it swung in
+            span = self.window.close()
+            swung = t >= t_rest + c.t_settle and span > self.span_max
             self.swinging = self.swinging + 1 if swung else 0
             if self.swinging >= c.still_windows:
                 raise FaultDetected("not still", f"{t - t_rest:.2f} s after the reference came "
                                     f"to rest the motor still swings over "
-                                    f"{math.degrees(self.hi - self.lo):.3g} deg within {c.t_window:g} s, "
+                                    f"{math.degrees(span):.3g} deg within {c.t_window:g} s, "
                                     f"{self.swinging} windows in a row (bound "
                                     f"{math.degrees(self.span_max):.3g} deg)")
 
     def get_state(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in ("run", "sign", "duty", "nu", "k", "lo", "hi",
-                                              "swinging")}
+        return {**{k: getattr(self, k) for k in ("run", "sign", "duty", "nu", "k", "swinging")},
+                **self.window.get_state()}
 
     def set_state(self, st: dict[str, Any]) -> None:
         self.run, self.k, self.swinging = int(st["run"]), int(st["k"]), int(st["swinging"])
-        self.sign, self.duty, self.nu, self.lo, self.hi = (
-            float(st[k]) for k in ("sign", "duty", "nu", "lo", "hi"))
+        self.sign, self.duty, self.nu = (float(st[k]) for k in ("sign", "duty", "nu"))
+        self.window.set_state(st)
