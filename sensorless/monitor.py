@@ -122,8 +122,6 @@ class Monitor:
         self.nu = 0.0  # averaged |innovation|
         self.k = 0
         self._at_limit = self.i_max * (1.0 - 1e-9)
-        # warm once k h >= t_window (the same test as a product, made once)
-        self._k_warm = next(k for k in range(1, 10 ** 9) if k * self.h >= cfg.t_window)
 
     def step(self, t: float, u: float, theta_m: float, theta_ref: float, t_rest: float,
              innovation: float) -> None:
@@ -143,7 +141,7 @@ class Monitor:
         # the count angle's span over consecutive windows of t_window
         self.window.add(theta_m)
         self.nu = a * self.nu + (1.0 - a) * abs(innovation)
-        warm = k >= self._k_warm
+        warm = k * self.h >= c.t_window
         if self.run * self.h >= c.t_limit:
             raise FaultDetected("current limit", f"i_ref at {s * self.i_max:+g} A for "
                                 f"{self.run * self.h:.3f} s in a row (limit {c.t_limit:g} s)")

@@ -1,9 +1,9 @@
 """The dither at rest (sensorless.dither): its response model, its amplitude on the true
 plant, its refusals, its state, and what it does for a drive with heavy friction.
 
-Independent truths: scipy's discrete simulation of the identified chain (the response
-the feedback must not see), the plant's true motor angle (the amplitude), and the same
-closed loop with the dither off (the friction case it exists for)."""
+Independent truths: the identified chain's own recursion checked with numpy's products
+(the response the feedback must not see), the plant's true motor angle (the amplitude),
+and the same closed loop with the dither off (the friction case it exists for)."""
 from __future__ import annotations
 
 import json
@@ -12,7 +12,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from scipy import signal
 
 from flexdrive_common.errors import ParameterError
 from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
