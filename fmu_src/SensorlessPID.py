@@ -29,6 +29,8 @@ _REALS = (
     ("B_hat_start", "N.m.s/rad", "joint damping to control with in mode 2"),
     ("tau_coulomb_start", "N.m", "motor Coulomb friction to control with in mode 2"),
     ("b_visc_start", "N.m.s/rad", "motor viscous friction to control with in mode 2"),
+    ("current_bandwidth_start", "rad/s", "current-loop bandwidth to control with in mode 2 "
+                                         "(current_bandwidth_hat of an earlier run); 0 ideal"),
     ("theta_ref", "rad", "set-point of the controlled load, relative to the start"),
     ("kp", "A/rad", "PID proportional gain on the estimated error theta_ref - theta_hat[i] "
                     "(Eq. 22); kp = ki = kd = 0 in law 0: the product's own tuning"),
@@ -61,8 +63,9 @@ _INTEGERS = (
     ("observers", "which observers run: 0 only the one fed back (theta_hat_recursive[i] NaN "
                   "when that is the Kalman observer; faster), 1 both (default)"),
     ("model_current", "what drives the Kalman observer's model: 0 the controller's own command, "
-                      "1 the measured current i_a (default: it includes the current loop and "
-                      "the limit)"),
+                      "1 the measured current i_a (default: the identified current loop's "
+                      "response to the commands, corrected by i_a's slow deviation from it, so "
+                      "the loop's lag and the limit are in and the sensor's noise is not)"),
     ("control_law", "0: the product's law (PID on the estimate, active damping of every mode, "
                     "feed-forward); 1: Eq. 22 exactly as printed"),
     ("k_source", "stiffness used: 0 the impedance fit; 1 Eq. 15 corrected for n loads; "
@@ -94,6 +97,9 @@ _OUTPUTS = (
     ("k_hat_paper", "N.m/rad", "stiffness by the paper's regression (Eq. 15), corrected for n loads"),
     ("k_t_hat", "N.m/A", "identified torque constant"),
     ("tau_coulomb_hat", "N.m", "identified Coulomb friction"),
+    ("current_bandwidth_hat", "rad/s", "identified current-loop bandwidth (experiment 1); 0 ideal "
+                                       "(faster than the fit resolves)"),
+    ("current_noise_hat", "A", "identified current-sensor noise (standard deviation, experiment 1)"),
     ("b_visc_hat", "N.m.s/rad", "identified viscous friction"),
     ("theta_ref_traj", "rad", "the controlled load's reference now (step, move or trajectory)"),
     ("kp_used", "A/rad", "proportional gain in use on the controlled load's estimated error"),

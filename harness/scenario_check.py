@@ -70,6 +70,7 @@ RANGES: dict[str, dict[str, Range]] = {
         "g_lpf": POSITIVE, "f_init": POSITIVE, "i_max": POSITIVE, "sample_time": POSITIVE,
         "k_hat_start": NON_NEGATIVE, "B_hat_start": NON_NEGATIVE,
         "tau_coulomb_start": NON_NEGATIVE, "b_visc_start": NON_NEGATIVE,
+        "current_bandwidth_start": NON_NEGATIVE,
         "kp": NON_NEGATIVE, "ki": NON_NEGATIVE, "kd": NON_NEGATIVE,
         "trajectory_time": NON_NEGATIVE, "forcing_amplitude": NON_NEGATIVE,
         "encoder_cpr": NON_NEGATIVE, "seed": NON_NEGATIVE, "model_current": Range(0, 1),

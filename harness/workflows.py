@@ -167,6 +167,9 @@ class Identification:
             f"k_t    = {v['k_t_hat']:.6g} N.m/A      (plant: {true('k_t'):.6g})",
             f"tau_c  = {v['tau_coulomb_hat']:.3g} N.m        (plant: {true('tau_coulomb'):.3g})",
             f"b_visc = {v['b_visc_hat']:.3g} N.m.s/rad  (plant: {true('b_visc'):.3g})",
+            f"current loop = {v['current_bandwidth_hat']:.4g} rad/s, 0 ideal   (plant: "
+            f"{true('current_bandwidth'):.4g}); sensor noise {1e3 * v['current_noise_hat']:.3g} mA "
+            f"(plant: {1e3 * true('current_noise'):.3g})",
             f"paper's Eq. 15, gamma-corrected: k = {v['k_hat_paper']:.6g} N.m/rad",
             f"trace: {self.trace}",
             "mode 2 with these: --set controller.mode=2 "
@@ -174,7 +177,8 @@ class Identification:
             f"--set controller.B_hat_start={max(v['B_hat'], 0.0)!r} "
             f"--set controller.k_t_nom={v['k_t_hat']!r} "
             f"--set controller.tau_coulomb_start={max(v['tau_coulomb_hat'], 0.0)!r} "
-            f"--set controller.b_visc_start={max(v['b_visc_hat'], 0.0)!r}"]
+            f"--set controller.b_visc_start={max(v['b_visc_hat'], 0.0)!r} "
+            f"--set controller.current_bandwidth_start={v['current_bandwidth_hat']!r}"]
 
 
 def identify(sets: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice()) -> Identification:

@@ -128,10 +128,12 @@ class StartValues:
     B_hat_start: float = 8.82e-6
     tau_coulomb_start: float = 0.0
     b_visc_start: float = 0.0
+    current_bandwidth_start: float = 0.0
 
     def __post_init__(self) -> None:
         # k_hat_start > 0 only where it is used: mode 2 (ControllerConfig)
-        for f in ("k_hat_start", "B_hat_start", "tau_coulomb_start", "b_visc_start"):
+        for f in ("k_hat_start", "B_hat_start", "tau_coulomb_start", "b_visc_start",
+                  "current_bandwidth_start"):
             require_non_negative(f, getattr(self, f))
 
 

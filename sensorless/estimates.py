@@ -24,6 +24,9 @@ class ActuatorEstimate:
             like ``tau_ext``) and its 95 % half-width.
         plateau_speeds, plateau_currents: mean motor speed (rad/s) and mean current (A)
             over each plateau window (the data of the friction fit).
+        current_bandwidth: the current loop's bandwidth (rad/s; 0 ideal) and
+        current_noise: the current sensor's noise (A, standard deviation), both from the
+            commands and the measured currents (:func:`sensorless.current.fit_current_loop`).
     """
 
     k_t: float
@@ -35,6 +38,8 @@ class ActuatorEstimate:
     tau_load_ci: float = 0.0
     plateau_speeds: tuple[float, ...] = ()
     plateau_currents: tuple[float, ...] = ()
+    current_bandwidth: float = 0.0
+    current_noise: float = 0.0
 
     @classmethod
     def nominal(cls, drive: DriveData) -> "ActuatorEstimate":
@@ -114,7 +119,7 @@ def identify(actuator: ActuatorEstimate, chain: ChainEstimate, drive: DriveData,
     ``k_source`` names (the impedance fit, or Eq. 15 corrected or as printed), ``k_t``
     from experiment 1 times the impedance fit's torque scale (Eq. 15 cannot separate a
     torque scale: experiment 1's ``k_t`` is kept with it), friction and the load torque
-    from experiment 1 (currents times that ``k_t``).  ``B``: the lower end of its 95 %
+    from experiment 1 (currents times that ``k_t``), as is the current loop.  ``B``: the lower end of its 95 %
     interval (at least 0): an observer and a law that count on damping the chain lacks
     let the modes grow, while under-estimating it costs little (NOTES.md)."""
     if k_source == K_PAPER_CORRECTED:
@@ -127,4 +132,5 @@ def identify(actuator: ActuatorEstimate, chain: ChainEstimate, drive: DriveData,
     return IdentifiedModel(J_m=drive.J_m_nom, J=tuple(drive.J), k=k, B=max(0.0, B - B_ci), k_t=k_t,
                            tau_coulomb=max(0.0, k_t * actuator.i_coulomb),
                            b_visc=max(0.0, k_t * actuator.i_visc),
-                           tau_load=actuator.tau_load * scale)
+                           tau_load=actuator.tau_load * scale,
+                           current_bandwidth=actuator.current_bandwidth)

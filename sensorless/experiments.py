@@ -23,7 +23,7 @@ Experiment 2, :class:`ChainExperiment` (stiffness and damping, Eq. 10-15).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -45,6 +45,8 @@ class Records:
         omega_m: count-difference velocity (rad/s).
         tau_hat: disturbance observer's reflected torque (N m); empty in experiment 1.
         theta_m0: the count angle before the first sample (rad).
+        i_ref: the command computed at each sample (A), applied over the step after it
+            (the current-loop fit, :func:`sensorless.current.fit_current_loop`).
     """
 
     h: float
@@ -52,6 +54,7 @@ class Records:
     omega_m: np.ndarray
     tau_hat: np.ndarray
     theta_m0: float = 0.0
+    i_ref: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 class _Experiment:
@@ -64,6 +67,7 @@ class _Experiment:
         self.i_a: list[float] = []
         self.omega_m: list[float] = []
         self.tau_hat: list[float] = []
+        self.i_ref: list[float] = []
         self.theta_m0 = 0.0
 
     @property
@@ -84,17 +88,23 @@ class _Experiment:
                 self.tau_hat.append(s.tau_ref_hat)
         self.k += 1
 
+    def _command(self, u: float) -> float:
+        """Record the command computed at the sample just recorded; returns it."""
+        if len(self.i_ref) < self.n_steps:
+            self.i_ref.append(u)
+        return u
+
     def records(self) -> Records:
         """The recorded arrays (after :attr:`done`)."""
         if not self.done:
             raise ParameterError(type(self).__name__, self.k, f"records before done ({self.n_steps} samples)")
         return Records(self.h, np.asarray(self.i_a), np.asarray(self.omega_m),
-                       np.asarray(self.tau_hat), self.theta_m0)
+                       np.asarray(self.tau_hat), self.theta_m0, np.asarray(self.i_ref))
 
     def get_state(self) -> dict[str, Any]:
         return {"k": self.k, "loop": self.loop.get_state(), "i_a": list(self.i_a),
                 "omega_m": list(self.omega_m), "tau_hat": list(self.tau_hat),
-                "theta_m0": self.theta_m0, **self._extra_state()}
+                "i_ref": list(self.i_ref), "theta_m0": self.theta_m0, **self._extra_state()}
 
     def set_state(self, s: dict[str, Any]) -> None:
         self.k = int(s["k"])
@@ -102,6 +112,7 @@ class _Experiment:
         self.i_a = [float(v) for v in s["i_a"]]
         self.omega_m = [float(v) for v in s["omega_m"]]
         self.tau_hat = [float(v) for v in s["tau_hat"]]
+        self.i_ref = [float(v) for v in s["i_ref"]]
         self.theta_m0 = float(s["theta_m0"])
         self._set_extra_state(s)
 
@@ -161,7 +172,7 @@ class ActuatorExperiment(_Experiment):
     def step(self, s: Sample) -> float:
         """Record the sample and return the current command (A)."""
         self._record(s, tau=False)
-        return self.loop.step(s.theta_m, s.omega_m, self.reference(self.k))
+        return self._command(self.loop.step(s.theta_m, s.omega_m, self.reference(self.k)))
 
 
 class ChainExperiment(_Experiment):
@@ -240,7 +251,7 @@ class ChainExperiment(_Experiment):
         ref = self.reference(self.k)
         # friction, and holding experiment 1's load torque
         ff = self.act.k_t * self.act.friction_current(ref[1]) - self.act.tau_load
-        return self.loop.step(s.theta_m, s.omega_m, ref, ff)
+        return self._command(self.loop.step(s.theta_m, s.omega_m, ref, ff))
 
     def _extra_state(self) -> dict[str, Any]:
         return {"w_hat": self.w_hat, "theta_hat_rigid": self.theta_hat_rigid}

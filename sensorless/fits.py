@@ -35,6 +35,7 @@ from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError
 from sensorless.config import DriveData
 from sensorless.estimates import ActuatorEstimate, ChainEstimate
+from sensorless.current import CurrentLoopEstimate, fit_current_loop
 from sensorless.experiments import Records
 
 Window = tuple[int, int]
@@ -110,7 +111,9 @@ def fit_actuator(rec: Records, plateaus: Sequence[tuple[int, int, float]],
     and B: ``k_t dmean(int i) - tau_c dmean(int sign w) - b dmean(theta_m) + tau_L dmean(t)
     = J_total dmean(w_m)``, linear in ``(k_t, tau_c, b, tau_L)``.  Each plateau window is
     split in two halves: 8 windows, 7 equations for 4 unknowns.  A Coulomb torque on the
-    loads flips with the common motion: it is found in ``tau_c``.
+    loads flips with the common motion: it is found in ``tau_c``.  The current loop's
+    bandwidth and the sensor's noise: :func:`~sensorless.current.fit_current_loop` on the
+    same run's commands and measured currents.
     """
     h, i, w = rec.h, rec.i_a, rec.omega_m
     Ci, Cw = np.cumsum(i) * h, np.cumsum(w) * h
@@ -136,7 +139,10 @@ def fit_actuator(rec: Records, plateaus: Sequence[tuple[int, int, float]],
     k_t, tau_c, b_v, tau_L = (float(v) for v in x)
     if not k_t > 0.0:
         raise ParameterError("k_t_hat", k_t, "experiment 1 found no positive torque constant")
-    return ActuatorEstimate(k_t=k_t, i_coulomb=tau_c / k_t, i_visc=b_v / k_t,
+    loop = (fit_current_loop(rec.i_ref, i, h) if len(rec.i_ref) == len(i)
+            else CurrentLoopEstimate(0.0, 0.0))  # no commands recorded: an ideal loop
+    return ActuatorEstimate(current_bandwidth=loop.bandwidth, current_noise=loop.noise,
+                            k_t=k_t, i_coulomb=tau_c / k_t, i_visc=b_v / k_t,
                             tau_coulomb=tau_c, b_visc=b_v, tau_load=tau_L,
                             tau_load_ci=float(ci[3]),
                             plateau_speeds=tuple(speeds), plateau_currents=tuple(currents))

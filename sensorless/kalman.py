@@ -6,8 +6,12 @@ Model: :class:`~sensorless.model.DiscreteModel`, the identified chain (Eq. 1) wi
 slowly leaking disturbance torques, ``d_m`` on the motor (friction left after the
 identified model, torque-constant and inertia errors times the motion) and ``tau_ext``
 on the last load (an INTERFACE output).  Input: the current the plant applies over the
-coming step (the controller's own previous command: the coupling's one-step delay)
-times ``k_t``, plus a known motor-side torque (the modelled friction).  Measurement: the
+coming step times ``k_t``, plus a known motor-side torque (the modelled friction).  That
+current is the controller's own previous command (the coupling's one-step delay), or,
+with ``use_measured_current``, what the identified current loop makes of the commands
+with the measured current's slow deviation from it
+(:class:`~sensorless.current.CurrentLoopModel`: the loop's lag and the limit, without
+the current sensor's noise).  Measurement: the
 count angle, ``floor(theta_m / q) q``: the observer adds ``q/2`` and models the rest as
 white noise of variance ``q^2/12`` (uniform quantisation).  Gains from the filter
 Riccati equation solved by :func:`flexdrive_common.fixed_linalg.dare`, and every
@@ -24,6 +28,7 @@ import numpy as np
 
 from flexdrive_common import fixed_linalg
 from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
+from sensorless.current import CurrentLoopModel
 from sensorless.measurement import Sample
 from sensorless.model import DiscreteModel, IdentifiedModel
 
@@ -145,8 +150,10 @@ class KalmanChainObserver:
         dm: the discretised identified model (its ``t_leak`` must be the tuning's).
         tuning: noise model.
         initial_angle: the angle (rad) of every body when the observer starts (at rest).
-        use_measured_current: drive the model with the measured ``i_a`` (it includes the
-            current loop and the limit) instead of the command.
+        use_measured_current: drive the model, over the step just ended, with the current
+            the identified loop (``model.current_bandwidth``) makes of the commands,
+            corrected by the measured ``i_a`` (it includes the current loop and the
+            limit), instead of the command.
     """
 
     def __init__(self, dm: DiscreteModel, tuning: KalmanTuning, initial_angle: float = 0.0,
@@ -156,6 +163,7 @@ class KalmanChainObserver:
         self.tuning, self.dm = tuning, dm
         self.model = dm.model
         self.use_measured_current = bool(use_measured_current)
+        self.current = CurrentLoopModel(self.model.current_bandwidth, dm.h)
         m, nc, nx, h = dm.m, dm.nc, dm.nx, dm.h
         self.m, self.nc, self.nx = m, nc, nx
         self.Phi = dm.Phi
@@ -204,13 +212,13 @@ class KalmanChainObserver:
         ``[t_k, t_{k+1}]`` and the known motor torque (N m) over that step.
 
         With ``use_measured_current`` the time update to ``t_k`` is made now, with the
-        current measured over the step just ended (``s.i_a``: it includes the current
-        loop's lag and the limit) instead of the command given for it; the prediction
-        for ``t_{k+1}`` handed to the law still uses the command (nothing else is known
-        of the coming step)."""
+        current model's current at ``t_k``, corrected by the current measured there
+        (``s.i_a``: it includes the current loop's lag and the limit), instead of the
+        command given for the step; the prediction for ``t_{k+1}`` handed to the law
+        still uses the command (nothing else is known of the coming step)."""
         if self.use_measured_current and self.x_post is not None:
             px = self._phi_x_post if self._phi_x_post is not None else self._phi(self.x_post)
-            self.x_pred = self._add_u(px, s.i_a, self.tau_known_prev)
+            self.x_pred = self._add_u(px, self.current.current(s.i_a), self.tau_known_prev)
         y = s.theta_m + 0.5 * self.q  # count angle is floor(theta/q) q: centre it
         nu = y - self.x_pred[0]
         self.innovation = nu
@@ -218,6 +226,7 @@ class KalmanChainObserver:
         px = self._phi(x)
         x_next = self._add_u(px, i_applied, tau_known)
         if self.use_measured_current:
+            self.current.command(i_applied)
             self.x_post, self.tau_known_prev = x, float(tau_known)
             self._phi_x_post = px
         else:
@@ -229,7 +238,7 @@ class KalmanChainObserver:
         """JSON-able state (floats round-trip exactly)."""
         return {"x_pred": [float(v) for v in self.x_pred], "innovation": self.innovation,
                 "x_post": None if self.x_post is None else [float(v) for v in self.x_post],
-                "tau_known_prev": self.tau_known_prev}
+                "tau_known_prev": self.tau_known_prev, "current": self.current.get_state()}
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore a state taken by :meth:`get_state`."""
@@ -241,3 +250,4 @@ class KalmanChainObserver:
         self.x_post = None if state["x_post"] is None else [float(v) for v in state["x_post"]]
         self._phi_x_post = None
         self.tau_known_prev = float(state["tau_known_prev"])
+        self.current.set_state(state["current"])

@@ -33,6 +33,8 @@ class IdentifiedModel:
         b_visc: viscous friction of the motor (N m s/rad), from experiment 1.
         tau_load: constant torque on the load side (N m, +theta), from experiment 1; the
             observer starts with it on the last load and the chain deflected by it.
+        current_bandwidth: the current loop's bandwidth (rad/s; 0 ideal), from experiment
+            1: the observer's current model (:class:`sensorless.current.CurrentLoopModel`).
     """
 
     J_m: float
@@ -43,12 +45,13 @@ class IdentifiedModel:
     tau_coulomb: float = 0.0
     b_visc: float = 0.0
     tau_load: float = 0.0
+    current_bandwidth: float = 0.0
 
     def __post_init__(self) -> None:
         require_positive("J_m", self.J_m)
         require_positive("k", self.k)
         require_positive("k_t", self.k_t)
-        for name in ("B", "tau_coulomb", "b_visc"):
+        for name in ("B", "tau_coulomb", "b_visc", "current_bandwidth"):
             require_non_negative(name, getattr(self, name))
 
     @property

@@ -70,6 +70,8 @@ class ControllerOutputs:
     tau_coulomb_hat: float = 0.0
     b_visc_hat: float = 0.0
     tau_load_hat: float = 0.0
+    current_bandwidth_hat: float = 0.0
+    current_noise_hat: float = 0.0
     B_design: float = 0.0
     theta_ref_traj: float = 0.0
     kp_used: float = 0.0
@@ -114,7 +116,8 @@ class SensorlessController:
             s = cfg.start
             self._enter_control(IdentifiedModel(
                 J_m=cfg.drive.J_m_nom, J=tuple(cfg.drive.J), k=s.k_hat_start, B=s.B_hat_start,
-                k_t=cfg.drive.k_t_nom, tau_coulomb=s.tau_coulomb_start, b_visc=s.b_visc_start))
+                k_t=cfg.drive.k_t_nom, tau_coulomb=s.tau_coulomb_start, b_visc=s.b_visc_start,
+                current_bandwidth=s.current_bandwidth_start))
         else:
             self.exp = ActuatorExperiment(cfg.drive)
             self._set_phase(P_EXP1)
@@ -146,6 +149,7 @@ class SensorlessController:
         out.B_hat = max(0.0, self.chain.B_hat) if self.chain is not None else model.B
         out.tau_coulomb_hat, out.b_visc_hat = model.tau_coulomb, model.b_visc
         out.tau_load_hat = model.tau_load
+        out.current_bandwidth_hat = model.current_bandwidth
 
     def _enter_control(self, model: IdentifiedModel) -> None:
         """Enter control (or the estimation test) on ``model``."""
@@ -245,6 +249,7 @@ class SensorlessController:
             out.k_t_hat = act.k_t
             out.tau_coulomb_hat, out.b_visc_hat = act.tau_coulomb, act.b_visc
             out.tau_load_hat = act.tau_load
+            out.current_bandwidth_hat, out.current_noise_hat = act.current_bandwidth, act.current_noise
             self._start_chain_experiment(act, s.theta_m)
             self._set_phase(P_EXP2)
         return u
