@@ -50,7 +50,7 @@ _REALS = (
     ("dither_freq", "Hz", "the dither's frequency, above twice the chain's highest mode; the "
                           "period is rounded to whole samples"),
     ("dither_trigger", None, "the dither starts once the motor, 1 s after arriving, spans more "
-                             "than this many counts in each of two 0.25 s windows in a row (it "
+                             "than this many counts in three of the last six 0.25 s windows (it "
                              "hunts); 0: from the moment of rest"),
 )
 #: Integer parameters: (name, description).

@@ -187,8 +187,8 @@ class ControlConfig:
         dither_freq: the dither's frequency (Hz), above twice the chain's highest mode;
             the period is rounded to a whole number of samples.
         dither_trigger: the dither starts once the motor, 1 s after the reference came
-            to rest, spans more than this many counts within each of two 0.25 s windows
-            in a row (it hunts; a motor that sits toggles one count edge), and runs on;
+            to rest, spans more than this many counts within three of the last six 0.25 s
+            windows (it hunts; a motor that sits toggles one count edge), and runs on;
             0: it runs from the moment of rest.
     """
 

@@ -93,9 +93,17 @@ class ControlOptions:
             the dither running, always by the predicted velocity (the motor slides).
         hunt_after: how long after the reference came to rest (s) the hunting detector
             (:class:`~sensorless.dither.HuntDetector`) starts to look.
-        hunt_window: its window (s); two in a row must span more than
+        hunt_window: its window (s); ``hunt_windows`` in a row must span more than
             ``dither_trigger`` counts.  200 random rigs (seed 3): 0.25 s windows 181
             still, 0.5 s 180 (and the 5x friction rig 0.050 deg p-p, against 0.025).
+        hunt_windows, hunt_recent: how many windows of the last ``hunt_recent`` must
+            span more.  Two in a row let a motor that settles its last count 1 s after
+            arriving start the dither (the rig, load 3: the loads then 0.016 deg p-p
+            against 0.005 without), and three in a row missed one that slips now and then
+            (``static_load`` +1 mN m: 2 counts in every other window, the loads 0.063 deg
+            p-p; 0.023 with the dither).  Three of the last six catch that one and not
+            the settling one; on 400 random rigs (seeds 3, 11) 371 end still with three
+            of six, 371 with three in a row, 372 with two, 364 with four of eight.
     """
 
     weights: LqrWeights = field(default_factory=LqrWeights)
@@ -105,6 +113,8 @@ class ControlOptions:
     demand_eps: float = 0.2
     hunt_after: float = 1.0
     hunt_window: float = 0.25
+    hunt_windows: int = 3
+    hunt_recent: int = 6
 
 
 def _augmented(dm: DiscreteModel, j: int) -> tuple[np.ndarray, np.ndarray]:
@@ -221,7 +231,8 @@ class DampedPid:
         # sits in its count is best left alone (the dither's count toggling costs the
         # nominal rig 0.01 deg p-p), one that hunts is not
         self.hunt = (HuntDetector(q, c.dither_trigger, self.traj.t_end + self.opt.hunt_after,
-                                  max(1, int(round(self.opt.hunt_window / cfg.h))))
+                                  max(1, int(round(self.opt.hunt_window / cfg.h))),
+                                  self.opt.hunt_windows, self.opt.hunt_recent)
                      if self.dither is not None and c.dither_trigger > 0.0 else None)
         self.dithering = self.dither is not None and self.hunt is None
         # [K dx, K_pid dx] with dx = x_next - (x_ref + defl) (module docstring), one

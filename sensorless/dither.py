@@ -117,41 +117,48 @@ class HuntDetector:
     fixed windows of ``n_window`` samples, from ``t_from`` (s) on.  A motor that sits
     toggles one count edge (a span of 1 count per window on the rig, 2000 to 8000
     counts, with or without friction); one in a friction limit cycle spans 20 counts
-    and more per second (5x the rig's friction at 8000 counts), and one that walks
-    (the random rigs' misses) 2-3.
+    and more per second (5x the rig's friction at 8000 counts), one that walks (the
+    random rigs' misses) 2-3, and one that slips now and then (the rig under a static
+    load torque) 2 in every other window.
 
     Args:
         q: one count (rad).
         counts: the span (counts) that is hunting.
         t_from: when to start looking (s): after the arrival's transient.
         n_window: window length (samples).
-        windows: windows in a row that must span more (one wider window is a
-            settling motor's last count change).
+        windows: how many windows must span more ...
+        recent: ... among the last ``recent`` (``windows`` in a row when equal; a
+            settling motor's last count change spans one or two).
     """
 
     def __init__(self, q: float, counts: float, t_from: float, n_window: int,
-                 windows: int = 2) -> None:
+                 windows: int = 2, recent: int | None = None) -> None:
         self.span = counts * q
         self.t_from, self.n_window = float(t_from), int(n_window)
         self.window = CountSpan()
         self.hunting = False
-        self.run = 0  # windows in a row that spanned more
         self.windows = int(windows)
+        self.recent = int(recent) if recent is not None else self.windows
+        if not 1 <= self.windows <= self.recent:
+            raise ParameterError("hunt_windows", windows, f"must be in 1..{self.recent}")
+        self.history: list[int] = []  # the last ``recent`` windows: 1 spanned more
 
     def step(self, t: float, k: int, theta_count: float) -> bool:
         """One sample (index ``k``, time ``t``, the count angle in rad); True from the
-        end of the ``windows``-th window in a row that spanned more than ``counts`` on."""
+        end of the window that makes ``windows`` of the last ``recent`` span more than
+        ``counts`` on."""
         if self.hunting or t < self.t_from:
             return self.hunting
         self.window.add(theta_count)
         if (k + 1) % self.n_window == 0:  # the window ends
-            self.run = self.run + 1 if self.window.close() > self.span else 0
-            self.hunting = self.run >= self.windows
+            self.history = self.history[1 - self.recent:] if self.recent > 1 else []
+            self.history.append(1 if self.window.close() > self.span else 0)
+            self.hunting = sum(self.history) >= self.windows
         return self.hunting
 
     def get_state(self) -> dict[str, Any]:
-        return {**self.window.get_state(), "hunting": self.hunting, "run": self.run}
+        return {**self.window.get_state(), "hunting": self.hunting, "history": list(self.history)}
 
     def set_state(self, st: dict[str, Any]) -> None:
         self.window.set_state(st)
-        self.hunting, self.run = bool(st["hunting"]), int(st["run"])
+        self.hunting, self.history = bool(st["hunting"]), [int(v) for v in st["history"]]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+from typing import Any
 from dataclasses import replace
 
 import numpy as np
@@ -97,17 +98,18 @@ RIG = DriveParameters(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=1e-3, b_
                       seed=5)
 
 
-def _closed_loop(plant_p: DriveParameters, par: dict, T: float,
-                 save_at: float | None = None) -> tuple[np.ndarray, list, SensorlessController, dict]:
+def _closed_loop(plant_p: DriveParameters, par: dict, T: float, save_at: float | None = None,
+                 counts: bool = False) -> tuple[np.ndarray, list, SensorlessController, Any]:
     """Mode 2 on the true k, B (the friction 20 % low), controlling load 2 unless ``par``
     says otherwise; the true angles per step, the commands, the controller, and (at
-    ``save_at`` s) the saved states."""
+    ``save_at`` s) the saved states, or with ``counts`` the plant's encoder count per
+    step."""
     cfg = ControllerConfig.from_parameters({
         "mode": 2, "k_hat_start": plant_p.k, "B_hat_start": plant_p.B,
         "tau_coulomb_start": 0.8 * plant_p.tau_coulomb, "b_visc_start": plant_p.b_visc,
         "encoder_cpr": plant_p.encoder_cpr, **{"controlled_mass": 2, **par}})
     ctrl, plant = SensorlessController(cfg), FlexibleDriveModel(plant_p)
-    u, th, us, saved = 0.0, [], [], {}
+    u, th, us, saved, count = 0.0, [], [], {}, []
     for i in range(int(round(T / H))):
         if save_at is not None and i == int(round(save_at / H)):
             saved = json.loads(json.dumps({"c": ctrl.get_state(), "p": plant.get_state(), "u": u}))
@@ -117,7 +119,9 @@ def _closed_loop(plant_p: DriveParameters, par: dict, T: float,
         u = u_next
         th.append(plant.outputs.theta)
         us.append(u)
-    return np.array(th), us, ctrl, saved
+        if counts:
+            count.append(plant.outputs.encoder_count)
+    return np.array(th), us, ctrl, (count if counts else saved)
 
 
 @pytest.mark.parametrize("seed,j", [(5, 1), (6, 3), (7, 2)])
@@ -162,14 +166,24 @@ def test_restored_mid_dither_continues_bit_for_bit() -> None:
 
 
 def test_a_motor_that_sits_gets_no_dither() -> None:
-    """The rig with its sensors and friction: the motor sits in its count once arrived,
-    the dither never starts, and the commands are those of ``dither`` 0 bit for bit."""
+    """The rig with its sensors and friction, each load in turn: where the motor does
+    not hunt once arrived (without the dither, the plant's count, from 1 s after the
+    rest, never spans two edges or more in three of six 0.25 s windows), the dither
+    never starts and the commands are those of ``dither`` 0 bit for bit."""
     rig = DriveParameters(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=5)
-    for j in (1, 3):
+    sat = 0
+    for j in (1, 2, 3):
+        _, us0, ctrl0, counts = _closed_loop(rig, {"controlled_mass": j, "dither": 0.0}, T=10.0,
+                                             counts=True)
+        k0 = int(round((ctrl0.law.t_rest + 1.0) / H))
+        wide = np.ptp(np.array(counts[k0:k0 + 28 * 250]).reshape(28, 250), axis=1) > 1
+        if any(wide[max(0, i - 5):i + 1].sum() >= 3 for i in range(len(wide))):
+            continue
+        sat += 1
         _, us, ctrl, _ = _closed_loop(rig, {"controlled_mass": j}, T=10.0)
-        _, us0, _, _ = _closed_loop(rig, {"controlled_mass": j, "dither": 0.0}, T=10.0)
         assert not ctrl.law.dithering
         assert us == us0
+    assert sat >= 2  # the property was checked, on most loads
 
 
 def test_hunt_detector() -> None:
@@ -190,3 +204,26 @@ def test_hunt_detector() -> None:
     once = toggle[:600] + [3] + toggle[601:]
     assert run(once) is None
     assert run(walk, t_from=1.0) == 1499  # windows [1000, 1250), [1250, 1500)
+
+
+def test_hunt_detector_counts_recent_windows() -> None:
+    """A motor that slips now and then (2 counts in every other 0.25 s window): never
+    two windows in a row, but three of the last six, from the end of the fifth; a
+    settling motor's two wide windows are not three."""
+    q = Q2000
+    toggle = [k % 2 for k in range(3000)]
+    slips = [c + (2 if (k // 250) % 2 == 0 and k % 250 == 100 else 0) for k, c in enumerate(toggle)]
+
+    def run(counts: list[int], windows: int, recent: int) -> int | None:
+        d = HuntDetector(q, 1.5, 0.0, 250, windows, recent)
+        for k, c in enumerate(counts):
+            if d.step(k * H, k, c * q):
+                return k
+        return None
+    assert run(slips, 2, 2) is None
+    assert run(slips, 3, 6) == 5 * 250 - 1
+    settling = [max(0, 5 - k // 100) + c for k, c in enumerate(toggle)]  # windows 1, 2 wide
+    assert run(settling, 2, 2) == 499
+    assert run(settling, 3, 6) is None
+    with pytest.raises(ParameterError):
+        HuntDetector(q, 1.5, 0.0, 250, 4, 3)
