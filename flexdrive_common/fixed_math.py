@@ -134,6 +134,30 @@ def tanh(x: float) -> float:
     return math.copysign((e - 1.0) / (e + 1.0), x)
 
 
+
+_SQRT_HALF = 0.7071067811865476
+#: the odd series of atanh to s^23: |s| <= 3 - 2 sqrt(2) = 0.172, its tail below 1e-19
+_ATANH_TERMS = 12
+
+
+def log(x: float) -> float:
+    """``ln x`` for finite ``x > 0``: ``x = m 2^e`` with ``m`` in ``[sqrt(1/2), sqrt(2))``
+    (exact), ``ln m = 2 atanh((m - 1)/(m + 1))`` by its series in fixed order (libm's log
+    may take an FMA path on one CPU and not on another)."""
+    x = float(x)
+    if not (x > 0.0 and math.isfinite(x)):
+        raise ValueError(f"log of {x!r}: must be finite and > 0")
+    m, e = math.frexp(x)  # 0.5 <= m < 1
+    if m < _SQRT_HALF:
+        m, e = 2.0 * m, e - 1
+    s = (m - 1.0) / (m + 1.0)
+    s2 = s * s
+    p = 1.0 / (2 * _ATANH_TERMS + 1)
+    for k in range(_ATANH_TERMS - 1, -1, -1):
+        p = p * s2 + 1.0 / (2 * k + 1)
+    return 2.0 * s * p + e * _LN2_HI + e * _LN2_LO
+
+
 _exp_python, _tanh_python = exp, tanh
 if native.fastpath is not None:
     # the same operations in C (flexdrive_common/fastpath.c): the same bits, a third of the time

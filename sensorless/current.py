@@ -91,7 +91,8 @@ def fit_current_loop(i_ref: Sequence[float], i_a: Sequence[float], h: float) -> 
                           method="bounded", options={"xatol": 1e-5})
     a = float(res.x)
     noise = math.sqrt(_residuals(a, u, y) / (n - 2))
-    bandwidth = 0.0 if a < POLE_IDEAL else -math.log(a) / h
+    # fixed_math.log: libm's log may round differently on another CPU (NOTES.md, Determinism)
+    bandwidth = 0.0 if a < POLE_IDEAL else -fixed_math.log(a) / h
     return CurrentLoopEstimate(bandwidth=bandwidth, noise=noise)
 
 

@@ -18,6 +18,7 @@ controller's results do not:
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -210,6 +211,19 @@ def test_identification_fits_identical_across_kernels() -> None:
 # ------------------------------------------------------------------ accuracy of the replacements
 def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+
+
+def test_fixed_log_agrees_with_libm() -> None:
+    """``fixed_math.log`` (the current-loop fit's bandwidth) within 3 ulp of libm's over
+    15 decades and exact at 1; a non-positive argument refused."""
+    from flexdrive_common import fixed_math
+    rng = np.random.default_rng(2)
+    for x in np.exp(rng.uniform(-17.0, 17.0, 20000)).tolist() + [0.005, 0.5, 0.995, 2.0]:
+        want = math.log(x)
+        assert abs(fixed_math.log(x) - want) <= 3 * math.ulp(want) + 1e-300, x
+    assert fixed_math.log(1.0) == 0.0
+    with pytest.raises(ValueError):
+        fixed_math.log(0.0)
 
 
 def test_fixed_linalg_agrees_with_lapack() -> None:
