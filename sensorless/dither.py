@@ -13,9 +13,9 @@ zone.
 
 When.  Only once the motor hunts (:class:`HuntDetector`; ``dither_trigger``): a motor
 that sits in its count is best left alone.  The dither's own count toggling is not
-free: the averaged quantiser of a sine of 2 counts still ripples by ~0.05 count (the
-Bessel term ``J0(4 pi)``), and on the nominal rig an always-on dither doubles the loads'
-residual (0.012 -> 0.02 deg p-p).  200 random rigs (``benchmarks/random_rigs.py``, seed
+free: on the nominal rig an always-on dither doubles the loads' residual (0.012 -> 0.02
+deg p-p), at 1, 1.88 (a zero of ``J0``, where the averaged quantiser does not ripple)
+and 3 counts alike: the moving count feeds the observer quantisation noise.  200 random rigs (``benchmarks/random_rigs.py``, seed
 3): 152 end still without the dither, 186 with it always on, 181 with it started when
 the motor hunts (README, "Dither at rest").
 
