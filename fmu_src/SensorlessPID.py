@@ -85,7 +85,8 @@ _OUTPUTS = (
     ("theta_hat_m", "rad", "estimated motor angle (exact count angle)"),
     ("theta_hat_rigid", "rad", "rigid-motion estimate of the loads (Eq. 10), during experiment 2"),
     ("tau_ref_hat", "N.m", "estimated reflected torque (Eq. 8)"),
-    ("tau_ext_hat", "N.m", "estimated external torque on the last load"),
+    ("tau_ext_hat", "N.m", "estimated external torque on the last load (while the dither at rest "
+                           "runs, its mean over the dither's period: the dither ripples it)"),
     ("k_hat", "N.m/rad", "identified joint stiffness (the one used: see k_source)"),
     ("B_hat", "N.m.s/rad", "identified joint damping (the fit's estimate, clipped at 0)"),
     ("B_design", "N.m.s/rad", "joint damping the observers and the law are designed for: the "

@@ -162,3 +162,39 @@ class HuntDetector:
     def set_state(self, st: dict[str, Any]) -> None:
         self.window.set_state(st)
         self.hunting, self.history = bool(st["hunting"]), [int(v) for v in st["history"]]
+
+
+class PeriodMean:
+    """The mean of the last ``n`` samples (the dither's period): what a reading of a
+    torque estimate is while the dither runs.  The dither's friction square wave,
+    compensated by the predicted velocity's smoothed sign, leaves a ripple at its
+    frequency on the observer's disturbance states (``tau_ext_hat`` +-0.38 mN m on a
+    2 mN m step, 50 Hz), which a mean over whole periods removes.
+
+    A running sum, recomputed correctly rounded (``math.fsum``) once per period so its
+    rounding cannot drift.
+    """
+
+    def __init__(self, n: int) -> None:
+        if int(n) != n or n < 1:
+            raise ParameterError("period", n, "must be an integer >= 1")
+        self.n = int(n)
+        self.buf = [0.0] * self.n
+        self.i = self.count = 0
+        self.total = 0.0
+
+    def add(self, x: float) -> float:
+        """Add a sample; the mean of the last ``n`` (of all, before ``n`` were added)."""
+        old = self.buf[self.i]
+        self.buf[self.i] = x
+        self.i = (self.i + 1) % self.n
+        self.count = min(self.count + 1, self.n)
+        self.total = math.fsum(self.buf) if self.i == 0 else self.total + (x - old)
+        return self.total / self.count
+
+    def get_state(self) -> dict[str, Any]:
+        return {"buf": list(self.buf), "i": self.i, "count": self.count, "total": self.total}
+
+    def set_state(self, st: dict[str, Any]) -> None:
+        self.buf = [float(v) for v in st["buf"]]
+        self.i, self.count, self.total = int(st["i"]), int(st["count"]), float(st["total"])

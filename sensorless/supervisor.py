@@ -25,6 +25,7 @@ import numpy as np
 from flexdrive_common.errors import FlexDriveError
 from sensorless.config import MODE_CONTROL, MODE_IDENTIFY, LAW_PAPER, LAW_PRODUCT, ControllerConfig
 from sensorless.damped_pid import DampedPid
+from sensorless.dither import PeriodMean
 from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
 from sensorless.experiments import ActuatorExperiment, ChainExperiment
 from sensorless.fits import fit_actuator, fit_chain
@@ -107,6 +108,7 @@ class SensorlessController:
         self.theta_hold = 0.0  # the count angle then (rad)
         self.u_last = 0.0  # the command the plant applies over the coming step (A)
         self.tau_known = 0.0  # the motor torque the observer is told of (N m)
+        self.ext_mean: PeriodMean | None = None  # tau_ext_hat's reading while the dither runs
         #: what the controller has to say (the FMU logs and clears it after each step)
         self.messages: list[str] = []
         self._handlers: dict[int, Callable[[Sample], float]] = {
@@ -273,7 +275,7 @@ class SensorlessController:
         out.theta_hat_kalman = obs.kalman_est.theta_list[1:]
         out.theta_hat_recursive = (obs.recursive_est.theta_list[1:] if obs.run_recursive
                                    else [math.nan] * self.cfg.n)  # not run: observers = 0
-        out.tau_ext_hat = obs.kalman_est.tau_ext
+        out.tau_ext_hat = self._tau_ext_reading(obs.kalman_est.tau_ext)
         out.theta_hat = est.theta_list[1:]
         if self.law is None:
             masses = self.model.masses.tolist()
@@ -290,6 +292,18 @@ class SensorlessController:
                               obs.kalman.innovation)
         return u
 
+    def _tau_ext_reading(self, tau_ext: float) -> float:
+        """The ``tau_ext_hat`` output (N m): the observer's estimate, or, while the
+        dither at rest runs, its mean over the dither's last period
+        (:class:`~sensorless.dither.PeriodMean`: the dither leaves a ripple on it)."""
+        dither = getattr(self.law, "dither", None)
+        if dither is None or not getattr(self.law, "dithering", False):
+            self.ext_mean = None
+            return tau_ext
+        if self.ext_mean is None:
+            self.ext_mean = PeriodMean(dither.period)
+        return self.ext_mean.add(tau_ext)
+
     # ------------------------------------------------------------------ state
     def get_state(self) -> dict[str, Any]:
         """Everything needed to continue bit for bit (JSON-able): ``{block: state}``."""
@@ -305,6 +319,7 @@ class SensorlessController:
             "observers": self.observers.get_state() if self.observers else None,
             "law": self.law.get_state() if self.law else None,
             "monitor": self.monitor.get_state() if self.monitor else None,
+            "ext_mean": self.ext_mean.get_state() if self.ext_mean else None,
         }
 
     def set_state(self, st: dict[str, Any]) -> None:
@@ -336,4 +351,8 @@ class SensorlessController:
         self.t_now, self.t_phase = float(st["t_now"]), float(st["t_phase"])
         self.theta_hold = float(st["theta_hold"])
         self.u_last, self.tau_known = float(st["u_last"]), float(st["tau_known"])
+        self.ext_mean = None
+        if st.get("ext_mean") is not None:
+            self.ext_mean = PeriodMean(len(st["ext_mean"]["buf"]))
+            self.ext_mean.set_state(st["ext_mean"])
         self.messages = []

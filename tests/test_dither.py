@@ -227,3 +227,46 @@ def test_hunt_detector_counts_recent_windows() -> None:
     assert run(settling, 3, 6) is None
     with pytest.raises(ParameterError):
         HuntDetector(q, 1.5, 0.0, 250, 4, 3)
+
+
+def test_period_mean() -> None:
+    """The mean of the last n samples (all of them before n), against numpy's over the
+    same window, through many periods; a restored state goes on the same."""
+    from sensorless.dither import PeriodMean
+    rng = np.random.default_rng(8)
+    x = (2e-3 + 4e-4 * rng.standard_normal(1000)).tolist()
+    pm = PeriodMean(20)
+    got = [pm.add(v) for v in x[:500]]
+    want = [float(np.mean(x[max(0, k - 19):k + 1])) for k in range(500)]
+    assert np.max(np.abs(np.array(got) - want)) <= 1e-12 * 2e-3  # rounding; a wrong window: 1e-4
+    twin = PeriodMean(20)
+    twin.set_state(json.loads(json.dumps(pm.get_state())))
+    assert [twin.add(v) for v in x[500:]] == [pm.add(v) for v in x[500:]]
+    with pytest.raises(ParameterError):
+        PeriodMean(0)
+
+
+def test_tau_ext_reading_under_the_dither() -> None:
+    """The rig holding load 3 (mode 2, the true chain), a 2 mN m torque step on the last
+    load at 6 s, which starts the dither: over the last second the tau_ext_hat output is
+    within 3 % of the plant's torque and ripples by less than 0.1 mN m, while the
+    observer's own estimate ripples by more than 0.4 mN m (the dither's friction square
+    wave on it)."""
+    rig = DriveParameters(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=15)
+    cfg = ControllerConfig.from_parameters({
+        "mode": 2, "k_hat_start": rig.k, "B_hat_start": rig.B,
+        "tau_coulomb_start": 0.8 * rig.tau_coulomb, "encoder_cpr": 8000, "controlled_mass": 3})
+    ctrl, plant = SensorlessController(cfg), FlexibleDriveModel(rig)
+    u, out, raw = 0.0, [], []
+    for i in range(int(round(12.0 / H))):
+        y = plant.outputs
+        o = ctrl.step(y.i_a, y.omega_m)
+        plant.step(u, 2e-3 if i * H >= 6.0 else 0.0, H)
+        u = o.i_ref
+        if i * H >= 11.0:
+            out.append(o.tau_ext_hat)
+            raw.append(ctrl.observers.kalman_est.tau_ext)
+    assert ctrl.law.dithering
+    assert abs(np.mean(out) - 2e-3) <= 0.03 * 2e-3
+    assert np.ptp(out) < 1e-4
+    assert np.ptp(raw) > 4e-4
