@@ -93,8 +93,8 @@ class ControlOptions:
             the dither running, always by the predicted velocity (the motor slides).
         hunt_after: how long after the reference came to rest (s) the hunting detector
             (:class:`~sensorless.dither.HuntDetector`) starts to look.
-        hunt_window: its window (s); ``hunt_windows`` in a row must span more than
-            ``dither_trigger`` counts.  200 random rigs (seed 3): 0.25 s windows 181
+        hunt_window: its window (s); ``hunt_windows`` of the last ``hunt_recent`` must
+            span more than ``dither_trigger`` counts.  200 random rigs (seed 3): 0.25 s windows 181
             still, 0.5 s 180 (and the 5x friction rig 0.050 deg p-p, against 0.025).
         hunt_windows, hunt_recent: how many windows of the last ``hunt_recent`` must
             span more.  Two in a row let a motor that settles its last count 1 s after

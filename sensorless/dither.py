@@ -15,9 +15,9 @@ When.  Only once the motor hunts (:class:`HuntDetector`; ``dither_trigger``): a 
 that sits in its count is best left alone.  The dither's own count toggling is not
 free: on the nominal rig an always-on dither doubles the loads' residual (0.012 -> 0.02
 deg p-p), at 1, 1.88 (a zero of ``J0``, where the averaged quantiser does not ripple)
-and 3 counts alike: the moving count feeds the observer quantisation noise.  200 random rigs (``benchmarks/random_rigs.py``, seed
-3): 152 end still without the dither, 186 with it always on, 181 with it started when
-the motor hunts (README, "Dither at rest").
+and 3 counts alike: the moving count feeds the observer quantisation noise.  200 random
+rigs (``benchmarks/random_rigs.py``, seed 3): 152 end still without the dither, 186 with
+it always on, 181 with it started when the motor hunts (README, "Dither at rest").
 
 The feedback must not fight it: the dither's periodic steady-state response on the
 identified chain (``x_d``, the same discrete model the observer runs, exact at the

@@ -119,9 +119,10 @@ def identify(actuator: ActuatorEstimate, chain: ChainEstimate, drive: DriveData,
     ``k_source`` names (the impedance fit, or Eq. 15 corrected or as printed), ``k_t``
     from experiment 1 times the impedance fit's torque scale (Eq. 15 cannot separate a
     torque scale: experiment 1's ``k_t`` is kept with it), friction and the load torque
-    from experiment 1 (currents times that ``k_t``), as is the current loop.  ``B``: the lower end of its 95 %
-    interval (at least 0): an observer and a law that count on damping the chain lacks
-    let the modes grow, while under-estimating it costs little (NOTES.md)."""
+    from experiment 1 (currents times that ``k_t``), as is the current loop.  ``B``: the
+    lower end of its 95 % interval (at least 0): an observer and a law that count on
+    damping the chain lacks let the modes grow, while under-estimating it costs little
+    (NOTES.md)."""
     if k_source == K_PAPER_CORRECTED:
         k, B, B_ci, k_t = chain.k_hat_paper, chain.B_hat_paper, chain.B_ci_paper, actuator.k_t
     elif k_source == K_PAPER_PRINTED:

@@ -35,7 +35,7 @@ from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError
 from sensorless.config import DriveData
 from sensorless.estimates import ActuatorEstimate, ChainEstimate
-from sensorless.current import CurrentLoopEstimate, fit_current_loop
+from sensorless.current import fit_current_loop
 from sensorless.experiments import Records
 
 Window = tuple[int, int]
@@ -139,8 +139,7 @@ def fit_actuator(rec: Records, plateaus: Sequence[tuple[int, int, float]],
     k_t, tau_c, b_v, tau_L = (float(v) for v in x)
     if not k_t > 0.0:
         raise ParameterError("k_t_hat", k_t, "experiment 1 found no positive torque constant")
-    loop = (fit_current_loop(rec.i_ref, i, h) if len(rec.i_ref) == len(i)
-            else CurrentLoopEstimate(0.0, 0.0))  # no commands recorded: an ideal loop
+    loop = fit_current_loop(rec.i_ref, i, h)
     return ActuatorEstimate(current_bandwidth=loop.bandwidth, current_noise=loop.noise,
                             k_t=k_t, i_coulomb=tau_c / k_t, i_visc=b_v / k_t,
                             tau_coulomb=tau_c, b_visc=b_v, tau_load=tau_L,
