@@ -34,6 +34,7 @@ response is scaled with it: the ramp is slow against the period).
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -141,7 +142,7 @@ class HuntDetector:
         self.recent = int(recent) if recent is not None else self.windows
         if not 1 <= self.windows <= self.recent:
             raise ParameterError("hunt_windows", windows, f"must be in 1..{self.recent}")
-        self.history: list[int] = []  # the last ``recent`` windows: 1 spanned more
+        self.history: deque[int] = deque(maxlen=self.recent)  # the last windows: 1 spanned more
 
     def step(self, t: float, k: int, theta_count: float) -> bool:
         """One sample (index ``k``, time ``t``, the count angle in rad); True from the
@@ -151,7 +152,6 @@ class HuntDetector:
             return self.hunting
         self.window.add(theta_count)
         if (k + 1) % self.n_window == 0:  # the window ends
-            self.history = self.history[1 - self.recent:] if self.recent > 1 else []
             self.history.append(1 if self.window.close() > self.span else 0)
             self.hunting = sum(self.history) >= self.windows
         return self.hunting
@@ -161,7 +161,8 @@ class HuntDetector:
 
     def set_state(self, st: dict[str, Any]) -> None:
         self.window.set_state(st)
-        self.hunting, self.history = bool(st["hunting"]), [int(v) for v in st["history"]]
+        self.hunting = bool(st["hunting"])
+        self.history = deque((int(v) for v in st["history"]), maxlen=self.recent)
 
 
 class PeriodMean:
