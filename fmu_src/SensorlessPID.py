@@ -52,6 +52,10 @@ _REALS = (
     ("dither_trigger", None, "the dither starts once the motor, 1 s after arriving, spans more "
                              "than this many counts in three of the last six 0.25 s windows (it "
                              "hunts); 0: from the moment of rest"),
+    ("integral_hold", "s", "law 0: the integrator holds its value from this long after arriving "
+                           "(the integral and the motor's friction make a stick-slip limit "
+                           "cycle at rest), and integrates again for 3 s when the torque the "
+                           "observer holds moves by 0.3 mN m; 0: it always integrates"),
 )
 #: Integer parameters: (name, description).
 _INTEGERS = (

@@ -76,6 +76,7 @@ RANGES: dict[str, dict[str, Range]] = {
         "encoder_cpr": NON_NEGATIVE, "seed": NON_NEGATIVE, "model_current": Range(0, 1),
         "k_source": Range(0, 2), "fail_safe": Range(0, 1),
         "dither": NON_NEGATIVE, "dither_freq": POSITIVE, "dither_trigger": NON_NEGATIVE,
+        "integral_hold": NON_NEGATIVE,
     },
 }
 

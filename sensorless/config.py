@@ -190,6 +190,11 @@ class ControlConfig:
             to rest, spans more than this many counts within three of the last six 0.25 s
             windows (it hunts; a motor that sits toggles one count edge), and runs on;
             0: it runs from the moment of rest.
+        integral_hold: law 0: the integrator holds its value from this long (s) after
+            the reference came to rest, and integrates again for a while when the torque
+            the observer holds changes (:mod:`sensorless.integral`: at rest the integral
+            and the motor's friction make a stick-slip limit cycle); 0: it always
+            integrates.
     """
 
     control_law: int = LAW_PRODUCT
@@ -205,9 +210,11 @@ class ControlConfig:
     dither: float = 2.0
     dither_freq: float = 50.0
     dither_trigger: float = 1.5
+    integral_hold: float = 2.0
 
     def __post_init__(self) -> None:
         _choice("fail_safe", self.fail_safe, {0: "off", 1: "on"})
+        require_non_negative("integral_hold", self.integral_hold)
         require_non_negative("dither", self.dither)
         require_positive("dither_freq", self.dither_freq)
         require_non_negative("dither_trigger", self.dither_trigger)

@@ -48,6 +48,7 @@ from flexdrive_common.errors import ParameterError
 from sensorless.config import ControllerConfig
 from sensorless.dither import HuntDetector, RestDither
 from sensorless.feedforward import ChainFeedForward
+from sensorless.integral import IntegralHold
 from sensorless.kalman import ChainEstimates
 from sensorless.laws import ControlStart, make_reference
 from sensorless.measurement import Sample
@@ -104,6 +105,12 @@ class ControlOptions:
             p-p; 0.023 with the dither).  Three of the last six catch that one and not
             the settling one; on 400 random rigs (seeds 3, 11) 371 end still with three
             of six, 371 with three in a row, 372 with two, 364 with four of eight.
+        hold_torque, hold_tau, hold_again: the integral hold at rest
+            (:class:`~sensorless.integral.IntegralHold`, from ``integral_hold`` after
+            arriving) lets go when the observer's total disturbance torque, low-passed
+            over ``hold_tau`` (s), moves by ``hold_torque`` (N m: 0.3 % of the motor's
+            peak torque, above what the estimate's noise moves it by on the random
+            rigs), and holds again ``hold_again`` (s) later.
     """
 
     weights: LqrWeights = field(default_factory=LqrWeights)
@@ -115,6 +122,9 @@ class ControlOptions:
     hunt_window: float = 0.25
     hunt_windows: int = 3
     hunt_recent: int = 6
+    hold_torque: float = 3e-4
+    hold_tau: float = 0.2
+    hold_again: float = 3.0
 
 
 def _augmented(dm: DiscreteModel, j: int) -> tuple[np.ndarray, np.ndarray]:
@@ -235,6 +245,10 @@ class DampedPid:
                                   self.opt.hunt_windows, self.opt.hunt_recent)
                      if self.dither is not None and c.dither_trigger > 0.0 else None)
         self.dithering = self.dither is not None and self.hunt is None
+        # ... and the integrator held once arrived (sensorless.integral)
+        self.hold = (IntegralHold(self.traj.t_end + c.integral_hold, self.opt.hold_torque,
+                                  self.opt.hold_tau, self.opt.hold_again, cfg.h)
+                     if c.integral_hold > 0.0 and math.isfinite(self.traj.t_end) else None)
         # [K dx, K_pid dx] with dx = x_next - (x_ref + defl) (module docstring), one
         # fixed-order sum per row over (x_next, x_ref, defl), and with the dither
         # running over (x_next, x_ref, defl, x_d)
@@ -350,7 +364,9 @@ class DampedPid:
             dither = self.dither.step(t, k)
             Kdx = self._gain_rows_d(x_next, x_ref1, self._defl, self.dither.x_d)
         e = est.theta_list[j] - theta_ref
-        xi_new = self.xi + h * e
+        integrate = (moving or self.hold is None
+                     or self.hold.integrate(t, est.d_motor + est.tau_ext))
+        xi_new = self.xi + h * e if integrate else self.xi
         u_fb = -Kdx[0] - self.Ki * xi_new - self.Ku * self.v_last
         if (moving or self.dithering
                 or not (self.opt.demand_eps > 0.0 and mod.tau_coulomb > 0.0)):
@@ -394,7 +410,8 @@ class DampedPid:
                 "tau_fric": self.tau_fric, "theta_ref_now": self.theta_ref_now,
                 "dithering": self.dithering,
                 "dither_start": self.dither.t_start if self.dither is not None else None,
-                "hunt": self.hunt.get_state() if self.hunt is not None else None}
+                "hunt": self.hunt.get_state() if self.hunt is not None else None,
+                "hold": self.hold.get_state() if self.hold is not None else None}
 
     def set_state(self, st: dict[str, Any]) -> None:
         self.traj = trajectory_from_dict(st["traj"])
@@ -406,3 +423,5 @@ class DampedPid:
             self.dither.start(float(st["dither_start"]))
         if self.hunt is not None:
             self.hunt.set_state(st["hunt"])
+        if self.hold is not None:
+            self.hold.set_state(st["hold"])

@@ -1,0 +1,115 @@
+"""The integral hold at rest (sensorless.integral): when it holds, when it lets go, its
+state, and what it does for a rig whose integrator hunts against the friction.
+
+Independent truths: the first-order low-pass's closed form (when the torque change is
+seen), and the plant's true angles with the hold off (the limit cycle it exists for)."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from flexdrive_common.errors import ParameterError
+from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
+from sensorless.config import ControllerConfig
+from sensorless.integral import IntegralHold
+from sensorless.supervisor import SensorlessController
+
+H = 1e-3
+
+
+def test_holds_lets_go_on_a_torque_change_and_holds_again() -> None:
+    """Integrates until ``t_from``, then holds; a step of the torque is seen once the
+    low-pass has moved by ``torque``: after ``ceil(log(1 - torque/step) / log(1 -
+    alpha))`` samples (the filter's closed form), integrates for ``t_again`` and holds
+    again around the new torque."""
+    hold = IntegralHold(t_from=1.0, torque=3e-4, tau=0.2, t_again=3.0, h=H)
+    d0, step = 1e-3, 2e-3
+    flags = [hold.integrate(k * H, d0) for k in range(2000)]
+    assert all(flags[:1000]) and not any(flags[1000:])
+    assert hold.holding
+    # the step at sample 2000: the low-pass after n samples is d0 + step (1 - (1 - a)^n)
+    a = H / 0.2
+    n_seen = math.ceil(math.log(1.0 - 3e-4 / step) / math.log(1.0 - a))
+    flags = [hold.integrate((2000 + k) * H, d0 + step) for k in range(6000)]
+    first = flags.index(True)
+    assert abs(first - (n_seen - 1)) <= 1  # the sample that moves it past 3e-4
+    again = first + int(round(3.0 / H))
+    assert all(flags[first:again - 1]) and not any(flags[again + 1:])
+    assert hold.holding
+
+
+def test_noise_below_the_threshold_never_lets_go() -> None:
+    """A disturbance estimate rippling by +-0.38 mN m at 50 Hz (the dither's, the worst
+    seen) and 0.05 mN m of white noise: held throughout."""
+    rng = np.random.default_rng(4)
+    hold = IntegralHold(t_from=0.5, torque=3e-4, tau=0.2, t_again=3.0, h=H)
+    k = np.arange(20000)
+    d = 1e-3 + 3.8e-4 * np.sign(np.sin(2 * np.pi * 50.0 * k * H)) + 5e-5 * rng.standard_normal(k.size)
+    flags = [hold.integrate(i * H, float(v)) for i, v in zip(k, d)]
+    assert not any(flags[600:])
+
+
+def test_state_round_trip() -> None:
+    hold = IntegralHold(t_from=0.1, torque=3e-4, tau=0.2, t_again=1.0, h=H)
+    for k in range(300):
+        hold.integrate(k * H, 1e-3 if k < 200 else 2e-3)
+    other = IntegralHold(t_from=0.1, torque=3e-4, tau=0.2, t_again=1.0, h=H)
+    other.set_state(json.loads(json.dumps(hold.get_state())))
+    seq = [(hold.integrate(k * H, 2e-3), other.integrate(k * H, 2e-3)) for k in range(300, 2000)]
+    assert all(a == b for a, b in seq)
+    assert other.d_lp == hold.d_lp
+
+
+def test_a_negative_hold_time_is_refused() -> None:
+    with pytest.raises(ParameterError, match="integral_hold"):
+        ControllerConfig.from_parameters({"integral_hold": -1.0})
+
+
+# A rig drawn by benchmarks/random_rigs.py (seed 3, draw 171): 2000 counts, 2.3x the rig's
+# Coulomb friction, a static load torque, an 800 rad/s current loop, load 2 controlled,
+# the controller told the inertias within 2 %.
+RIG_171 = dict(k=0.21121336158236367, B=9.715149317442773e-06,
+               J=(0.00047107012231682033, 0.0005039153088442416, 0.000536606788065005),
+               k_t=0.04003831337228589, J_m=1.8478325552790704e-05,
+               tau_coulomb=0.0004774073357168274, b_visc=2.7171709979685976e-06,
+               tau_load=(0.0, 0.0, -0.0006681603625294261), encoder_cpr=2000,
+               current_noise=0.0018944311232865127, current_bandwidth=800.0, seed=182713201)
+CTRL_171 = {"mode": 0, "controlled_mass": 2, "encoder_cpr": 2000,
+            "J": [0.000462649793643914, 0.000513812648938618, 0.0005296967589733464]}
+
+
+def _loads_last_second(par: dict) -> tuple[float, float, SensorlessController]:
+    """Identify and control the rig; the loads' p-p (deg, worst load) and the
+    controlled load's error (deg) over the last second of 10 s of control."""
+    ctrl = SensorlessController(ControllerConfig.from_parameters(par))
+    plant = FlexibleDriveModel(DriveParameters(**RIG_171))
+    y, u, k, t_ctrl, th = plant.outputs, 0.0, 0, None, []
+    while t_ctrl is None or k * H < t_ctrl + 10.0:
+        o = ctrl.step(y.i_a, y.omega_m)
+        if t_ctrl is None and o.phase == 4:
+            t_ctrl = k * H
+        y = plant.step(u, 0.0, H)
+        u = o.i_ref
+        th.append(y.theta)
+        k += 1
+        assert k < 80000, "never reached control"
+    last = np.degrees(np.array(th[-1000:]))
+    j = par["controlled_mass"]
+    return (float(np.ptp(last, axis=0).max()), float(last[:, j - 1].mean() - 90.0), ctrl)
+
+
+def test_the_hold_stops_the_integrators_limit_cycle() -> None:
+    """On that rig, with the integrator always on, the motor's stick-slip carries the
+    whole chain (the loads 0.11 deg p-p over the last second, all together); held from
+    2 s after arriving, the loads end still (<= 0.05 deg p-p) and load 2 within the
+    0.1 deg that 2000 counts allow."""
+    p2p_on, _, c_on = _loads_last_second({**CTRL_171, "integral_hold": 0.0})
+    p2p, err, c = _loads_last_second(CTRL_171)
+    assert not c.out.fault and not c_on.out.fault, (c.messages, c_on.messages)
+    assert c.law.hold.holding
+    assert p2p_on > 0.05, p2p_on
+    assert p2p <= 0.05, p2p
+    assert abs(err) <= 0.1, err
