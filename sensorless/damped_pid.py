@@ -366,6 +366,9 @@ class DampedPid:
         e = est.theta_list[j] - theta_ref
         integrate = (moving or self.hold is None
                      or self.hold.integrate(t, est.d_motor + est.tau_ext))
+        if not moving and self.hold is not None and self.hold.released and self.hunt is not None:
+            # a load-torque step: its answer is not hunting; look again once it holds
+            self.hunt.restart(self.hold.t_hold)
         xi_new = self.xi + h * e if integrate else self.xi
         u_fb = -Kdx[0] - self.Ki * xi_new - self.Ku * self.v_last
         if (moving or self.dithering

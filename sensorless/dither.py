@@ -156,13 +156,23 @@ class HuntDetector:
             self.hunting = sum(self.history) >= self.windows
         return self.hunting
 
+    def restart(self, t_from: float) -> None:
+        """Forget the windows seen and look again from ``t_from`` (s): after a load
+        torque step at rest, whose answer spans counts without the motor hunting."""
+        if not self.hunting:
+            self.t_from = float(t_from)
+            self.window.close()
+            self.history.clear()
+
     def get_state(self) -> dict[str, Any]:
-        return {**self.window.get_state(), "hunting": self.hunting, "history": list(self.history)}
+        return {**self.window.get_state(), "hunting": self.hunting, "history": list(self.history),
+                "t_from": self.t_from}
 
     def set_state(self, st: dict[str, Any]) -> None:
         self.window.set_state(st)
         self.hunting = bool(st["hunting"])
         self.history = deque((int(v) for v in st["history"]), maxlen=self.recent)
+        self.t_from = float(st["t_from"])
 
 
 class PeriodMean:

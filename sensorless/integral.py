@@ -17,7 +17,11 @@ the observer's noisy live estimate, see :mod:`sensorless.damped_pid`), so after 
 2.5 mN m load step a held integrator leaves load 3 3.2 deg off (the whole new
 deflection).  So the hold lets go when the total disturbance torque the observer holds
 (motor side plus load side, low-passed over ``tau``) moves by more than ``torque`` from
-its value when the hold began, integrates for ``t_again`` and holds again.
+its value when the hold began, integrates for ``t_again`` and holds again.  The law
+then also restarts its hunting detector from when the hold begins again
+(:meth:`sensorless.dither.HuntDetector.restart`): the step's answer spans counts without
+the motor hunting, and a dither started by it (it runs on once started) left the loads
+0.014-0.02 deg p-p after a 2.5 mN m step instead of 0.004-0.005 deg.
 """
 from __future__ import annotations
 
@@ -43,17 +47,19 @@ class IntegralHold:
         self.alpha = h / tau
         self.d_lp: float | None = None  # the low-passed torque (N m)
         self.d_ref: float | None = None  # its value when the hold began (N m)
+        self.released = False  # let go at the last sample
 
     def integrate(self, t: float, d_total: float) -> bool:
         """One sample at rest (time ``t``, the observer's total disturbance torque in
         N m); False while the integrator holds."""
         d = self.d_lp = d_total if self.d_lp is None else self.d_lp + self.alpha * (d_total - self.d_lp)
+        self.released = False
         if t < self.t_hold:
             return True
         if self.d_ref is None:
             self.d_ref = d
         elif abs(d - self.d_ref) > self.torque:
-            self.t_hold, self.d_ref = t + self.t_again, None
+            self.t_hold, self.d_ref, self.released = t + self.t_again, None, True
             return True
         return False
 

@@ -113,3 +113,70 @@ def test_the_hold_stops_the_integrators_limit_cycle() -> None:
     assert p2p_on > 0.05, p2p_on
     assert p2p <= 0.05, p2p
     assert abs(err) <= 0.1, err
+
+
+def test_hunt_detector_restart_forgets_the_windows() -> None:
+    """Two of three hunting windows seen, then a restart: the next two hunting windows
+    (before the new start they would have made three) do not start the dither; three
+    after it do."""
+    from sensorless.dither import HuntDetector
+    q = 2.0 * math.pi / 2000
+    det = HuntDetector(q, 1.5, t_from=0.0, n_window=10, windows=3, recent=6)
+
+    def window(k0: int, span_counts: int) -> bool:
+        return [det.step(k * H, k, (k % 2) * span_counts * q) for k in range(k0, k0 + 10)][-1]
+
+    assert not window(0, 3) and not window(10, 3)
+    det.restart(30 * H)
+    assert not window(20, 3)  # before t_from: not looked at
+    assert not window(30, 3) and not window(40, 3)
+    assert window(50, 3)
+
+
+def _torque_step_run() -> tuple[SensorlessController, np.ndarray, bool]:
+    """Mode 2 on the rig (true k, B; 8000 counts, its friction), load 3 held at 90 deg,
+    a +2.5 mN m step on the last load 3 s after arriving: the controller, the true
+    angles (deg) over the last second of the 10 s after the step, and whether the
+    integral hold let go."""
+    p = DriveParameters(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=22)
+    cfg = ControllerConfig.from_parameters({
+        "mode": 2, "k_hat_start": p.k, "B_hat_start": p.B, "tau_coulomb_start": 0.8 * p.tau_coulomb,
+        "b_visc_start": p.b_visc, "encoder_cpr": 8000, "controlled_mass": 3})
+    ctrl, plant = SensorlessController(cfg), FlexibleDriveModel(p)
+    u, th, released, t_step = 0.0, [], False, None
+    for i in range(int(round(20.0 / H))):
+        t = i * H
+        if t_step is None and ctrl.law is not None and t >= ctrl.law.t_rest + 3.0:
+            t_step = t
+        y = plant.outputs
+        u_next = ctrl.step(y.i_a, y.omega_m).i_ref
+        released |= bool(ctrl.law is not None and ctrl.law.hold.released)
+        plant.step(u, 2.5e-3 if t_step is not None else 0.0, H)
+        u = u_next
+        th.append(plant.outputs.theta)
+        if t_step is not None and t >= t_step + 10.0:
+            break
+    assert not ctrl.out.fault, ctrl.messages
+    return ctrl, np.degrees(np.array(th[-1000:])), released
+
+
+def test_a_torque_step_at_rest_is_rejected_without_the_dither() -> None:
+    """The step: the integral hold lets go, the hunting detector starts again once it
+    holds, and 10 s after the step load 3 is within 0.05 deg of its set-point, every
+    load still (<= 0.05 deg p-p on the plant's true angles), with no dither and the
+    integrator held again."""
+    ctrl, last, released = _torque_step_run()
+    assert released and ctrl.law.hold.holding
+    assert not ctrl.law.dithering
+    assert abs(last[:, 2].mean() - 90.0) <= 0.05, last[:, 2].mean()
+    assert np.ptp(last, axis=0).max() <= 0.05, np.ptp(last, axis=0)
+
+
+def test_without_the_restart_the_steps_answer_starts_the_dither(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same run with the detector's restart disabled: the step's answer spans the
+    counts the detector takes for hunting, and the dither starts (what the restart
+    exists for)."""
+    from sensorless.dither import HuntDetector
+    monkeypatch.setattr(HuntDetector, "restart", lambda self, t_from: None)
+    ctrl, _, released = _torque_step_run()
+    assert released and ctrl.law.dithering
