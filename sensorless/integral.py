@@ -8,8 +8,9 @@ integral until the motor breaks away, it overshoots and sticks again.  The motor
 slow motion carries the whole chain with it (on the random rigs' misses at 2000 counts
 the loads wandered 0.1 deg p-p at 0.5 Hz, all together).  The integral is not needed to
 hold a constant torque: the observer's disturbance states carry it and the law cancels
-them.  Of 200 random rigs (``benchmarks/random_rigs.py``, seed 3) 183 ended still with
-the integrator always on, 194 with it held from 1 s after arriving, 196 from 2 s.
+them.  Of 600 random rigs (``benchmarks/random_rigs.py``, seeds 3, 11, 7) 552 ended still
+with the integrator always on, 582 with it held from 2 s after arriving (a prototype on
+seed 3: 194 of 200 held from 1 s, 196 from 2 s; 190-193 from 3 or 4 s).
 
 What the integral does do at rest is correct the chain's deflection when the load
 torque changes: the law's reference deflection is the identified static torque's (not
