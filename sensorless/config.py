@@ -26,6 +26,25 @@ K_IMPEDANCE, K_PAPER_CORRECTED, K_PAPER_PRINTED = 0, 1, 2
 TRAJ_MOVE, TRAJ_SEGMENTS, TRAJ_SINE = 0, 1, 2
 #: Lines of experiment 2's multi-sine: f_init, 2 f_init, ... MULTISINE_LINES f_init.
 MULTISINE_LINES = 5
+#: ``dither`` value that asks for the amplitude :func:`auto_dither_counts` gives.
+DITHER_AUTO = -1.0
+
+
+def auto_dither_counts(encoder_cpr: int) -> float:
+    """The dither's amplitude (counts) for an encoder of ``encoder_cpr`` counts/rev: 2
+    counts up to 4000 counts/rev, 1.5 from 8000 on, linear in between.  Measured on the
+    random rigs (``benchmarks/random_rigs.py``, seeds 3, 11 and 7, rigs ending still):
+    at 8000 counts 1, 1.25, 1.5, 1.75, 2 and 3 counts gave 111, 122, 124, 118, 119 and
+    113 of seeds 3 and 11's 124 rigs (seed 7: 77 of 77 at 1.5, 75 at 2); at 4000 counts
+    1.5-2.5 counts 148-151 of 151; at 2000 counts 1.5, 2 and 2.5 counts 114, 119 and 113
+    of 125."""
+    if encoder_cpr <= 4000:
+        return 2.0
+    if encoder_cpr >= 8000:
+        return 1.5
+    return 2.0 - 0.5 * (encoder_cpr - 4000) / 4000.0
+
+
 #: Share of ``i_max`` a trajectory's feed-forward may take (the rest is the feedback's):
 #: the LQR of a flexible chain is not stable under a saturated command.
 FF_SHARE = 0.5
@@ -183,7 +202,8 @@ class ControlConfig:
         dither: law 0, once the reference has come to rest: the motor's amplitude of a
             sinusoidal dither (encoder counts; 0 off, and off with an ideal encoder), so
             the motor never sticks in its friction and its count keeps crossing edges
-            (:mod:`sensorless.dither`).
+            (:mod:`sensorless.dither`); -1 (:data:`DITHER_AUTO`, the default): the
+            amplitude measured best for the encoder (:func:`auto_dither_counts`).
         dither_freq: the dither's frequency (Hz), above twice the chain's highest mode;
             the period is rounded to a whole number of samples.
         dither_trigger: the dither starts once the motor, 1 s after the reference came
@@ -207,7 +227,7 @@ class ControlConfig:
     trajectory_time: float = 2.0
     trajectory_freq: float = 2.0
     fail_safe: int = 1
-    dither: float = 2.0
+    dither: float = DITHER_AUTO
     dither_freq: float = 50.0
     dither_trigger: float = 1.5
     integral_hold: float = 2.0
@@ -215,7 +235,8 @@ class ControlConfig:
     def __post_init__(self) -> None:
         _choice("fail_safe", self.fail_safe, {0: "off", 1: "on"})
         require_non_negative("integral_hold", self.integral_hold)
-        require_non_negative("dither", self.dither)
+        if self.dither != DITHER_AUTO:
+            require_non_negative("dither", self.dither)
         require_positive("dither_freq", self.dither_freq)
         require_non_negative("dither_trigger", self.dither_trigger)
         _choice("control_law", self.control_law, {LAW_PRODUCT: "the product's",
@@ -290,6 +311,13 @@ class ControllerConfig:
     def n(self) -> int:
         """Number of load inertias."""
         return self.drive.n
+
+    @property
+    def dither_counts(self) -> float:
+        """The dither's amplitude in use (counts): ``dither``, or with ``dither`` -1 the
+        encoder's (:func:`auto_dither_counts`)."""
+        c = self.control.dither
+        return auto_dither_counts(self.drive.encoder_cpr) if c == DITHER_AUTO else c
 
     @property
     def h(self) -> float:

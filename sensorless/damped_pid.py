@@ -46,7 +46,7 @@ from flexdrive_common import fixed_linalg
 from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError
 from sensorless.config import ControllerConfig
-from sensorless.dither import HuntDetector, RestDither
+from sensorless.dither import HuntDetector, RestDither, dither_counts
 from sensorless.feedforward import ChainFeedForward
 from sensorless.integral import IntegralHold
 from sensorless.kalman import ChainEstimates
@@ -235,8 +235,9 @@ class DampedPid:
         # once at rest, the dither (sensorless.dither) and its response x_d on the
         # identified chain, which the gains do not see
         q = cfg.drive.count
-        self.dither = (RestDither(dm, c.dither, c.dither_freq, q, self.traj.t_end)
-                       if c.dither > 0.0 and q > 0.0 and math.isfinite(self.traj.t_end) else None)
+        counts = dither_counts(cfg, dm)
+        self.dither = (RestDither(dm, counts, c.dither_freq, q, self.traj.t_end)
+                       if counts > 0.0 and q > 0.0 and math.isfinite(self.traj.t_end) else None)
         # ... started when the motor hunts at rest (dither_trigger > 0): a motor that
         # sits in its count is best left alone (the dither's count toggling costs the
         # nominal rig 0.01 deg p-p), one that hunts is not

@@ -42,8 +42,66 @@ import numpy as np
 from flexdrive_common import fixed_linalg, fixed_math
 from flexdrive_common.chain import modal_frequencies
 from flexdrive_common.errors import ParameterError
+from sensorless.config import DITHER_AUTO, ControllerConfig
 from sensorless.measurement import CountSpan
 from sensorless.model import DiscreteModel
+
+
+def dither_period(dm: DiscreteModel, freq: float) -> int:
+    """The dither's period (steps) at ``freq`` (Hz); refuses a frequency the identified
+    chain follows (below twice its highest mode) or one of fewer than 4 steps."""
+    mod, h = dm.model, dm.h
+    n = int(round(1.0 / (freq * h)))
+    if n < 4:
+        raise ParameterError("dither_freq", freq, f"a period of {n} steps at h = {h:g} s: "
+                             "at least 4 are needed")
+    w = 2.0 * math.pi / (n * h)
+    w_top = float(np.max(modal_frequencies(mod.J_m, mod.J, mod.k)))
+    if w < 2.0 * w_top:
+        raise ParameterError("dither_freq", freq, f"must be above twice the identified "
+                             f"chain's highest mode, {w_top / (2.0 * math.pi):.3g} Hz")
+    return n
+
+
+def _periodic_response(dm: DiscreteModel, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(Xr, Xi)``: the chain's periodic response to ``u_k = sin(w k h)``, ``w`` one
+    period of ``n`` steps, is ``x_k = Xr sin(w k h) + Xi cos(w k h)``, with
+    ``(z I - Phi) (Xr + j Xi) = Gam`` at ``z = exp(j w h)``, solved as one real system
+    (fixed order: the same bits on every CPU)."""
+    h, nc = dm.h, dm.nc
+    w = 2.0 * math.pi / (n * h)
+    c, s_ = fixed_math.cos(w * h), fixed_math.sin(w * h)
+    A = np.zeros((2 * nc, 2 * nc))
+    A[:nc, :nc] = A[nc:, nc:] = c * np.eye(nc) - dm.chain_phi
+    A[:nc, nc:] = -s_ * np.eye(nc)
+    A[nc:, :nc] = s_ * np.eye(nc)
+    X = fixed_linalg.solve(A, np.concatenate([dm.chain_gam, np.zeros(nc)]))
+    return X[:nc], X[nc:]
+
+
+#: With ``dither`` -1 the dither's torque amplitude is at least this many times the
+#: identified Coulomb friction.  At 5x the rig's friction (1 mN m, 8000 counts, identified
+#: 20 % low in tests/test_control.py's heavy-friction case) the encoder's 1.5 counts
+#: (2.25 mN m) left the motor sticking at its reversals, the loads 0.11 deg p-p, and 3x
+#: (2.4 mN m) 0.098 deg; 4x (3.2 mN m, 2.1 counts) holds them within 0.05 deg.  The
+#: random rigs' friction (up to 0.6 mN m) keeps about the encoder's amplitude: of their
+#: 8000-count rigs (seeds 3, 11, 7, 5) 271 of 271 end still at 1.5 counts, 270 with the 4x floor.
+DITHER_FRICTION_RATIO = 4.0
+
+
+def dither_counts(cfg: ControllerConfig, dm: DiscreteModel) -> float:
+    """The dither's amplitude (counts) on the identified model: ``dither`` as given, or
+    with ``dither`` -1 the encoder's amplitude (:func:`~sensorless.config.auto_dither_counts`)
+    raised until its torque is :data:`DITHER_FRICTION_RATIO` times the identified Coulomb
+    friction."""
+    c = cfg.control
+    counts = cfg.dither_counts
+    q, tau_c = cfg.drive.count, dm.model.tau_coulomb
+    if c.dither != DITHER_AUTO or q <= 0.0 or tau_c <= 0.0 or counts <= 0.0:
+        return counts
+    Xr, Xi = _periodic_response(dm, dither_period(dm, c.dither_freq))
+    gain = math.hypot(float(Xr[0]), float(Xi[0]))  # motor angle (rad) per A
+    return max(counts, DITHER_FRICTION_RATIO * tau_c / dm.model.k_t * gain / q)
 
 
 class RestDither:
@@ -60,27 +118,8 @@ class RestDither:
 
     def __init__(self, dm: DiscreteModel, counts: float, freq: float, q: float, t_start: float,
                  t_ramp: float = 0.3) -> None:
-        mod, h = dm.model, dm.h
-        self.period = n = int(round(1.0 / (freq * h)))
-        if n < 4:
-            raise ParameterError("dither_freq", freq, f"a period of {n} steps at h = {h:g} s: "
-                                 "at least 4 are needed")
-        w = 2.0 * math.pi / (n * h)
-        w_top = float(np.max(modal_frequencies(mod.J_m, mod.J, mod.k)))
-        if w < 2.0 * w_top:
-            raise ParameterError("dither_freq", freq, f"must be above twice the identified "
-                                 f"chain's highest mode, {w_top / (2.0 * math.pi):.3g} Hz")
-        # periodic response to u_n = sin(w n h): x_n = Xr sin(w n h) + Xi cos(w n h), with
-        # (z I - Phi) (Xr + j Xi) = Gam at z = exp(j w h), solved as one real system
-        # (fixed order: the same bits on every CPU)
-        nc = dm.nc
-        c, s_ = fixed_math.cos(w * h), fixed_math.sin(w * h)
-        A = np.zeros((2 * nc, 2 * nc))
-        A[:nc, :nc] = A[nc:, nc:] = c * np.eye(nc) - dm.chain_phi
-        A[:nc, nc:] = -s_ * np.eye(nc)
-        A[nc:, :nc] = s_ * np.eye(nc)
-        X = fixed_linalg.solve(A, np.concatenate([dm.chain_gam, np.zeros(nc)]))
-        Xr, Xi = X[:nc], X[nc:]
+        self.period = n = dither_period(dm, freq)
+        Xr, Xi = _periodic_response(dm, n)
         gain = math.hypot(float(Xr[0]), float(Xi[0]))  # motor angle per A of dither
         #: amplitude of the dither current (A)
         self.amplitude = counts * q / gain
@@ -94,7 +133,7 @@ class RestDither:
         self.response_full = [[a * v for v in r] for r in self.response]
         self.t_ramp = float(t_ramp)
         self.start(t_start)
-        self.x_d: list[float] = [0.0] * nc  # the dither's response at t_{k+1}
+        self.x_d: list[float] = [0.0] * dm.nc  # the dither's response at t_{k+1}
 
     def start(self, t: float) -> None:
         """Start (the ramp) at ``t`` (s)."""

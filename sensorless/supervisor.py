@@ -25,7 +25,7 @@ import numpy as np
 from flexdrive_common.errors import FlexDriveError
 from sensorless.config import MODE_CONTROL, MODE_IDENTIFY, LAW_PAPER, LAW_PRODUCT, ControllerConfig
 from sensorless.damped_pid import DampedPid
-from sensorless.dither import PeriodMean
+from sensorless.dither import PeriodMean, dither_counts
 from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
 from sensorless.experiments import ActuatorExperiment, ChainExperiment
 from sensorless.fits import fit_actuator, fit_chain
@@ -172,7 +172,7 @@ class SensorlessController:
         self.dm = DiscreteModel(model, self.h, tuning.t_leak)
         self.measure.set_actuator(model.J_m, model.k_t, model.tau_coulomb, model.b_visc)
         self.observers = ObserverBank(cfg, self.dm, tuning, theta0)
-        dither = (cfg.control.dither * cfg.drive.count
+        dither = (dither_counts(cfg, self.dm) * cfg.drive.count
                   if cfg.control.control_law == LAW_PRODUCT and not testing else 0.0)
         self.monitor = (Monitor(model, cfg.drive.i_max, self.h, cfg.drive.count,
                                 at_rest_checks=not testing, dither=dither)

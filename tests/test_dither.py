@@ -90,7 +90,17 @@ def test_refuses_a_frequency_the_chain_follows() -> None:
     with pytest.raises(ParameterError, match="dither_freq"):
         RestDither(dm, 2.0, 400.0, Q2000, 0.0)  # 2.5 steps a period
     with pytest.raises(ParameterError, match="dither"):
-        ControllerConfig.from_parameters({"dither": -1.0})
+        ControllerConfig.from_parameters({"dither": -0.5})
+
+
+@pytest.mark.parametrize("cpr,counts", [(2000, 2.0), (4000, 2.0), (6000, 1.75), (8000, 1.5),
+                                        (20000, 1.5)])
+def test_the_default_amplitude_follows_the_encoder(cpr: int, counts: float) -> None:
+    """``dither`` -1 (the default) resolves to the amplitude measured for the encoder
+    (``auto_dither_counts``' docstring), a given value to itself."""
+    cfg = ControllerConfig.from_parameters({"encoder_cpr": cpr})
+    assert cfg.control.dither == -1.0 and cfg.dither_counts == counts
+    assert ControllerConfig.from_parameters({"encoder_cpr": cpr, "dither": 3.0}).dither_counts == 3.0
 
 
 #: 5x the rig's Coulomb friction (1 mN m), the rig's encoder and current noise
