@@ -47,7 +47,7 @@ _REALS = (
                     "counts) of a sinusoidal dither the feedback does not see, so the motor "
                     "slides instead of sticking and slipping; 0 off (and off with an ideal "
                     "encoder); -1 (default): 2 counts up to 4000 counts/rev, 1.5 from 8000 on, "
-                    "linear between"),
+                    "linear between, and 2 against a high friction"),
     ("dither_freq", "Hz", "the dither's frequency, above twice the chain's highest mode; the "
                           "period is rounded to whole samples"),
     ("dither_trigger", None, "the dither starts once the motor, 1 s after arriving, spans more "

@@ -203,7 +203,8 @@ class ControlConfig:
             sinusoidal dither (encoder counts; 0 off, and off with an ideal encoder), so
             the motor never sticks in its friction and its count keeps crossing edges
             (:mod:`sensorless.dither`); -1 (:data:`DITHER_AUTO`, the default): the
-            amplitude measured best for the encoder (:func:`auto_dither_counts`).
+            amplitude measured best for the encoder (:func:`auto_dither_counts`; 2
+            counts against a high friction, :func:`sensorless.dither.dither_counts`).
         dither_freq: the dither's frequency (Hz), above twice the chain's highest mode;
             the period is rounded to a whole number of samples.
         dither_trigger: the dither starts once the motor, 1 s after the reference came

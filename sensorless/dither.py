@@ -79,29 +79,34 @@ def _periodic_response(dm: DiscreteModel, n: int) -> tuple[np.ndarray, np.ndarra
     return X[:nc], X[nc:]
 
 
-#: With ``dither`` -1 the dither's torque amplitude is at least this many times the
-#: identified Coulomb friction.  At 5x the rig's friction (1 mN m, 8000 counts, identified
-#: 20 % low in tests/test_control.py's heavy-friction case) the encoder's 1.5 counts
-#: (2.25 mN m) left the motor sticking at its reversals, the loads 0.11 deg p-p, and 3x
-#: (2.4 mN m) 0.098 deg; 4x (3.2 mN m, 2.1 counts) holds them within 0.05 deg.  The
-#: random rigs' friction (up to 0.6 mN m) keeps about the encoder's amplitude: of their
-#: 8000-count rigs (seeds 3, 11, 7, 5) 271 of 271 end still at 1.5 counts, 270 with the 4x floor.
-DITHER_FRICTION_RATIO = 4.0
+#: With ``dither`` -1, a dither whose torque amplitude is below this many times the
+#: identified Coulomb friction is raised to :data:`HIGH_FRICTION_COUNTS`.  At 5x the rig's
+#: friction (1 mN m, 8000 counts) the encoder's 1.5 counts (2.25 mN m) left the motor
+#: sticking at its reversals, the loads 0.11 deg p-p (tests/test_control.py's
+#: heavy-friction case, the friction told 20 % low), where 2 counts hold them within
+#: 0.05 deg; a floor proportional to the friction did worse in mode 0 (there the friction
+#: is identified within 2 %): 4x (2.7 counts) left the loads 0.06-0.14 deg p-p, 3x (2.0
+#: counts) 3 of 6 runs still against 5 of 6 at exactly 2 counts.  The random rigs'
+#: friction (up to 0.6 mN m) keeps the encoder's amplitude.
+DITHER_FRICTION_RATIO = 3.0
+#: The amplitude (counts) of a dither against a high friction (above).
+HIGH_FRICTION_COUNTS = 2.0
 
 
 def dither_counts(cfg: ControllerConfig, dm: DiscreteModel) -> float:
     """The dither's amplitude (counts) on the identified model: ``dither`` as given, or
-    with ``dither`` -1 the encoder's amplitude (:func:`~sensorless.config.auto_dither_counts`)
-    raised until its torque is :data:`DITHER_FRICTION_RATIO` times the identified Coulomb
-    friction."""
+    with ``dither`` -1 the encoder's amplitude (:func:`~sensorless.config.auto_dither_counts`),
+    raised to :data:`HIGH_FRICTION_COUNTS` where its torque is below
+    :data:`DITHER_FRICTION_RATIO` times the identified Coulomb friction."""
     c = cfg.control
     counts = cfg.dither_counts
     q, tau_c = cfg.drive.count, dm.model.tau_coulomb
-    if c.dither != DITHER_AUTO or q <= 0.0 or tau_c <= 0.0 or counts <= 0.0:
+    if c.dither != DITHER_AUTO or q <= 0.0 or tau_c <= 0.0 or counts >= HIGH_FRICTION_COUNTS:
         return counts
     Xr, Xi = _periodic_response(dm, dither_period(dm, c.dither_freq))
     gain = math.hypot(float(Xr[0]), float(Xi[0]))  # motor angle (rad) per A
-    return max(counts, DITHER_FRICTION_RATIO * tau_c / dm.model.k_t * gain / q)
+    torque = counts * q / gain * dm.model.k_t  # the dither's torque amplitude (N m)
+    return HIGH_FRICTION_COUNTS if torque < DITHER_FRICTION_RATIO * tau_c else counts
 
 
 class RestDither:
