@@ -79,6 +79,11 @@ def _periodic_response(dm: DiscreteModel, n: int) -> tuple[np.ndarray, np.ndarra
     return X[:nc], X[nc:]
 
 
+def _motor_gain(Xr: np.ndarray, Xi: np.ndarray) -> float:
+    """The motor's angle amplitude (rad) per A of dither, from the periodic response."""
+    return math.hypot(float(Xr[0]), float(Xi[0]))
+
+
 #: With ``dither`` -1, a dither whose torque amplitude is below this many times the
 #: identified Coulomb friction is raised to :data:`HIGH_FRICTION_COUNTS`.  At 5x the rig's
 #: friction (1 mN m, 8000 counts) the encoder's 1.5 counts (2.25 mN m) left the motor
@@ -104,8 +109,7 @@ def dither_counts(cfg: ControllerConfig, dm: DiscreteModel) -> float:
     if c.dither != DITHER_AUTO or q <= 0.0 or tau_c <= 0.0 or counts >= HIGH_FRICTION_COUNTS:
         return counts
     Xr, Xi = _periodic_response(dm, dither_period(dm, c.dither_freq))
-    gain = math.hypot(float(Xr[0]), float(Xi[0]))  # motor angle (rad) per A
-    torque = counts * q / gain * dm.model.k_t  # the dither's torque amplitude (N m)
+    torque = counts * q / _motor_gain(Xr, Xi) * dm.model.k_t  # the dither's torque amplitude (N m)
     return HIGH_FRICTION_COUNTS if torque < DITHER_FRICTION_RATIO * tau_c else counts
 
 
@@ -125,9 +129,8 @@ class RestDither:
                  t_ramp: float = 0.3) -> None:
         self.period = n = dither_period(dm, freq)
         Xr, Xi = _periodic_response(dm, n)
-        gain = math.hypot(float(Xr[0]), float(Xi[0]))  # motor angle per A of dither
         #: amplitude of the dither current (A)
-        self.amplitude = counts * q / gain
+        self.amplitude = counts * q / _motor_gain(Xr, Xi)
         sc = [fixed_math.sincos(2.0 * math.pi * i / n) for i in range(n)]
         self.table = [si for si, _ in sc]
         # the response at t_i per A, one list per phase i (the state before u_i acts)

@@ -103,6 +103,22 @@ def test_the_default_amplitude_follows_the_encoder(cpr: int, counts: float) -> N
     assert ControllerConfig.from_parameters({"encoder_cpr": cpr, "dither": 3.0}).dither_counts == 3.0
 
 
+@pytest.mark.parametrize("tau_c,dither,counts", [(6e-4, -1.0, 1.5), (1e-3, -1.0, 2.0),
+                                                 (1e-3, 1.5, 1.5), (0.0, -1.0, 1.5)])
+def test_a_high_friction_gets_two_counts(tau_c: float, dither: float, counts: float) -> None:
+    """At 8000 counts the default 1.5 counts stay where their torque (the dither current
+    RestDither makes, times k_t) is at least 3x the identified Coulomb friction, and
+    become 2 where it is not (0.75 mN m on the rig); a given amplitude is kept."""
+    from sensorless.dither import dither_counts
+    p = DriveParameters()
+    model = IdentifiedModel(J_m=p.J_m, J=p.J, k=p.k, B=p.B, k_t=p.k_t, tau_coulomb=tau_c)
+    dm = DiscreteModel(model, H, 100.0)
+    cfg = ControllerConfig.from_parameters({"encoder_cpr": 8000, "dither": dither})
+    torque = RestDither(dm, 1.5, 50.0, 2.0 * math.pi / 8000, 0.0).amplitude * p.k_t
+    assert (torque < 3.0 * tau_c) == (tau_c == 1e-3)  # the cases straddle the threshold
+    assert dither_counts(cfg, dm) == counts
+
+
 #: 5x the rig's Coulomb friction (1 mN m), the rig's encoder and current noise
 RIG = DriveParameters(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=1e-3, b_visc=1e-5,
                       seed=5)
