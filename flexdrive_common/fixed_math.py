@@ -134,7 +134,6 @@ def tanh(x: float) -> float:
     return math.copysign((e - 1.0) / (e + 1.0), x)
 
 
-
 _SQRT_HALF = 0.7071067811865476
 #: the odd series of atanh to s^23: |s| <= 3 - 2 sqrt(2) = 0.172, its tail below 1e-19
 _ATANH_TERMS = 12

@@ -314,13 +314,6 @@ class ControllerConfig:
         return self.drive.n
 
     @property
-    def dither_counts(self) -> float:
-        """The dither's amplitude in use (counts): ``dither``, or with ``dither`` -1 the
-        encoder's (:func:`auto_dither_counts`)."""
-        c = self.control.dither
-        return auto_dither_counts(self.drive.encoder_cpr) if c == DITHER_AUTO else c
-
-    @property
     def h(self) -> float:
         """Sample time (s)."""
         return self.drive.sample_time

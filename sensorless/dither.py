@@ -42,7 +42,7 @@ import numpy as np
 from flexdrive_common import fixed_linalg, fixed_math
 from flexdrive_common.chain import modal_frequencies
 from flexdrive_common.errors import ParameterError
-from sensorless.config import DITHER_AUTO, ControllerConfig
+from sensorless.config import DITHER_AUTO, ControllerConfig, auto_dither_counts
 from sensorless.measurement import CountSpan
 from sensorless.model import DiscreteModel
 
@@ -104,9 +104,11 @@ def dither_counts(cfg: ControllerConfig, dm: DiscreteModel) -> float:
     raised to :data:`HIGH_FRICTION_COUNTS` where its torque is below
     :data:`DITHER_FRICTION_RATIO` times the identified Coulomb friction."""
     c = cfg.control
-    counts = cfg.dither_counts
+    if c.dither != DITHER_AUTO:
+        return c.dither
+    counts = auto_dither_counts(cfg.drive.encoder_cpr)
     q, tau_c = cfg.drive.count, dm.model.tau_coulomb
-    if c.dither != DITHER_AUTO or q <= 0.0 or tau_c <= 0.0 or counts >= HIGH_FRICTION_COUNTS:
+    if q <= 0.0 or tau_c <= 0.0 or counts >= HIGH_FRICTION_COUNTS:
         return counts
     Xr, Xi = _periodic_response(dm, dither_period(dm, c.dither_freq))
     torque = counts * q / _motor_gain(Xr, Xi) * dm.model.k_t  # the dither's torque amplitude (N m)

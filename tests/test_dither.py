@@ -97,10 +97,12 @@ def test_refuses_a_frequency_the_chain_follows() -> None:
                                         (20000, 1.5)])
 def test_the_default_amplitude_follows_the_encoder(cpr: int, counts: float) -> None:
     """``dither`` -1 (the default) resolves to the amplitude measured for the encoder
-    (``auto_dither_counts``' docstring), a given value to itself."""
+    (``auto_dither_counts``' docstring; no friction identified), a given value to itself."""
+    from sensorless.dither import dither_counts
+    dm = DiscreteModel(_model(DriveParameters()), H, 100.0)
     cfg = ControllerConfig.from_parameters({"encoder_cpr": cpr})
-    assert cfg.control.dither == -1.0 and cfg.dither_counts == counts
-    assert ControllerConfig.from_parameters({"encoder_cpr": cpr, "dither": 3.0}).dither_counts == 3.0
+    assert cfg.control.dither == -1.0 and dither_counts(cfg, dm) == counts
+    assert dither_counts(ControllerConfig.from_parameters({"encoder_cpr": cpr, "dither": 3.0}), dm) == 3.0
 
 
 @pytest.mark.parametrize("tau_c,dither,counts", [(6e-4, -1.0, 1.5), (1e-3, -1.0, 2.0),
