@@ -34,7 +34,7 @@ import logging
 import sys
 import weakref
 from pathlib import Path
-from typing import Any, Iterator, NoReturn
+from typing import Any, Iterator
 
 log = logging.getLogger(__name__)
 
@@ -133,24 +133,3 @@ def own_script_first(unzipdir: Path, who: str = "") -> Iterator[None]:
     finally:
         if sys.path and sys.path[0] == str(res):
             del sys.path[0]
-
-
-def exit_skipping_finalisation(code: int) -> NoReturn:
-    """End the process with ``code`` without Python's interpreter finalisation.
-
-    After a command that loaded PythonFMU FMUs had written all its output, glibc at
-    times aborted the process during finalisation ("corrupted double-linked list",
-    SIGABRT: seen in about 1 of 15-60 CLI runs on this project, by several people): the
-    wrapper's objects are torn down after the interpreter's.  A command line tool has
-    nothing left to do at that point, so it flushes its streams and logging and leaves
-    with ``os._exit``; an exit code 134 in CI would otherwise hide a pass.
-    """
-    import os
-
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
-    logging.shutdown()
-    os._exit(int(code))

@@ -133,11 +133,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def run(argv: Sequence[str] | None = None) -> NoReturn:
     """The ``flexdrive`` console script (and ``python -m harness.cli``): :func:`main`, then
-    an exit with its code that skips the interpreter's finalisation
-    (:func:`flexdrive_common.pythonfmu_workarounds.exit_skipping_finalisation`)."""
-    from flexdrive_common.pythonfmu_workarounds import exit_skipping_finalisation
-
-    exit_skipping_finalisation(main(argv))
+    an exit with its code."""
+    sys.exit(main(argv))
 
 
 # The commands register themselves (harness.commands uses `subcommand` above).

@@ -13,8 +13,8 @@ once and resets the same instances for every later point (:func:`worker_cosimula
 the client reads the FMU files and sends their bytes to every worker once
 (:class:`FmuFile`), each worker copies them into its machine's cache and extracts them
 there. A point that fails returns its error text; the sweep goes on. A worker process
-that ran FMUs in its task thread ends without finalising its interpreter
-(:func:`_exit_without_finalising`: PythonFMU 0.7 corrupts the heap there).
+that ran FMUs in its task thread frees their instances when it exits
+(:func:`close_worker_cosimulations`, the first exit handler).
 
 A scenario's ``[sweep]`` table lists values per start value (zipped columns); each
 point is an independent co-simulation, run as one ``dask.delayed`` task.  The default
@@ -172,21 +172,10 @@ def worker_cosimulation(plant: FmuFile, controller: FmuFile | None) -> tuple[Any
         _WORKER_SIMS.pop(old)  # a parent's, inherited by fork: never touched here
     sim = CoSimulation(plant.local_copy(), controller.local_copy() if controller else None)
     if not _EXIT_HOOKED and threading.current_thread() is not threading.main_thread():
-        atexit.register(_exit_without_finalising)
+        atexit.register(close_worker_cosimulations)
         _EXIT_HOOKED = True
     _WORKER_SIMS[key] = sim
     return sim, True
-
-
-def _exit_without_finalising() -> None:
-    """End a process whose PythonFMU FMUs ran outside its main thread (a Dask worker's
-    task thread) before the interpreter finalises: PythonFMU 0.7 then corrupts the heap
-    at every exit ("free(): corrupted unsorted chunks", SIGABRT), freed instances or not.
-    Runs as the first exit handler: the instances are freed first."""
-    from flexdrive_common.pythonfmu_workarounds import exit_skipping_finalisation
-
-    close_worker_cosimulations()
-    exit_skipping_finalisation(0)
 
 
 def close_worker_cosimulations() -> int:

@@ -422,6 +422,29 @@ static int same_file(const char *a, const char *b)
     return realpath(a, ra) && realpath(b, rb) && strcmp(ra, rb) == 0;
 }
 
+/* PythonFMU 0.7's binary keeps its interpreter guard in a static std::shared_ptr
+ * (pyState) and also empties it from a library destructor (onLibraryUnload calls
+ * finalizePythonInterpreter, which assigns nullptr).  At exit() the C++ static
+ * destructor runs first (an exit handler registered when that library was loaded), and
+ * then _dl_fini runs the library destructor, which assigns to the destroyed shared_ptr
+ * and releases its freed control block a second time: a use after free that glibc now
+ * and then catches as "corrupted double-linked list" (SIGABRT), after all the host's
+ * work (valgrind: "Invalid read of size 4 at finalizePythonInterpreter ... inside a
+ * block free'd" by __run_exit_handlers).  Exit handlers run in the reverse order of
+ * their registration, so one registered after that library is loaded runs before its
+ * static destructor: it empties pyState while the shared_ptr is alive, and both later
+ * releases find nothing to release.  (atexit in a shared library runs at its dlclose
+ * if that comes first: pyState is emptied then, harmless, as a new instance makes a
+ * new one.)  PythonFMU's guard never owns the interpreter here: Python is running
+ * before PythonFMU's first instance, so releasing it finalises nothing. */
+typedef void ReleaseFn(void);
+static ReleaseFn *release_at_exit;
+
+static void release_python_state(void)
+{
+    if (release_at_exit) release_at_exit();
+}
+
 /* Find and start a Python unless the host has one; then open PythonFMU's binary.
  * Called once, under prepare_lock.  Sets `state`, and `failure` when it fails. */
 static void prepare(const char *resource_uri)
@@ -519,6 +542,8 @@ static void prepare(const char *resource_uri)
     }
     FORWARDED(RESOLVE)
 #undef RESOLVE
+    release_at_exit = (ReleaseFn *)dlsym(lib, "finalizePythonInterpreter");
+    if (release_at_exit) atexit(release_python_state);
     state = READY;
 }
 

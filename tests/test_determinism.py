@@ -134,8 +134,6 @@ def fmus(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return dest
 
 
-# run() exits with main()'s code, skipping the interpreter's finalisation (where glibc
-# at times aborted a process that had loaded PythonFMU FMUs, after all its output)
 _CLOSED_LOOP = """
 import sys
 from harness.cli import run

@@ -30,7 +30,6 @@ import shutil
 import stat
 import subprocess
 import sys
-import warnings
 import zipfile
 from html.parser import HTMLParser
 from xml.etree import ElementTree as ET
@@ -329,6 +328,52 @@ def test_another_loaded_libpython_is_refused_not_doubled(host: Path, fmus: dict[
     assert f"Fix: set FLEXDRIVE_PYTHON to the python of {others[0]}" in proc.stderr
 
 
+#: a Python host's whole life with one FMU: instantiate, one step, free, and the
+#: interpreter's own finalisation and exit handlers (not ``os._exit``)
+_WHOLE_LIFE = """
+import sys
+from fmpy import read_model_description
+from fmpy.fmi2 import FMU2Slave
+md = read_model_description(sys.argv[1])
+s = FMU2Slave(guid=md.guid, unzipDirectory=sys.argv[1], modelIdentifier=md.coSimulation.modelIdentifier,
+              instanceName="plant")
+s.instantiate(); s.setupExperiment(startTime=0.0)
+s.enterInitializationMode(); s.exitInitializationMode()
+s.doStep(0.0, 1e-3); s.terminate(); s.freeInstance()
+"""
+
+
+def memcheck_errors_in(report: str, where: str) -> list[str]:
+    """valgrind memcheck's invalid accesses and frees (its report's blocks) with a frame
+    in a file under ``where``."""
+    blocks = re.split(r"\n==\d+== \n", report)
+    return [b for b in blocks
+            if re.search(r"== (Invalid (read|write|free)|Mismatched free)", b) and where in b]
+
+
+def test_the_binaries_touch_no_freed_memory_at_exit(fmus: dict[str, Path]) -> None:
+    """PythonFMU's binary empties its static interpreter guard (a std::shared_ptr) from
+    a library destructor that runs after that shared_ptr's own static destructor: a use
+    after free at every exit, which glibc now and then aborts ("corrupted double-linked
+    list", SIGABRT, after all the work: CI saw it).  The loader releases the guard from
+    an exit handler that runs first.  Under valgrind's memcheck, a Python host's whole
+    life with the plant FMU shows no invalid access in the FMU's binaries (before the
+    fix: an invalid read of 4 bytes in finalizePythonInterpreter, inside a block freed
+    by the exit handlers)."""
+    valgrind = shutil.which("valgrind")
+    if valgrind is None:
+        pytest.skip("valgrind is not installed (apt-get install valgrind)")
+    unzipdir = fmus["FlexibleDrive"]
+    proc = subprocess.run([valgrind, "--error-limit=no", "--num-callers=30", sys.executable, "-c",
+                           _WHOLE_LIFE, str(unzipdir)],
+                          env={**os.environ, "PYTHONMALLOC": "malloc"}, cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "ERROR SUMMARY" in proc.stderr, proc.stderr[-3000:]   # memcheck did run
+    errors = memcheck_errors_in(proc.stderr, str(unzipdir / "binaries"))
+    assert errors == [], "\n\n".join(errors)
+
+
 # ---------------------------------------------------------------- loud failures
 def _assert_loud_failure(proc: subprocess.CompletedProcess, *needles: str) -> None:
     """fmi2Instantiate returned NULL (the host exits 3 after fmi2FreeInstance(NULL)),
@@ -478,25 +523,17 @@ def test_ecos_without_numpy_reports_and_does_not_crash(work: Path) -> None:
 
 
 # ---------------------------------------------------------------- fmpy's command line
-def run_fmpy_cli(*args: str, retry: bool = True) -> subprocess.CompletedProcess:
-    """``fmpy ARGS`` in a child process: fmpy's own command line (``fmpy.cli.main``)
-    through tests/fmpy_cli_child.py, which ends without the interpreter's
-    finalisation.  A known problem (README, "Known problems"): a process that ran
-    PythonFMU FMUs is now and then aborted by glibc there, after all its work
-    ("corrupted double-linked list", SIGABRT; in the clean-clone CI runs of one session
-    in up to a third of the `fmpy` processes, in 0 of about 100 started by hand).  A
-    child killed by a signal all the same is run again (at most twice) with a warning
-    carrying its stderr; not with ``retry`` False (a run that must fail: after an
-    fmi2Fatal the abort is frequent, see the README)."""
-    child = [sys.executable, str(ROOT / "tests" / "fmpy_cli_child.py")]
-    for attempt in range(3):
-        proc = subprocess.run([*child, *args], capture_output=True, text=True,
-                              timeout=300, cwd=ROOT)
-        if proc.returncode >= 0 or attempt == 2 or not retry:
-            return proc
-        warnings.warn(f"fmpy {args[0]} killed by signal {-proc.returncode} (attempt "
-                      f"{attempt + 1}): {proc.stderr.strip()[-300:]}")
-    return proc
+#: fmpy's console script (``fmpy = fmpy.cli:main``) as pip writes it, for this python
+FMPY_SCRIPT = "import sys; from fmpy.cli import main; sys.argv[0] = 'fmpy'; sys.exit(main())"
+
+
+def run_fmpy_cli(*args: str) -> subprocess.CompletedProcess:
+    """``fmpy ARGS`` in a child process, fmpy's own command line ending as the console
+    script does (through the interpreter's finalisation: once every few runs on CI's
+    machines that aborted, before the loader's fix of PythonFMU's exit,
+    :func:`test_the_binaries_touch_no_freed_memory_at_exit`)."""
+    return subprocess.run([sys.executable, "-c", FMPY_SCRIPT, *args], capture_output=True,
+                          text=True, timeout=300, cwd=ROOT)
 
 
 def test_fmpy_cli_defaults_plant_runs_correctly(tmp_path: Path) -> None:
@@ -526,9 +563,9 @@ def test_fmpy_cli_defaults_controller_fails_naming_the_step(tmp_path: Path) -> N
     error messages to the host with logging off)."""
     out = tmp_path / "out.csv"
     proc = run_fmpy_cli("simulate", "dist/SensorlessPID.fmu", "--stop-time", "20",
-                        "--output-file", str(out), retry=False)
+                        "--output-file", str(out))
     text = proc.stdout + proc.stderr
-    assert proc.returncode != 0, f"fmpy exited 0 ({out.read_text().count(chr(10)) if out.exists() else 0} lines):\n{text[-2000:]}"
+    assert proc.returncode == 1, f"fmpy exited {proc.returncode} ({out.read_text().count(chr(10)) if out.exists() else 0} lines):\n{text[-2000:]}"
     assert re.search(r"0\.032\b", text) and "sample_time" in text and "0.001" in text, text[-2000:]
 
 

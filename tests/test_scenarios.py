@@ -334,7 +334,7 @@ def test_the_harness_does_not_import_the_fmus_code() -> None:
 
 
 _PROBE = r"""
-import json, os, sys
+import json, sys
 from harness.coupling import CoSimulation
 from harness.errors import CoSimulationError
 from harness.scenario_check import RANGES, _range
@@ -361,7 +361,6 @@ with CoSimulation(sys.argv[1], sys.argv[2], cache_dir=sys.argv[3]) as sim:
                 except CoSimulationError as err:
                     out.append([role, v.name, x, err.fmu_message])
 print(json.dumps(out), flush=True)
-os._exit(0)   # skip the interpreter's shutdown after dozens of abandoned instances
 """
 
 
