@@ -182,7 +182,7 @@ def in_child(case: dict[str, Any]) -> float | None:
                          capture_output=True, text=True, cwd=ROOT, timeout=900)
     words = res.stdout.split()
     if words and words[-1].startswith("RESULT="):
-        if res.returncode != 0:  # printed, then died at exit (PythonFMU, see harness.sweep)
+        if res.returncode != 0:  # printed its timing, then failed at exit
             print(f"warning: {case['kind']} child exited {res.returncode} after its timing",
                   file=sys.stderr)
         return float(words[-1].removeprefix("RESULT="))
