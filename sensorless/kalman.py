@@ -33,6 +33,34 @@ from sensorless.measurement import Sample
 from sensorless.model import DiscreteModel, IdentifiedModel
 
 
+#: the external torque's random walk (N m/s / sqrt(Hz)) with an encoder of
+#: :data:`W_EXT_FULL_CPR` counts/rev or finer (and with an ideal one)
+W_EXT = 2e-2
+#: below this resolution (counts/rev) :func:`auto_w_ext` lowers it in proportion
+W_EXT_FULL_CPR = 4000
+
+
+def auto_w_ext(encoder_cpr: int) -> float:
+    """The external torque's random-walk intensity for an encoder of ``encoder_cpr``
+    counts/rev (N m/s / sqrt(Hz)): :data:`W_EXT`, in proportion to the resolution below
+    :data:`W_EXT_FULL_CPR` (1e-2 at 2000 counts).
+
+    Why: at rest a motor that toggles one count edge moves the estimate of ``tau_ext``
+    (one count of a 2000-count encoder, 0.2-0.9 mN m) and with it the loads' estimated
+    deflection; the law answers that phantom deflection and shakes the real loads at
+    their 1-6 Hz modes.  2000-count rigs of benchmarks/random_rigs.py, five seeds (3, 7,
+    11 and the held-out 5, 13), each rig with 2e-2 and with 1e-2: 321 of 328 end still
+    against 311, the loads' p-p 7-17 % lower (mean log ratio per seed), the final
+    errors' tail longer (worst 0.105 deg against 0.065; the target there is 0.1).  At
+    4000 counts 1e-2 lowered the p-p as much but nearly doubled the final errors' 90th
+    percentile (0.031 against 0.018 deg, two rigs over 0.05 of 54): a slower
+    ``tau_ext`` splits a static torque worse, so 2e-2 is kept from 4000 counts on.
+    """
+    if encoder_cpr <= 0 or encoder_cpr >= W_EXT_FULL_CPR:
+        return W_EXT
+    return W_EXT * encoder_cpr / W_EXT_FULL_CPR
+
+
 @dataclass(frozen=True)
 class KalmanTuning:
     """Noise model of the observer (continuous-time intensities, SI units).
@@ -44,7 +72,8 @@ class KalmanTuning:
         w_motor: white torque noise on the motor (N m / sqrt(Hz)).
         w_load: white torque noise on every load (N m / sqrt(Hz)): model errors.
         w_dm: random-walk intensity of the motor disturbance (N m/s / sqrt(Hz)).
-        w_ext: random-walk intensity of the external torque (N m/s / sqrt(Hz)).
+        w_ext: random-walk intensity of the external torque (N m/s / sqrt(Hz)); None:
+            :func:`auto_w_ext` of ``encoder_cpr``.
         t_leak: correlation time (s) of both disturbances.  A static torque held by the
             motor cannot be split between the motor side and the last load from the
             motor angle (a constant d_m = -tau_ext only squeezes the chain): only
@@ -57,12 +86,14 @@ class KalmanTuning:
     w_motor: float = 1e-3
     w_load: float = 1e-3
     w_dm: float = 2e-3
-    w_ext: float = 2e-2
+    w_ext: float | None = None
     t_leak: float = 100.0
 
     def __post_init__(self) -> None:
         if int(self.encoder_cpr) != self.encoder_cpr or self.encoder_cpr < 0:
             raise ParameterError("encoder_cpr", self.encoder_cpr, "must be an integer >= 0")
+        if self.w_ext is None:  # a frozen dataclass: set once, here
+            object.__setattr__(self, "w_ext", auto_w_ext(int(self.encoder_cpr)))
         require_positive("sigma_angle", self.sigma_angle)
         require_positive("t_leak", self.t_leak)
         for name in ("w_motor", "w_load", "w_dm", "w_ext"):
@@ -72,8 +103,9 @@ class KalmanTuning:
     def for_estimation(cls, encoder_cpr: int = 8000) -> "KalmanTuning":
         """The best open-loop estimate under strong excitation (identification,
         monitoring): the model's motor side trusted less, the loads more.  The
-        defaults are the closed loop's tuning (less noise into the command)."""
-        return cls(encoder_cpr=encoder_cpr, w_motor=2e-2, w_load=1e-4, w_dm=2e-2)
+        defaults are the closed loop's tuning (less noise into the command; without a
+        loop, ``w_ext`` stays :data:`W_EXT` whatever the encoder)."""
+        return cls(encoder_cpr=encoder_cpr, w_motor=2e-2, w_load=1e-4, w_dm=2e-2, w_ext=W_EXT)
 
 
 class ChainEstimates:
