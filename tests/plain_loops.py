@@ -13,6 +13,8 @@ so the plant is stepped with the previous command.
   optionally an open-loop current first (or throughout: an observer-only run).
 * :func:`identify_plant`: experiment 1, its fit, experiment 2 and its fits, set up as the
   supervisor sets them up.
+* :func:`supervised_rest`: the whole controller (identification, then control) on a rig,
+  as benchmarks/random_rigs.py runs it, and the loads over the last second.
 """
 from __future__ import annotations
 
@@ -32,6 +34,7 @@ from sensorless.kalman import KalmanChainObserver, KalmanTuning
 from sensorless.laws import ControlStart
 from sensorless.measurement import Measurement, Sample
 from sensorless.model import DiscreteModel, IdentifiedModel
+from sensorless.supervisor import SensorlessController
 from sensorless.trajectories import Trajectory
 from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
 
@@ -206,3 +209,26 @@ def identify_plant(p: DriveParameters, J: tuple[float, ...],
     t_fit = time.perf_counter() - t0
     return IdentificationRun(act, chain, identify(act, chain, drive), e1, e2, end1,
                              plant.outputs, c1, c2, t_fit)
+
+
+def supervised_rest(rig: dict, par: dict, seconds: float = 10.0) -> tuple[float, float, SensorlessController]:
+    """Identify and control the plant ``rig`` (DriveParameters' fields) with the controller
+    ``par`` (its FMU parameters): the loads' p-p (deg, the worst load) and the controlled
+    load's error (deg, from 90 deg) over the last second of ``seconds`` of control, on the
+    plant's true angles, and the controller."""
+    ctrl = SensorlessController(ControllerConfig.from_parameters(par))
+    plant = FlexibleDriveModel(DriveParameters(**rig))
+    y, u, k, t_ctrl, th = plant.outputs, 0.0, 0, None, []
+    while t_ctrl is None or k * H < t_ctrl + seconds:
+        o = ctrl.step(y.i_a, y.omega_m)
+        if t_ctrl is None and o.phase == 4:
+            t_ctrl = k * H
+        y = plant.step(u, 0.0, H)
+        u = o.i_ref
+        th.append(y.theta)
+        k += 1
+        if k >= 80000:
+            raise AssertionError("never reached control")
+    last = np.degrees(np.array(th[-1000:]))
+    j = par["controlled_mass"]
+    return float(np.ptp(last, axis=0).max()), float(last[:, j - 1].mean() - 90.0), ctrl

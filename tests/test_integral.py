@@ -16,6 +16,7 @@ from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveMode
 from sensorless.config import ControllerConfig
 from sensorless.integral import IntegralHold
 from sensorless.supervisor import SensorlessController
+from plain_loops import supervised_rest
 
 H = 1e-3
 
@@ -82,23 +83,8 @@ CTRL_171 = {"mode": 0, "controlled_mass": 2, "encoder_cpr": 2000,
 
 
 def _loads_last_second(par: dict) -> tuple[float, float, SensorlessController]:
-    """Identify and control the rig; the loads' p-p (deg, worst load) and the
-    controlled load's error (deg) over the last second of 10 s of control."""
-    ctrl = SensorlessController(ControllerConfig.from_parameters(par))
-    plant = FlexibleDriveModel(DriveParameters(**RIG_171))
-    y, u, k, t_ctrl, th = plant.outputs, 0.0, 0, None, []
-    while t_ctrl is None or k * H < t_ctrl + 10.0:
-        o = ctrl.step(y.i_a, y.omega_m)
-        if t_ctrl is None and o.phase == 4:
-            t_ctrl = k * H
-        y = plant.step(u, 0.0, H)
-        u = o.i_ref
-        th.append(y.theta)
-        k += 1
-        assert k < 80000, "never reached control"
-    last = np.degrees(np.array(th[-1000:]))
-    j = par["controlled_mass"]
-    return (float(np.ptp(last, axis=0).max()), float(last[:, j - 1].mean() - 90.0), ctrl)
+    """:func:`plain_loops.supervised_rest` on that rig."""
+    return supervised_rest(RIG_171, par)
 
 
 def test_the_hold_stops_the_integrators_limit_cycle() -> None:

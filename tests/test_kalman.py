@@ -120,3 +120,52 @@ def test_invalid_parameters_raise() -> None:
     with pytest.raises(ParameterError, match="k = -1"):
         KalmanChainObserver.for_model(IdentifiedModel(J_m=2.09e-5, J=(1e-4,), k=-1.0, B=0.0,
                                                       k_t=0.04), H)
+
+
+def test_the_external_torques_walk_follows_the_encoder() -> None:
+    """``w_ext`` from the encoder (kalman.auto_w_ext): the full walk from 4000 counts/rev
+    and with an ideal encoder, in proportion below; the estimation preset keeps the full
+    walk; a value given is taken."""
+    from sensorless.kalman import W_EXT, auto_w_ext
+
+    assert [KalmanTuning(encoder_cpr=c).w_ext for c in (0, 4000, 8000, 16000)] == [W_EXT] * 4
+    assert KalmanTuning(encoder_cpr=2000).w_ext == pytest.approx(W_EXT / 2, rel=1e-15)
+    assert KalmanTuning(encoder_cpr=1000).w_ext == pytest.approx(W_EXT / 4, rel=1e-15)
+    assert auto_w_ext(3000) == pytest.approx(0.75 * W_EXT, rel=1e-15)
+    assert KalmanTuning.for_estimation(2000).w_ext == W_EXT
+    assert KalmanTuning(encoder_cpr=2000, w_ext=3e-2).w_ext == 3e-2
+    with pytest.raises(ParameterError, match="w_ext"):
+        KalmanTuning(encoder_cpr=2000, w_ext=-1e-3)
+
+
+# A rig drawn by benchmarks/random_rigs.py (seed 3, draw 107): 2000 counts, little
+# friction, a 3000 rad/s current loop, load 3 controlled, the inertias told within 2 %.
+RIG_107 = dict(k=0.14472339586574404, B=4.81294091062699e-06,
+               J=(0.0005700462584298632, 0.0004994808178927825, 0.0005729178927614785),
+               k_t=0.0421823272315061, J_m=2.3898902030311367e-05,
+               tau_coulomb=7.841052185762633e-05, b_visc=7.869089374378328e-06,
+               tau_load=(0.0, 0.0, 0.00011028264676648126), encoder_cpr=2000,
+               current_noise=0.0016998960970596474, current_bandwidth=3000.0, seed=1333284620)
+CTRL_107 = {"mode": 0, "controlled_mass": 3, "encoder_cpr": 2000,
+            "J": [0.0005686148997736699, 0.0004905677707047278, 0.0005780876211214514]}
+
+
+def test_a_slower_external_torque_keeps_a_coarse_encoders_loads_still(monkeypatch) -> None:
+    """That rig at rest, undithered either way: with the full walk (2e-2) the count edge
+    the motor toggles moves tau_ext_hat, the law answers the phantom deflection and the
+    loads move 0.07 deg p-p over the last second; with the encoder's walk (1e-2) they
+    end still (<= 0.05 deg) and load 3 within the 0.1 deg that 2000 counts allow."""
+    from plain_loops import supervised_rest
+    from sensorless import kalman
+
+    p2p, err, c = supervised_rest(RIG_107, CTRL_107)
+    with monkeypatch.context() as m:
+        m.setattr(kalman, "auto_w_ext", lambda cpr: kalman.W_EXT)
+        p2p_full, _, c_full = supervised_rest(RIG_107, CTRL_107)
+    assert c_full.observers.kalman.tuning.w_ext == kalman.W_EXT
+    assert c.observers.kalman.tuning.w_ext == kalman.W_EXT / 2
+    assert not c.out.fault and not c_full.out.fault, (c.messages, c_full.messages)
+    assert not c.law.dithering and not c_full.law.dithering
+    assert p2p_full > 0.05, p2p_full
+    assert p2p <= 0.05, p2p
+    assert abs(err) <= 0.1, err
