@@ -18,11 +18,14 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
-H = 1e-3
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # plain_loops
+
 NOMINAL_J = (5.15299e-4, 5.15299e-4, 6.192707e-4)
 
 
@@ -45,32 +48,15 @@ def draw(rng: np.random.Generator) -> tuple[dict, dict]:
 
 def run_one(args: tuple[int, dict, dict]) -> dict:
     """Identify and control one rig; metrics on the true angles."""
-    from sensorless.config import ControllerConfig
-    from sensorless.supervisor import SensorlessController
-    from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
+    from plant_models.flexible_drive_model import DriveParameters
+    from plain_loops import supervised_rest
     from sensorless.fits import told_stiffness
 
     i, plant, ctrl = args
-    cfg = ControllerConfig.from_parameters(ctrl)
-    c = SensorlessController(cfg)
-    p = FlexibleDriveModel(DriveParameters(**plant))
-    y, u, k, t_ctrl, th = p.outputs, 0.0, 0, None, []
-    while True:
-        o = c.step(y.i_a, y.omega_m)
-        t = k * H
-        if t_ctrl is None and o.phase in (4, 9):
-            t_ctrl = t
-        y = p.step(u, 0.0, H)
-        u = o.i_ref
-        th.append(y.theta)
-        k += 1
-        if (t_ctrl is not None and t >= t_ctrl + 10.0) or t > 80.0:
-            break
-    th = np.array(th[-1000:])
+    p2p, err, c = supervised_rest(plant, ctrl)
+    cfg = c.cfg
     j = cfg.control.controlled_mass
-    err = math.degrees(float(th[:, j - 1].mean()) - cfg.control.theta_ref)
-    p2p = math.degrees(float(np.ptp(th, axis=0).max()))
-    pl = p.p  # the plant's parameters, defaults filled in
+    pl = DriveParameters(**plant)  # the plant's parameters, defaults filled in
     k_err = 100.0 * (c.out.k_hat / pl.k - 1.0) if c.out.k_hat else math.nan
     final_max = 0.1 if plant["encoder_cpr"] == 2000 else 0.05
     still = not c.out.fault and abs(err) <= final_max and p2p <= 0.05

@@ -211,24 +211,28 @@ def identify_plant(p: DriveParameters, J: tuple[float, ...],
                              plant.outputs, c1, c2, t_fit)
 
 
-def supervised_rest(rig: dict, par: dict, seconds: float = 10.0) -> tuple[float, float, SensorlessController]:
+def supervised_rest(rig: dict, par: dict, seconds: float = 10.0,
+                    t_max: float = 80.0) -> tuple[float, float, SensorlessController]:
     """Identify and control the plant ``rig`` (DriveParameters' fields) with the controller
-    ``par`` (its FMU parameters): the loads' p-p (deg, the worst load) and the controlled
-    load's error (deg, from 90 deg) over the last second of ``seconds`` of control, on the
-    plant's true angles, and the controller."""
+    ``par`` (its FMU parameters), as benchmarks/random_rigs.py judges a rig: the loads'
+    p-p (deg, the worst load) and the controlled load's error from its set-point (deg)
+    over the last second of ``seconds`` of control (or of a fault), on the plant's true
+    angles, and the controller.  Ends at ``t_max`` (s) if control never starts."""
     ctrl = SensorlessController(ControllerConfig.from_parameters(par))
     plant = FlexibleDriveModel(DriveParameters(**rig))
     y, u, k, t_ctrl, th = plant.outputs, 0.0, 0, None, []
-    while t_ctrl is None or k * H < t_ctrl + seconds:
+    while True:
         o = ctrl.step(y.i_a, y.omega_m)
-        if t_ctrl is None and o.phase == 4:
-            t_ctrl = k * H
+        t = k * H
+        if t_ctrl is None and o.phase in (4, 9):  # control, or a fault
+            t_ctrl = t
         y = plant.step(u, 0.0, H)
         u = o.i_ref
         th.append(y.theta)
         k += 1
-        if k >= 80000:
-            raise AssertionError("never reached control")
-    last = np.degrees(np.array(th[-1000:]))
-    j = par["controlled_mass"]
-    return float(np.ptp(last, axis=0).max()), float(last[:, j - 1].mean() - 90.0), ctrl
+        if (t_ctrl is not None and t >= t_ctrl + seconds) or t > t_max:
+            break
+    last = np.array(th[-1000:])
+    j = ctrl.cfg.control.controlled_mass
+    err = math.degrees(float(last[:, j - 1].mean()) - ctrl.cfg.control.theta_ref)
+    return math.degrees(float(np.ptp(last, axis=0).max())), err, ctrl

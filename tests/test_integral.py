@@ -84,7 +84,9 @@ CTRL_171 = {"mode": 0, "controlled_mass": 2, "encoder_cpr": 2000,
 
 def _loads_last_second(par: dict) -> tuple[float, float, SensorlessController]:
     """:func:`plain_loops.supervised_rest` on that rig."""
-    return supervised_rest(RIG_171, par)
+    p2p, err, c = supervised_rest(RIG_171, par)
+    assert c.law is not None, "never reached control"
+    return p2p, err, c
 
 
 def test_the_hold_stops_the_integrators_limit_cycle() -> None:

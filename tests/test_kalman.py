@@ -162,6 +162,7 @@ def test_a_slower_external_torque_keeps_a_coarse_encoders_loads_still(monkeypatc
     with monkeypatch.context() as m:
         m.setattr(kalman, "auto_w_ext", lambda cpr: kalman.W_EXT)
         p2p_full, _, c_full = supervised_rest(RIG_107, CTRL_107)
+    assert c.law is not None and c_full.law is not None, "never reached control"
     assert c_full.observers.kalman.tuning.w_ext == kalman.W_EXT
     assert c.observers.kalman.tuning.w_ext == kalman.W_EXT / 2
     assert not c.out.fault and not c_full.out.fault, (c.messages, c_full.messages)
