@@ -46,7 +46,7 @@ from flexdrive_common import fixed_linalg
 from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError
 from sensorless.config import ControllerConfig
-from sensorless.dither import HuntDetector, RestDither, dither_counts
+from sensorless.dither import HuntDetector, RestDither, current_pole, dither_counts
 from sensorless.feedforward import ChainFeedForward
 from sensorless.integral import IntegralHold
 from sensorless.kalman import ChainEstimates
@@ -236,7 +236,8 @@ class DampedPid:
         # identified chain, which the gains do not see
         q = cfg.drive.count
         counts = dither_counts(cfg, dm)
-        self.dither = (RestDither(dm, counts, c.dither_freq, q, self.traj.t_end)
+        self.dither = (RestDither(dm, counts, c.dither_freq, q, self.traj.t_end,
+                                  current_pole=current_pole(cfg, dm))
                        if counts > 0.0 and q > 0.0 and math.isfinite(self.traj.t_end) else None)
         # ... started when the motor hunts at rest (dither_trigger > 0): a motor that
         # sits in its count is best left alone (the dither's count toggling costs the

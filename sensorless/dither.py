@@ -27,6 +27,16 @@ not a simulation from rest: the rigid mode would integrate the start into a drif
 the chain's nearly undamped modes would keep the start's transient for ever, which
 the loop would then reproduce on the loads (200 rigs: 185 against 186).
 
+The response goes through the identified current loop when the observer's model does
+(``model_current`` 1, the default: its model is driven by the loop's response to the
+commands, :class:`~sensorless.current.CurrentLoopModel`), so the response the gains do
+not see is the lagged one the observer tracks.  On the plant with an 800 rad/s loop the
+motor's 50 Hz motion is 1.00 times the response and 8 deg behind it (the current's rise
+within a step, which the observer's held current does not model either); it is 0.93
+times an unlagged response and 21 deg behind it (300 rad/s: 0.69 and 46 deg), a residual
+of a third of the dither that the feedback answered.  It did not decide which random
+rigs end still: 1381 of 1400 (seven seeds) either way.
+
 The period is a whole number of steps (``round(1 / (f h))``), so the sequence repeats
 exactly; the amplitude ramps in over ``t_ramp`` so the arrival is not kicked (the
 response is scaled with it: the ramp is slow against the period).
@@ -43,6 +53,7 @@ from flexdrive_common import fixed_linalg, fixed_math
 from flexdrive_common.chain import modal_frequencies
 from flexdrive_common.errors import ParameterError
 from sensorless.config import DITHER_AUTO, ControllerConfig, auto_dither_counts
+from sensorless.current import pole
 from sensorless.measurement import CountSpan
 from sensorless.model import DiscreteModel
 
@@ -63,19 +74,34 @@ def dither_period(dm: DiscreteModel, freq: float) -> int:
     return n
 
 
-def _periodic_response(dm: DiscreteModel, n: int) -> tuple[np.ndarray, np.ndarray]:
+def current_pole(cfg: ControllerConfig, dm: DiscreteModel) -> float:
+    """The pole per step of the current loop the observer's model runs on: the
+    identified loop's with ``model_current`` 1, none (0) when the model is driven by
+    the command itself."""
+    return pole(dm.model.current_bandwidth, dm.h) if cfg.observer.model_current == 1 else 0.0
+
+
+def _periodic_response(dm: DiscreteModel, n: int, a: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """``(Xr, Xi)``: the chain's periodic response to ``u_k = sin(w k h)``, ``w`` one
-    period of ``n`` steps, is ``x_k = Xr sin(w k h) + Xi cos(w k h)``, with
-    ``(z I - Phi) (Xr + j Xi) = Gam`` at ``z = exp(j w h)``, solved as one real system
-    (fixed order: the same bits on every CPU)."""
+    period of ``n`` steps, through a current loop of pole ``a`` per step (the current
+    held over ``[t_k, t_{k+1}]`` is ``i_k = a i_{k-1} + (1 - a) u_k``, as
+    :class:`~sensorless.current.CurrentLoopModel` makes it; ``a`` 0: ``i_k = u_k``), is
+    ``x_k = Xr sin(w k h) + Xi cos(w k h)``, with ``(z I - Phi) (Xr + j Xi) = Gam G`` at
+    ``z = exp(j w h)``, ``G = (1 - a) / (1 - a / z)``, solved as one real system (fixed
+    order: the same bits on every CPU)."""
     h, nc = dm.h, dm.nc
     w = 2.0 * math.pi / (n * h)
     c, s_ = fixed_math.cos(w * h), fixed_math.sin(w * h)
+    g_r, g_i = 1.0, 0.0
+    if a > 0.0:
+        dr, di = 1.0 - a * c, a * s_  # 1 - a / z
+        den = dr * dr + di * di
+        g_r, g_i = (1.0 - a) * dr / den, -(1.0 - a) * di / den
     A = np.zeros((2 * nc, 2 * nc))
     A[:nc, :nc] = A[nc:, nc:] = c * np.eye(nc) - dm.chain_phi
     A[:nc, nc:] = -s_ * np.eye(nc)
     A[nc:, :nc] = s_ * np.eye(nc)
-    X = fixed_linalg.solve(A, np.concatenate([dm.chain_gam, np.zeros(nc)]))
+    X = fixed_linalg.solve(A, np.concatenate([dm.chain_gam * g_r, dm.chain_gam * g_i]))
     return X[:nc], X[nc:]
 
 
@@ -110,7 +136,7 @@ def dither_counts(cfg: ControllerConfig, dm: DiscreteModel) -> float:
     q, tau_c = cfg.drive.count, dm.model.tau_coulomb
     if q <= 0.0 or tau_c <= 0.0 or counts >= HIGH_FRICTION_COUNTS:
         return counts
-    Xr, Xi = _periodic_response(dm, dither_period(dm, c.dither_freq))
+    Xr, Xi = _periodic_response(dm, dither_period(dm, c.dither_freq), current_pole(cfg, dm))
     torque = counts * q / _motor_gain(Xr, Xi) * dm.model.k_t  # the dither's torque amplitude (N m)
     return HIGH_FRICTION_COUNTS if torque < DITHER_FRICTION_RATIO * tau_c else counts
 
@@ -125,12 +151,14 @@ class RestDither:
         q: one count (rad).
         t_start: when the reference comes to rest (s): the ramp starts there.
         t_ramp: ramp-in time (s).
+        current_pole: the pole per step of the current loop between the command and
+            the chain (:func:`current_pole`; 0: none).
     """
 
     def __init__(self, dm: DiscreteModel, counts: float, freq: float, q: float, t_start: float,
-                 t_ramp: float = 0.3) -> None:
+                 t_ramp: float = 0.3, current_pole: float = 0.0) -> None:
         self.period = n = dither_period(dm, freq)
-        Xr, Xi = _periodic_response(dm, n)
+        Xr, Xi = _periodic_response(dm, n, current_pole)
         #: amplitude of the dither current (A)
         self.amplitude = counts * q / _motor_gain(Xr, Xi)
         sc = [fixed_math.sincos(2.0 * math.pi * i / n) for i in range(n)]

@@ -2,7 +2,8 @@
 plant, its refusals, its state, and what it does for a drive with heavy friction.
 
 Independent truths: the identified chain's own recursion checked with numpy's products
-(the response the feedback must not see), the plant's true motor angle (the amplitude),
+(the response the feedback must not see), the plant's true motor angle (the amplitude,
+and its phase through a current loop),
 and the same closed loop with the dither off (the friction case it exists for)."""
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import pytest
 from flexdrive_common.errors import ParameterError
 from plant_models.flexible_drive_model import DriveParameters, FlexibleDriveModel
 from sensorless.config import ControllerConfig
+from sensorless.current import pole
 from sensorless.dither import HuntDetector, RestDither
 from sensorless.model import DiscreteModel, IdentifiedModel
 from sensorless.supervisor import SensorlessController
@@ -29,20 +31,35 @@ def _model(p: DriveParameters) -> IdentifiedModel:
     return IdentifiedModel(J_m=p.J_m, J=p.J, k=p.k, B=p.B, k_t=p.k_t)
 
 
-def test_response_is_the_identified_chains_periodic_steady_state() -> None:
-    """``x_d`` is a periodic solution of the identified chain driven by the dither:
-    ``x_{n+1} = chain_phi x_n + chain_gam u_n`` over a whole period (checked with numpy's
+@pytest.mark.parametrize("bandwidth", [0.0, 800.0])
+def test_response_is_the_identified_chains_periodic_steady_state(bandwidth: float) -> None:
+    """``x_d`` is a periodic solution of the identified chain driven by the dither
+    through the current loop the observer's model runs on (none, or 800 rad/s):
+    ``x_{n+1} = chain_phi x_n + chain_gam i_n``, ``i_n = a i_{n-1} + (1 - a) u_n``
+    (:class:`~sensorless.current.CurrentLoopModel`'s recursion, run here from rest for
+    100 periods to its steady state), over a whole period (checked with numpy's
     products, not the fixed-order solve it comes from), with no rigid drift (the
     momentum over a period is zero) and the motor at ``counts`` counts."""
     dm = DiscreteModel(_model(DriveParameters()), H, 100.0)
-    d = RestDither(dm, 2.0, 50.0, Q2000, t_start=0.0, t_ramp=0.0)
+    a = pole(bandwidth, H)
+    d = RestDither(dm, 2.0, 50.0, Q2000, t_start=0.0, t_ramp=0.0, current_pole=a)
     assert d.period == 20
     xs, us = [], []
     for k in range(-1, d.period + 1):
         us.append(d.step(k * H, k))
         xs.append(list(d.x_d))  # the state at t_{k+1}, before us[-1] acts
     X, U = np.array(xs), np.array(us)
-    pred = X[:-1] @ dm.chain_phi.T + U[:-1, None] * dm.chain_gam[None, :]
+    i_loop = 0.0
+    for k in range(-100 * d.period, d.period + 1):  # the loop's current, k = -1 .. period
+        i_loop = a * i_loop + (1.0 - a) * d.table_full[(k + 1) % d.period]
+        if k == -1:
+            I = [i_loop]
+        elif k >= 0:
+            I.append(i_loop)
+    I = np.array(I)
+    if a == 0.0:
+        np.testing.assert_array_equal(I, U)
+    pred = X[:-1] @ dm.chain_phi.T + I[:-1, None] * dm.chain_gam[None, :]
     np.testing.assert_allclose(pred, X[1:], rtol=0, atol=1e-12 * np.abs(X).max())
     np.testing.assert_array_equal(X[0], X[d.period])  # periodic, bit for bit
     masses = np.array([dm.model.J_m, *dm.model.J])
@@ -53,6 +70,38 @@ def test_response_is_the_identified_chains_periodic_steady_state() -> None:
     ph = 2 * np.pi * np.arange(d.period) / d.period
     amp = 2 / d.period * abs(np.sum(X[:d.period, 0] * np.exp(-1j * ph)))
     assert amp == pytest.approx(2.0 * Q2000, rel=1e-9)
+
+
+@pytest.mark.parametrize("bandwidth", [800.0, 300.0])
+def test_the_response_follows_the_current_loop(bandwidth: float) -> None:
+    """On the true plant with a current loop of ``bandwidth`` (no friction), the dither
+    made through the loop's pole moves the motor by ``counts`` counts (the fundamental
+    at 50 Hz, within 1 %) and its phase is within 10 deg of ``x_d``'s (what is left is the
+    current's rise within a step, which the observer's held current does not model
+    either); made as for an ideal loop, the motor lags ``x_d`` by more than 20 deg and
+    moves 7-31 % less: the residual the feedback would answer at 50 Hz."""
+    p = DriveParameters(current_bandwidth=bandwidth)
+    dm = DiscreteModel(IdentifiedModel(J_m=p.J_m, J=p.J, k=p.k, B=p.B, k_t=p.k_t,
+                                       current_bandwidth=bandwidth), H, 100.0)
+    got = {}
+    for a in (0.0, pole(bandwidth, H)):
+        d = RestDither(dm, 2.0, 50.0, Q2000, t_start=0.0, t_ramp=0.2, current_pole=a)
+        plant = FlexibleDriveModel(p)
+        u, x, xd = 0.0, [], []
+        for i in range(3000):
+            plant.step(u, 0.0, H)
+            u = d.step(i * H, i)
+            x.append(plant.x[0])  # the true motor angle at t_{i+1}
+            xd.append(d.x_d[0])  # the response at t_{i+1}
+        t = np.arange(1000)
+        A = np.column_stack([np.ones_like(t), t, np.sin(2 * np.pi * t / d.period),
+                             np.cos(2 * np.pi * t / d.period)])
+        cx, cd = (np.linalg.lstsq(A, np.array(v[2000:]), rcond=None)[0] for v in (x, xd))
+        got[a] = complex(cx[2], cx[3]) / complex(cd[2], cd[3])  # motor against x_d
+    lagged, ideal = got[pole(bandwidth, H)], got[0.0]
+    assert abs(lagged) == pytest.approx(1.0, abs=0.01)
+    assert abs(math.degrees(np.angle(lagged))) < 10.0
+    assert math.degrees(np.angle(ideal)) < -20.0 and abs(ideal) < 0.94
 
 
 @pytest.mark.parametrize("k", [0.11, 0.25])
