@@ -137,7 +137,7 @@ def dither_counts(cfg: ControllerConfig, dm: DiscreteModel) -> float:
     if q <= 0.0 or tau_c <= 0.0 or counts >= HIGH_FRICTION_COUNTS:
         return counts
     Xr, Xi = _periodic_response(dm, dither_period(dm, c.dither_freq), current_pole(cfg, dm))
-    torque = counts * q / _motor_gain(Xr, Xi) * dm.model.k_t  # the dither's torque amplitude (N m)
+    torque = counts * q / _motor_gain(Xr, Xi) * dm.model.k_t  # the command's torque amplitude (N m)
     return HIGH_FRICTION_COUNTS if torque < DITHER_FRICTION_RATIO * tau_c else counts
 
 
