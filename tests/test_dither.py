@@ -49,14 +49,11 @@ def test_response_is_the_identified_chains_periodic_steady_state(bandwidth: floa
         us.append(d.step(k * H, k))
         xs.append(list(d.x_d))  # the state at t_{k+1}, before us[-1] acts
     X, U = np.array(xs), np.array(us)
-    i_loop = 0.0
-    for k in range(-100 * d.period, d.period + 1):  # the loop's current, k = -1 .. period
+    i_loop, currents = 0.0, []  # the loop's current over [t_{k+1}, t_{k+2}]
+    for k in range(-100 * d.period, d.period + 1):
         i_loop = a * i_loop + (1.0 - a) * d.table_full[(k + 1) % d.period]
-        if k == -1:
-            I = [i_loop]
-        elif k >= 0:
-            I.append(i_loop)
-    I = np.array(I)
+        currents.append(i_loop)
+    I = np.array(currents[-len(us):])  # k = -1 .. period, as us
     if a == 0.0:
         np.testing.assert_array_equal(I, U)
     pred = X[:-1] @ dm.chain_phi.T + I[:-1, None] * dm.chain_gam[None, :]
