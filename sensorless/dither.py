@@ -82,6 +82,15 @@ def current_pole(cfg: ControllerConfig, dm: DiscreteModel) -> float:
 
 
 def _periodic_response(dm: DiscreteModel, n: int, a: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_solve_periodic`, solved once per model (``dm.memo``): the amplitude's choice,
+    the law and the fail-safe's monitor all read it (read-only arrays)."""
+    key = ("dither_response", int(n), float(a))
+    if key not in dm.memo:
+        dm.memo[key] = _solve_periodic(dm, n, a)
+    return dm.memo[key]
+
+
+def _solve_periodic(dm: DiscreteModel, n: int, a: float) -> tuple[np.ndarray, np.ndarray]:
     """``(Xr, Xi)``: the chain's periodic response to ``u_k = sin(w k h)``, ``w`` one
     period of ``n`` steps, through a current loop of pole ``a`` per step (the current
     held over ``[t_k, t_{k+1}]`` is ``i_k = a i_{k-1} + (1 - a) u_k``, as
@@ -102,6 +111,7 @@ def _periodic_response(dm: DiscreteModel, n: int, a: float = 0.0) -> tuple[np.nd
     A[:nc, nc:] = -s_ * np.eye(nc)
     A[nc:, :nc] = s_ * np.eye(nc)
     X = fixed_linalg.solve(A, np.concatenate([dm.chain_gam * g_r, dm.chain_gam * g_i]))
+    X.setflags(write=False)  # shared through dm.memo
     return X[:nc], X[nc:]
 
 

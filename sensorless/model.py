@@ -95,6 +95,8 @@ class DiscreteModel:
     (s).  Attributes: ``Phi`` (nx, nx), ``Gam`` (nx, nu), ``nc`` = 2(n+1) chain states.
     The chain's own ``(Phi_c, gam_c)`` for the current input are :attr:`chain_phi` and
     :attr:`chain_gam` (the upper-left block: the disturbance states do not feed back).
+    ``memo`` holds what is derived from this discretisation once per identification (the
+    dither's periodic response, :mod:`sensorless.dither`), not once per use.
     """
 
     def __init__(self, model: IdentifiedModel, h: float, t_leak: float) -> None:
@@ -119,6 +121,7 @@ class DiscreteModel:
         Ga[nc + 1, 2 + m + 1] = 1.0
         self.Phi, self.Gam = zoh(Aa, Ga, self.h)
         self.m, self.nc, self.nx = m, nc, nx
+        self.memo: dict[tuple[Any, ...], Any] = {}
 
     @property
     def chain_phi(self) -> np.ndarray:

@@ -167,6 +167,34 @@ def test_a_high_friction_gets_two_counts(tau_c: float, dither: float, counts: fl
     assert dither_counts(cfg, dm) == counts
 
 
+def test_the_periodic_response_is_solved_once_per_model(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The amplitude's choice and every dither made on one identified model share one
+    solve of the periodic response (``dm.memo``), the same bits as a solve of their own;
+    another model solves its own."""
+    from sensorless import dither as dither_mod
+    calls: list[int] = []
+    solve = dither_mod._solve_periodic
+
+    def counted(dm: DiscreteModel, n: int, a: float) -> tuple[np.ndarray, np.ndarray]:
+        calls.append(n)
+        return solve(dm, n, a)
+
+    monkeypatch.setattr(dither_mod, "_solve_periodic", counted)
+    p = DriveParameters()
+    model = IdentifiedModel(J_m=p.J_m, J=p.J, k=p.k, B=p.B, k_t=p.k_t, tau_coulomb=1e-3)
+    dm = DiscreteModel(model, H, 100.0)
+    cfg = ControllerConfig.from_parameters({"encoder_cpr": 8000})
+    first = RestDither(dm, 1.5, 50.0, 2.0 * math.pi / 8000, 0.0)
+    assert dither_mod.dither_counts(cfg, dm) == 2.0  # reads the response too
+    again = RestDither(dm, 1.5, 50.0, 2.0 * math.pi / 8000, 0.0)
+    assert calls == [20]
+    assert again.response_full == first.response_full
+    Xr, Xi = solve(dm, 20, 0.0)  # a solve of its own
+    assert first.amplitude == 1.5 * (2.0 * math.pi / 8000) / math.hypot(float(Xr[0]), float(Xi[0]))
+    RestDither(DiscreteModel(model, H, 100.0), 1.5, 50.0, 2.0 * math.pi / 8000, 0.0)
+    assert calls == [20, 20]
+
+
 #: 5x the rig's Coulomb friction (1 mN m), the rig's encoder and current noise
 RIG = DriveParameters(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=1e-3, b_visc=1e-5,
                       seed=5)
