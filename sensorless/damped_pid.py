@@ -90,8 +90,8 @@ class ControlOptions:
         feedforward: False drops the model-based feed-forward torque (for comparison).
         demand_eps: once arrived, the Coulomb friction is compensated in the direction
             the feedback asks for, ``tau_c tanh(k_t u_fb / (demand_eps tau_c))``; 0: by
-            the sign of the observer's predicted motor velocity, as while moving.  With
-            the dither running, always by the predicted velocity (the motor slides).
+            the sign of the observer's predicted motor velocity.  With the dither
+            running, always by a velocity's sign (the motor slides): ``dither_friction``.
         hunt_after: how long after the reference came to rest (s) the hunting detector
             (:class:`~sensorless.dither.HuntDetector`) starts to look.
         hunt_window: its window (s); ``hunt_windows`` of the last ``hunt_recent`` must
@@ -111,6 +111,14 @@ class ControlOptions:
             over ``hold_tau`` (s), moves by ``hold_torque`` (N m: 0.3 % of the motor's
             peak torque, above what the estimate's noise moves it by on the random
             rigs), and holds again ``hold_again`` (s) later.
+        dither_friction: with the dither running, the Coulomb friction takes the sign of
+            the dither's own motor velocity over the step the command is held
+            (:meth:`~sensorless.dither.RestDither.motor_velocity`); False: of the
+            observer's predicted velocity, which carries the count noise.  On the 680
+            random rigs of seven seeds of 200 that dither, the loads' p-p fell by 20-24 %
+            rig for rig (mean log ratio per seed -0.22 to -0.28) and 677 ended still
+            against 669; with 1 mN m of friction (seed 13's 64 rigs at 8000 counts) 61
+            against 38.
     """
 
     weights: LqrWeights = field(default_factory=LqrWeights)
@@ -125,6 +133,7 @@ class ControlOptions:
     hold_torque: float = 3e-4
     hold_tau: float = 0.2
     hold_again: float = 3.0
+    dither_friction: bool = True
 
 
 def _augmented(dm: DiscreteModel, j: int) -> tuple[np.ndarray, np.ndarray]:
@@ -373,11 +382,15 @@ class DampedPid:
             self.hunt.restart(self.hold.t_hold)
         xi_new = self.xi + h * e if integrate else self.xi
         u_fb = -Kdx[0] - self.Ki * xi_new - self.Ku * self.v_last
-        if (moving or self.dithering
-                or not (self.opt.demand_eps > 0.0 and mod.tau_coulomb > 0.0)):
-            # while moving, and at rest with the dither (the motor slides: its predicted
-            # velocity, dither included, has a sign)
-            self.tau_fric = self.friction_torque(x_mid[m] if moving else x_next[m])
+        if moving:
+            self.tau_fric = self.friction_torque(x_mid[m])
+        elif self.dithering:
+            # the motor slides with the dither: the sign of the dither's own velocity
+            # over the step (RestDither.motor_velocity), or the observer's prediction
+            self.tau_fric = self.friction_torque(self.dither.motor_velocity(t, k)
+                                                 if self.opt.dither_friction else x_next[m])
+        elif not (self.opt.demand_eps > 0.0 and mod.tau_coulomb > 0.0):
+            self.tau_fric = self.friction_torque(x_next[m])
         else:
             # A stuck motor has no velocity to take friction's sign from, and a quantised
             # observer's velocity flips at random: compensating by it made the loop hunt

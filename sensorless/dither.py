@@ -8,8 +8,9 @@ second, the loads 0.11-0.12 deg p-p), or walk across its counts.  A sinusoidal m
 motion of a few counts at a frequency the chain does not follow (the first load moves
 0.2-0.5 % of the motor's amplitude at 50 Hz, the others 1e-4 of it) changes that: the
 motor never sticks, so the Coulomb friction is a known square wave in the direction of
-the (predicted) motor velocity, compensated as while moving, and the loop sees no dead
-zone.
+the dither's own motor velocity (:meth:`RestDither.motor_velocity`: the motor's motion
+is the dither's, and that sign carries no count noise), compensated as while moving,
+and the loop sees no dead zone.
 
 When.  Only once the motor hunts (:class:`HuntDetector`; ``dither_trigger``): a motor
 that sits in its count is best left alone.  The dither's own count toggling is not
@@ -179,6 +180,11 @@ class RestDither:
         a = self.amplitude
         self.table_full = [a * v for v in self.table]
         self.response_full = [[a * v for v in r] for r in self.response]
+        # the motor's velocity over [t_i, t_{i+1}] (the mean of its ends) per A, per
+        # phase i: the friction's sign while the dither runs (motor_velocity)
+        m = dm.nc // 2
+        self.velocity = [0.5 * r[m] + 0.5 * r2[m] for r, r2 in
+                         zip(self.response, self.response[1:] + self.response[:1])]
         self.t_ramp = float(t_ramp)
         self.start(t_start)
         self.x_d: list[float] = [0.0] * dm.nc  # the dither's response at t_{k+1}
@@ -187,11 +193,26 @@ class RestDither:
         """Start (the ramp) at ``t`` (s)."""
         self.t_start = float(t)
 
+    def _ramp(self, t: float) -> float:
+        """The amplitude's share at ``t`` (s): 0 to 1 over ``t_ramp`` from the start."""
+        return (t - self.t_start) / self.t_ramp if self.t_ramp > 0.0 else 1.0
+
+    def motor_velocity(self, t: float, k: int) -> float:
+        """The dither response's motor velocity (rad/s) over ``[t_{k+1}, t_{k+2}]``, the
+        step the command of sample ``k`` (time ``t``, s) is held over (the mean of its
+        ends): the sign the Coulomb friction takes while the dither runs.  The motor's
+        own motion is the dither's, the loop's is slow and small against it (a few
+        counts at 50 Hz: 0.4-2 rad/s), and this sign has no count noise: on 5x the
+        rig's friction it is the plant's true velocity's in 96 % of the steps, the
+        observer's predicted velocity's in 69 % (tests/test_dither.py)."""
+        scale = self.amplitude * min(max(self._ramp(t), 0.0), 1.0)
+        return scale * self.velocity[(k + 1) % self.period]
+
     def step(self, t: float, k: int) -> float:
         """Sample ``k`` (time ``t``, s): ``x_d`` becomes the response at ``t_{k+1}``;
         returns the dither (A) for ``[t_{k+1}, t_{k+2}]``."""
         i = (k + 1) % self.period
-        ramp = (t - self.t_start) / self.t_ramp if self.t_ramp > 0.0 else 1.0
+        ramp = self._ramp(t)
         if ramp >= 1.0:  # the per-step path: the tables at full amplitude
             self.x_d = self.response_full[i]
             return self.table_full[i]
@@ -265,9 +286,9 @@ class HuntDetector:
 class PeriodMean:
     """The mean of the last ``n`` samples (the dither's period): what a reading of a
     torque estimate is while the dither runs.  The dither's friction square wave,
-    compensated by the predicted velocity's smoothed sign, leaves a ripple at its
-    frequency on the observer's disturbance states (``tau_ext_hat`` +-0.38 mN m on a
-    2 mN m step, 50 Hz), which a mean over whole periods removes.
+    compensated by a smoothed sign, leaves a ripple at its frequency on the observer's
+    disturbance states (``tau_ext_hat`` +-0.38 mN m on a 2 mN m step, 50 Hz, with the
+    sign of the observer's predicted velocity), which a mean over whole periods removes.
 
     A running sum, recomputed correctly rounded (``math.fsum``) once per period so its
     rounding cannot drift.

@@ -230,7 +230,7 @@ def _closed_loop(plant_p: DriveParameters, par: dict, T: float, save_at: float |
 def test_heavy_friction_needs_the_dither(seed: int, j: int) -> None:
     """5x the rig's friction, 6 s after a 2 s move (mode 2, the true chain, the friction
     identified 20 % low): still with the dither (<= 0.05 deg p-p on every load, the
-    controlled one within 0.05 deg; 0.028-0.047 deg over loads 1-3 and seeds 5-7); the
+    controlled one within 0.05 deg; 0.027-0.041 deg over loads 1-3 and seeds 5-7); the
     same loop without it is not: the motor's stick-slip keeps the loads 0.11-0.15 deg
     p-p."""
     ref = math.pi / 2
@@ -245,6 +245,39 @@ def test_heavy_friction_needs_the_dither(seed: int, j: int) -> None:
             assert abs(math.degrees(last[:, j - 1].mean() - ref)) <= 0.05
     assert p2p[2.0] <= 0.05, p2p
     assert p2p[0.0] > 0.05, p2p
+
+
+def test_the_friction_takes_the_dithers_sign() -> None:
+    """With the dither running, the compensated Coulomb friction takes the sign of the
+    dither's own motor velocity over the step its command is held (5x the rig's
+    friction, 8000 counts): that sign is the plant's true mean velocity's over the step
+    in at least 90 % of the steps (96 % measured); the observer's predicted velocity,
+    the sign it took before, in at most 80 % on the same run (69 %: it carries the
+    count noise)."""
+    cfg = ControllerConfig.from_parameters({
+        "mode": 2, "k_hat_start": RIG.k, "B_hat_start": RIG.B,
+        "tau_coulomb_start": 0.8 * RIG.tau_coulomb, "b_visc_start": RIG.b_visc,
+        "encoder_cpr": RIG.encoder_cpr, "controlled_mass": 2})
+    ctrl, plant = SensorlessController(cfg), FlexibleDriveModel(RIG)
+    u, rows, omega = 0.0, [], [plant.outputs.omega_m_true]
+    for _ in range(8000):
+        y = plant.outputs
+        u_next = ctrl.step(y.i_a, y.omega_m).i_ref
+        law = ctrl.law
+        if law is not None and getattr(law, "dithering", False):
+            m = law.m
+            rows.append((len(omega), law.tau_fric, ctrl.observers.kalman_est.x_next_list[m]))
+        plant.step(u, 0.0, H)
+        u = u_next
+        omega.append(plant.outputs.omega_m_true)
+    assert rows and rows[0][0] < 5000, "the dither did not start"
+    t0 = rows[0][0] + 400  # past the ramp
+    # sample k's command is held over [t_{k+1}, t_{k+2}]: omega[k + 1], omega[k + 2]
+    sel = [(f, v, 0.5 * (omega[i] + omega[i + 1])) for i, f, v in rows if i >= t0 and i + 1 < len(omega)]
+    assert len(sel) > 3000
+    by_dither = np.mean([np.sign(f) == np.sign(w) for f, _, w in sel])
+    by_observer = np.mean([np.sign(v) == np.sign(w) for _, v, w in sel])
+    assert by_dither >= 0.90 and by_observer <= 0.80, (by_dither, by_observer)
 
 
 def test_restored_mid_dither_continues_bit_for_bit() -> None:
