@@ -13,6 +13,11 @@ and of what the told inertias allow: :func:`sensorless.fits.told_stiffness`), fi
 peak-to-peak over the last second, no fault.
 
     python benchmarks/random_rigs.py [--draws 200] [--seed 1] [--workers 2]
+        [--tau-coulomb N_m] [--encoder CPR]
+
+``--tau-coulomb`` sets every drawn rig's motor Coulomb friction (N m; beyond the range
+above: 1e-3 is 5x the paper's rig), ``--encoder`` keeps only the rigs drawn with that
+encoder; the draws themselves are those of the seed either way.
 """
 from __future__ import annotations
 
@@ -99,9 +104,17 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=200)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--tau-coulomb", type=float, default=None,
+                    help="every rig's motor Coulomb friction (N m)")
+    ap.add_argument("--encoder", type=int, default=None, help="only the rigs with this encoder")
     a = ap.parse_args()
     rng = np.random.default_rng(a.seed)
     jobs = [(i, *draw(rng)) for i in range(a.draws)]
+    if a.encoder is not None:
+        jobs = [j for j in jobs if j[1]["encoder_cpr"] == a.encoder]
+    if a.tau_coulomb is not None:
+        for _, plant, _ in jobs:
+            plant["tau_coulomb"] = a.tau_coulomb
     with ProcessPoolExecutor(a.workers) as ex:
         res = list(ex.map(run_one, jobs))
     n_ok = sum(r["ok"] for r in res)
