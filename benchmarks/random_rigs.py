@@ -112,6 +112,8 @@ def main() -> None:
     jobs = [(i, *draw(rng)) for i in range(a.draws)]
     if a.encoder is not None:
         jobs = [j for j in jobs if j[1]["encoder_cpr"] == a.encoder]
+    if not jobs:
+        ap.error(f"none of the {a.draws} rigs of seed {a.seed} has a {a.encoder}-count encoder")
     if a.tau_coulomb is not None:
         for _, plant, _ in jobs:
             plant["tau_coulomb"] = a.tau_coulomb

@@ -28,7 +28,9 @@ reference state and the feed-forward torque.  Friction: the identified Coulomb a
 viscous friction is fed forward with the sign of the motor's reference velocity while
 the reference moves (tanh over ``friction_eps``), and once arrived in the direction the
 feedback asks for (``demand_eps``: a stuck motor has no velocity sign, and a quantised
-observer's velocity sign made the loop hunt); the observer is told the same torque.
+observer's velocity sign made the loop hunt), and with the dither running in the
+direction of the dither's own motor velocity (``dither_friction``); the observer is
+told the same torque.
 With that, the loop needs no hold at the end (an earlier version froze the command
 inside a dead band of the motor count: the hunting stopped, but whatever vibration the
 loads had then rang on with the motor stuck in its friction).
@@ -111,8 +113,9 @@ class ControlOptions:
             over ``hold_tau`` (s), moves by ``hold_torque`` (N m: 0.3 % of the motor's
             peak torque, above what the estimate's noise moves it by on the random
             rigs), and holds again ``hold_again`` (s) later.
-        dither_friction: with the dither running, the Coulomb friction takes the sign of
-            the dither's own motor velocity over the step the command is held
+        dither_friction: with the dither running, the friction (the Coulomb term's sign
+            and the viscous term) takes the dither's own motor velocity over the step the
+            command is held
             (:meth:`~sensorless.dither.RestDither.motor_velocity`); False: of the
             observer's predicted velocity, which carries the count noise.  On the 680
             random rigs of seven seeds of 200 that dither, the loads' p-p fell by 20-24 %

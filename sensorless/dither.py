@@ -83,8 +83,9 @@ def current_pole(cfg: ControllerConfig, dm: DiscreteModel) -> float:
 
 
 def _periodic_response(dm: DiscreteModel, n: int, a: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_solve_periodic`, solved once per model (``dm.memo``): the amplitude's choice,
-    the law and the fail-safe's monitor all read it (read-only arrays)."""
+    """:func:`_solve_periodic`, solved once per model (``dm.memo``): the amplitude's choice
+    (made for the law and for the fail-safe's bound) and the dither itself read it
+    (read-only arrays)."""
     key = ("dither_response", int(n), float(a))
     if key not in dm.memo:
         dm.memo[key] = _solve_periodic(dm, n, a)
@@ -204,7 +205,8 @@ class RestDither:
         own motion is the dither's, the loop's is slow and small against it (a few
         counts at 50 Hz: 0.4-2 rad/s), and this sign has no count noise: on 5x the
         rig's friction it is the plant's true velocity's in 96 % of the steps, the
-        observer's predicted velocity's in 69 % (tests/test_dither.py)."""
+        observer's predicted velocity's in 69 % (tests/test_dither.py).  It grows with
+        the ramp as the dither does, so the compensation does too."""
         scale = self.amplitude * min(max(self._ramp(t), 0.0), 1.0)
         return scale * self.velocity[(k + 1) % self.period]
 

@@ -250,8 +250,8 @@ def test_heavy_friction_needs_the_dither(seed: int, j: int) -> None:
 def test_the_friction_takes_the_dithers_sign() -> None:
     """With the dither running, the compensated Coulomb friction takes the sign of the
     dither's own motor velocity over the step its command is held (5x the rig's
-    friction, 8000 counts): that sign is the plant's true mean velocity's over the step
-    in at least 90 % of the steps (96 % measured); the observer's predicted velocity,
+    friction, 8000 counts): that sign is that of the mean of the plant's true velocity at
+    the step's ends in at least 90 % of the steps (96 % measured); the observer's predicted velocity,
     the sign it took before, in at most 80 % on the same run (69 %: it carries the
     count noise)."""
     cfg = ControllerConfig.from_parameters({
