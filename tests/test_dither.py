@@ -250,10 +250,10 @@ def test_heavy_friction_needs_the_dither(seed: int, j: int) -> None:
 def test_the_friction_takes_the_dithers_sign() -> None:
     """With the dither running, the compensated Coulomb friction takes the sign of the
     dither's own motor velocity over the step its command is held (5x the rig's
-    friction, 8000 counts): that sign is that of the mean of the plant's true velocity at
-    the step's ends in at least 90 % of the steps (96 % measured); the observer's predicted velocity,
-    the sign it took before, in at most 80 % on the same run (69 %: it carries the
-    count noise)."""
+    friction, 8000 counts): that sign is that of the mean of the plant's true velocity
+    at the step's ends in at least 90 % of the steps (96 % measured); the observer's
+    predicted velocity, the sign it took before, in at most 80 % on the same run (69 %:
+    it carries the count noise)."""
     cfg = ControllerConfig.from_parameters({
         "mode": 2, "k_hat_start": RIG.k, "B_hat_start": RIG.B,
         "tau_coulomb_start": 0.8 * RIG.tau_coulomb, "b_visc_start": RIG.b_visc,
@@ -270,7 +270,7 @@ def test_the_friction_takes_the_dithers_sign() -> None:
         plant.step(u, 0.0, H)
         u = u_next
         omega.append(plant.outputs.omega_m_true)
-    assert rows and rows[0][0] < 5000, "the dither did not start"
+    assert rows and rows[0][0] < 4500, "the dither did not start in time"
     t0 = rows[0][0] + 400  # past the ramp
     # sample k's command is held over [t_{k+1}, t_{k+2}]: omega[k + 1], omega[k + 2]
     sel = [(f, v, 0.5 * (omega[i] + omega[i + 1])) for i, f, v in rows if i >= t0 and i + 1 < len(omega)]
