@@ -31,18 +31,56 @@ DITHER_AUTO = -1.0
 
 
 def auto_dither_counts(encoder_cpr: int) -> float:
-    """The dither's amplitude (counts) for an encoder of ``encoder_cpr`` counts/rev: 2
-    counts up to 4000 counts/rev, 1.5 from 8000 on, linear in between.  Measured on the
-    random rigs (``benchmarks/random_rigs.py``, seeds 3, 11 and 7, rigs ending still):
-    at 8000 counts 1, 1.25, 1.5, 1.75, 2 and 3 counts gave 111, 122, 124, 118, 119 and
-    113 of seeds 3 and 11's 124 rigs (seed 7: 77 of 77 at 1.5, 75 at 2); at 4000 counts
-    1.5-2.5 counts 148-151 of 151; at 2000 counts 1.5, 2 and 2.5 counts 114, 119 and 113
-    of 125."""
+    """The dither's amplitude (counts) for an encoder of ``encoder_cpr`` counts/rev, with
+    the default start (:func:`auto_dither_trigger`): 1.5 counts up to 2000 counts/rev, 2
+    at 4000, 1.5 from 8000 on, linear between.  Measured on the random rigs
+    (``benchmarks/random_rigs.py``, rigs ending still).  At 2000 counts, the dither from
+    rest (seven seeds of 200, 452 rigs): 1, 1.25, 1.5, 1.75 and 2 counts gave 374 (of
+    390, six seeds), 448, 449, 441 and 440, 1.25 with the loads' p-p 90th percentile
+    0.036-0.044 against 0.035-0.038 deg (the hunting trigger with 2 counts: 445; with the
+    trigger, 1.5, 2 and 2.5 counts had given 114, 119 and 113 of seeds 3 and 11's 125:
+    a motor that already hunts needs more).  At 4000 counts, from rest: 1.5 and 2
+    counts 471 of 471 either way, the loads' p-p the same rig for rig, the final
+    errors' 90th percentile 0.008-0.013 against 0.006-0.010 deg (with the trigger
+    1.5-2.5 counts had given 148-151 of 151).  At 8000 counts, with the trigger: 1, 1.25,
+    1.5, 1.75, 2 and 3 counts gave 111, 122, 124, 118, 119 and 113 of seeds 3 and 11's
+    124 rigs (seed 7: 77 of 77 at 1.5, 75 at 2)."""
+    if encoder_cpr <= 2000:
+        return 1.5
     if encoder_cpr <= 4000:
-        return 2.0
+        return 1.5 + 0.5 * (encoder_cpr - 2000) / 2000.0
     if encoder_cpr >= 8000:
         return 1.5
     return 2.0 - 0.5 * (encoder_cpr - 4000) / 4000.0
+
+
+#: Below this resolution (counts/rev) the default dither runs from the moment of rest
+#: (:func:`auto_dither_trigger`): the geometric mean of 4000 and 8000, the encoders it
+#: was measured at on either side.
+DITHER_FROM_REST_BELOW = 4000.0 * math.sqrt(2.0)
+#: The default hunting trigger (counts) from that resolution on.
+DITHER_TRIGGER_COUNTS = 1.5
+
+
+def auto_dither_trigger(encoder_cpr: int) -> float:
+    """When the default dither starts for an encoder of ``encoder_cpr`` counts/rev (the
+    ``dither_trigger`` counts; 0 from the moment of rest): from rest below
+    :data:`DITHER_FROM_REST_BELOW`, once the motor hunts (more than
+    :data:`DITHER_TRIGGER_COUNTS` counts) from there on.  Random rigs
+    (``benchmarks/random_rigs.py``, seven seeds of 200, rigs ending still): with the
+    hunting trigger the misses at 2000 and 4000 counts were mostly motors that toggle
+    one count edge once arrived, which no hunting window sees, while the count noise's
+    command shakes the chain 0.05-0.08 deg p-p.  From rest, 4000 counts: 471 of 471
+    against 467 (2 counts), the loads' p-p 25-30 % higher rig for rig (median 0.017
+    against 0.014 deg), the final errors' 90th percentile halved (0.008-0.009 against
+    0.018-0.023 deg); 2000 counts: 449 of 452 against 445 (1.5 counts from rest, 2
+    with the trigger), the p-p 25-50 % higher rig for rig, the final errors' 90th
+    percentile a third (0.009-0.014 against 0.028-0.048 deg).  At 8000 counts the
+    trigger misses none (477 of 477) and a dither from rest costs the rig's load 3
+    0.0021 -> 0.0076 deg p-p."""
+    if 0 < encoder_cpr < DITHER_FROM_REST_BELOW:
+        return 0.0
+    return DITHER_TRIGGER_COUNTS
 
 
 #: Share of ``i_max`` a trajectory's feed-forward may take (the rest is the feedback's):
@@ -210,7 +248,9 @@ class ControlConfig:
         dither_trigger: the dither starts once the motor, 1 s after the reference came
             to rest, spans more than this many counts within three of the last six 0.25 s
             windows (it hunts; a motor that sits toggles one count edge), and runs on;
-            0: it runs from the moment of rest.
+            0: it runs from the moment of rest; -1 (:data:`DITHER_AUTO`, the default):
+            the start measured best for the encoder (:func:`auto_dither_trigger`: from
+            rest below 5657 counts/rev, 1.5 counts from there on).
         integral_hold: law 0: the integrator holds its value from this long (s) after
             the reference came to rest, and integrates again for a while when the torque
             the observer holds changes (:mod:`sensorless.integral`: at rest the integral
@@ -230,7 +270,7 @@ class ControlConfig:
     fail_safe: int = 1
     dither: float = DITHER_AUTO
     dither_freq: float = 50.0
-    dither_trigger: float = 1.5
+    dither_trigger: float = DITHER_AUTO
     integral_hold: float = 2.0
 
     def __post_init__(self) -> None:
@@ -239,7 +279,8 @@ class ControlConfig:
         if self.dither != DITHER_AUTO:
             require_non_negative("dither", self.dither)
         require_positive("dither_freq", self.dither_freq)
-        require_non_negative("dither_trigger", self.dither_trigger)
+        if self.dither_trigger != DITHER_AUTO:
+            require_non_negative("dither_trigger", self.dither_trigger)
         _choice("control_law", self.control_law, {LAW_PRODUCT: "the product's",
                                                   LAW_PAPER: "Eq. 22 as printed"})
         if not math.isfinite(self.theta_ref):

@@ -48,7 +48,8 @@ from flexdrive_common import fixed_linalg
 from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError
 from sensorless.config import ControllerConfig
-from sensorless.dither import HuntDetector, RestDither, current_pole, dither_counts
+from sensorless.dither import (HuntDetector, RestDither, current_pole, dither_counts,
+                               dither_trigger)
 from sensorless.feedforward import ChainFeedForward
 from sensorless.integral import IntegralHold
 from sensorless.kalman import ChainEstimates
@@ -251,13 +252,14 @@ class DampedPid:
         self.dither = (RestDither(dm, counts, c.dither_freq, q, self.traj.t_end,
                                   current_pole=current_pole(cfg, dm))
                        if counts > 0.0 and q > 0.0 and math.isfinite(self.traj.t_end) else None)
-        # ... started when the motor hunts at rest (dither_trigger > 0): a motor that
-        # sits in its count is best left alone (the dither's count toggling costs the
-        # nominal rig 0.01 deg p-p), one that hunts is not
-        self.hunt = (HuntDetector(q, c.dither_trigger, self.traj.t_end + self.opt.hunt_after,
+        # ... started when the motor hunts at rest (a trigger > 0): a motor that sits in
+        # its count is best left alone (the dither's count toggling costs the nominal rig
+        # 0.01 deg p-p), one that hunts is not; below 5657 counts/rev from rest (trigger 0)
+        trigger = dither_trigger(cfg)
+        self.hunt = (HuntDetector(q, trigger, self.traj.t_end + self.opt.hunt_after,
                                   max(1, int(round(self.opt.hunt_window / cfg.h))),
                                   self.opt.hunt_windows, self.opt.hunt_recent)
-                     if self.dither is not None and c.dither_trigger > 0.0 else None)
+                     if self.dither is not None and trigger > 0.0 else None)
         self.dithering = self.dither is not None and self.hunt is None
         # ... and the integrator held once arrived (sensorless.integral)
         self.hold = (IntegralHold(self.traj.t_end + c.integral_hold, self.opt.hold_torque,

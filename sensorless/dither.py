@@ -12,8 +12,12 @@ the dither's own motor velocity (:meth:`RestDither.motor_velocity`: the motor's 
 is the dither's, and that sign carries no count noise), compensated as while moving,
 and the loop sees no dead zone.
 
-When.  Only once the motor hunts (:class:`HuntDetector`; ``dither_trigger``): a motor
-that sits in its count is best left alone.  The dither's own count toggling is not
+When.  With a fine encoder (8000 counts/rev) only once the motor hunts
+(:class:`HuntDetector`; ``dither_trigger``): a motor that sits in its count is best
+left alone.  With a coarser one (2000, 4000) from the moment of rest
+(:func:`~sensorless.config.auto_dither_trigger`): there a motor that toggles one count
+edge, which no hunting window sees, can still carry the count noise's command into the
+chain.  The dither's own count toggling is not
 free: on the nominal rig an always-on dither doubles the loads' residual (0.012 -> 0.02
 deg p-p), at 1, 1.88 (a zero of ``J0``, where the averaged quantiser does not ripple)
 and 3 counts alike: the moving count feeds the observer quantisation noise.  200 random
@@ -53,7 +57,8 @@ import numpy as np
 from flexdrive_common import fixed_linalg, fixed_math
 from flexdrive_common.chain import modal_frequencies
 from flexdrive_common.errors import ParameterError
-from sensorless.config import DITHER_AUTO, ControllerConfig, auto_dither_counts
+from sensorless.config import (DITHER_AUTO, ControllerConfig, auto_dither_counts,
+                               auto_dither_trigger)
 from sensorless.current import pole
 from sensorless.measurement import CountSpan
 from sensorless.model import DiscreteModel
@@ -151,6 +156,15 @@ def dither_counts(cfg: ControllerConfig, dm: DiscreteModel) -> float:
     Xr, Xi = _periodic_response(dm, dither_period(dm, c.dither_freq), current_pole(cfg, dm))
     torque = counts * q / _motor_gain(Xr, Xi) * dm.model.k_t  # the command's torque amplitude (N m)
     return HIGH_FRICTION_COUNTS if torque < DITHER_FRICTION_RATIO * tau_c else counts
+
+
+def dither_trigger(cfg: ControllerConfig) -> float:
+    """When the dither starts (``dither_trigger`` counts; 0 from the moment of rest):
+    as given, or with ``dither_trigger`` -1 the encoder's
+    (:func:`~sensorless.config.auto_dither_trigger`)."""
+    c = cfg.control
+    return c.dither_trigger if c.dither_trigger != DITHER_AUTO else auto_dither_trigger(
+        cfg.drive.encoder_cpr)
 
 
 class RestDither:

@@ -80,6 +80,9 @@ RIG_171 = dict(k=0.21121336158236367, B=9.715149317442773e-06,
                current_noise=0.0018944311232865127, current_bandwidth=800.0, seed=182713201)
 CTRL_171 = {"mode": 0, "controlled_mass": 2, "encoder_cpr": 2000,
             "J": [0.000462649793643914, 0.000513812648938618, 0.0005296967589733464]}
+# the dither only once the motor hunts: the default at 2000 counts runs it from the moment
+# of rest, and with it this rig ends still with the integrator always on too (0.021 deg)
+CTRL_171_HUNT = {**CTRL_171, "dither_trigger": 1.5}
 
 
 def _loads_last_second(par: dict) -> tuple[float, float, SensorlessController]:
@@ -90,12 +93,12 @@ def _loads_last_second(par: dict) -> tuple[float, float, SensorlessController]:
 
 
 def test_the_hold_stops_the_integrators_limit_cycle() -> None:
-    """On that rig, with the integrator always on, the motor's stick-slip carries the
-    whole chain (the loads 0.11 deg p-p over the last second, all together); held from
-    2 s after arriving, the loads end still (<= 0.05 deg p-p) and load 2 within the
-    0.1 deg that 2000 counts allow."""
-    p2p_on, _, c_on = _loads_last_second({**CTRL_171, "integral_hold": 0.0})
-    p2p, err, c = _loads_last_second(CTRL_171)
+    """On that rig, with the dither started once the motor hunts and the integrator
+    always on, the motor's stick-slip carries the whole chain (the loads 0.11 deg p-p
+    over the last second, all together); held from 2 s after arriving, the loads end
+    still (<= 0.05 deg p-p) and load 2 within the 0.1 deg that 2000 counts allow."""
+    p2p_on, _, c_on = _loads_last_second({**CTRL_171_HUNT, "integral_hold": 0.0})
+    p2p, err, c = _loads_last_second(CTRL_171_HUNT)
     assert not c.out.fault and not c_on.out.fault, (c.messages, c_on.messages)
     assert c.law.hold.holding
     assert p2p_on > 0.05, p2p_on

@@ -146,7 +146,9 @@ RIG_107 = dict(k=0.14472339586574404, B=4.81294091062699e-06,
                tau_coulomb=7.841052185762633e-05, b_visc=7.869089374378328e-06,
                tau_load=(0.0, 0.0, 0.00011028264676648126), encoder_cpr=2000,
                current_noise=0.0016998960970596474, current_bandwidth=3000.0, seed=1333284620)
-CTRL_107 = {"mode": 0, "controlled_mass": 3, "encoder_cpr": 2000,
+# (the dither only once the motor hunts, as when the walk was measured: the default at
+# 2000 counts runs it from the moment of rest)
+CTRL_107 = {"mode": 0, "controlled_mass": 3, "encoder_cpr": 2000, "dither_trigger": 1.5,
             "J": [0.0005686148997736699, 0.0004905677707047278, 0.0005780876211214514]}
 
 
