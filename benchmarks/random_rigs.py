@@ -138,7 +138,8 @@ def main() -> None:
           "and p-p targets without a fault (k_hat aside)")
     print_classes(res)
     dith = [r for r in res if r["dithered"]]
-    print(f"the dither at rest started in {len(dith)} rigs (the motor hunted); "
+    print(f"the dither at rest ran in {len(dith)} rigs (from rest at 2000-4000 counts, "
+          f"elsewhere once the motor hunted); "
           f"{sum(r['still'] for r in dith)} of them end still, "
           f"{sum(r['still'] for r in res if not r['dithered'])} of the other {len(res) - len(dith)}")
     # k_hat's scale is the told inertias' (tests/test_identification.py: a plant scaled as

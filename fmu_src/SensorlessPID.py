@@ -46,14 +46,15 @@ _REALS = (
     ("dither", None, "law 0, once at rest and the motor hunts: the motor's amplitude (encoder "
                     "counts) of a sinusoidal dither the feedback does not see, so the motor "
                     "slides instead of sticking and slipping; 0 off (and off with an ideal "
-                    "encoder); -1 (default): 1.5 counts up to 2000 counts/rev, 2 at 4000, 1.5 "
-                    "from 8000 on, linear between, and 2 against a high friction"),
+                    "encoder); -1 (default): 2 counts below 1415 counts/rev, 1.5 from there to "
+                    "2000, 2 at 4000, 1.5 from 8000 on, linear between, and 2 against a high "
+                    "friction"),
     ("dither_freq", "Hz", "the dither's frequency, above twice the chain's highest mode; the "
                           "period is rounded to whole samples"),
     ("dither_trigger", None, "the dither starts once the motor, 1 s after arriving, spans more "
                              "than this many counts in three of the last six 0.25 s windows (it "
                              "hunts); 0: from the moment of rest; -1 (default): from rest "
-                             "below 5657 counts/rev, 1.5 from there on"),
+                             "from 1415 to 5656 counts/rev, 1.5 elsewhere"),
     ("integral_hold", "s", "law 0: the integrator holds its value from this long after arriving "
                            "(the integral and the motor's friction make a stick-slip limit "
                            "cycle at rest), and integrates again for 3 s when the torque the "

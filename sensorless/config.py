@@ -44,7 +44,10 @@ def auto_dither_counts(encoder_cpr: int) -> float:
     errors' 90th percentile 0.008-0.013 against 0.006-0.010 deg (with the trigger
     1.5-2.5 counts had given 148-151 of 151).  At 8000 counts, with the trigger: 1, 1.25,
     1.5, 1.75, 2 and 3 counts gave 111, 122, 124, 118, 119 and 113 of seeds 3 and 11's
-    124 rigs (seed 7: 77 of 77 at 1.5, 75 at 2)."""
+    124 rigs (seed 7: 77 of 77 at 1.5, 75 at 2).  Coarser than the range of the dither
+    from rest (:data:`DITHER_FROM_REST`) the hunting trigger's 2 counts."""
+    if encoder_cpr < DITHER_FROM_REST[0]:
+        return 2.0
     if encoder_cpr <= 2000:
         return 1.5
     if encoder_cpr <= 4000:
@@ -54,19 +57,20 @@ def auto_dither_counts(encoder_cpr: int) -> float:
     return 2.0 - 0.5 * (encoder_cpr - 4000) / 4000.0
 
 
-#: Below this resolution (counts/rev) the default dither runs from the moment of rest
-#: (:func:`auto_dither_trigger`): the geometric mean of 4000 and 8000, the encoders it
-#: was measured at on either side.
-DITHER_FROM_REST_BELOW = 4000.0 * math.sqrt(2.0)
+#: The resolutions (counts/rev, from, below) where the default dither runs from the
+#: moment of rest (:func:`auto_dither_trigger`): the encoders it was measured better at
+#: (2000, 4000), to the geometric means with the neighbours it was measured worse at
+#: (1000, 8000).
+DITHER_FROM_REST = (1000.0 * math.sqrt(2.0), 4000.0 * math.sqrt(2.0))
 #: The default hunting trigger (counts) from that resolution on.
 DITHER_TRIGGER_COUNTS = 1.5
 
 
 def auto_dither_trigger(encoder_cpr: int) -> float:
     """When the default dither starts for an encoder of ``encoder_cpr`` counts/rev (the
-    ``dither_trigger`` counts; 0 from the moment of rest): from rest below
-    :data:`DITHER_FROM_REST_BELOW`, once the motor hunts (more than
-    :data:`DITHER_TRIGGER_COUNTS` counts) from there on.  Random rigs
+    ``dither_trigger`` counts; 0 from the moment of rest): from rest within
+    :data:`DITHER_FROM_REST` (1415-5656 counts/rev), elsewhere once the motor hunts
+    (more than :data:`DITHER_TRIGGER_COUNTS` counts).  Random rigs
     (``benchmarks/random_rigs.py``, seven seeds of 200, rigs ending still): with the
     hunting trigger the misses at 2000 and 4000 counts were mostly motors that toggle
     one count edge once arrived, which no hunting window sees, while the count noise's
@@ -77,8 +81,10 @@ def auto_dither_trigger(encoder_cpr: int) -> float:
     with the trigger), the p-p 25-50 % higher rig for rig, the final errors' 90th
     percentile a third (0.009-0.014 against 0.028-0.048 deg).  At 8000 counts the
     trigger misses none (477 of 477) and a dither from rest costs the rig's load 3
-    0.0021 -> 0.0076 deg p-p."""
-    if 0 < encoder_cpr < DITHER_FROM_REST_BELOW:
+    0.0021 -> 0.0076 deg p-p.  At 1000 counts (the rig with its sensors, each load in
+    turn, two noise seeds) from rest with 1.5 counts left 1 of 6 runs still with the
+    rig's friction and 3 of 6 with 3x it, against 6 of 6 either way with the trigger."""
+    if DITHER_FROM_REST[0] <= encoder_cpr < DITHER_FROM_REST[1]:
         return 0.0
     return DITHER_TRIGGER_COUNTS
 
@@ -250,7 +256,7 @@ class ControlConfig:
             windows (it hunts; a motor that sits toggles one count edge), and runs on;
             0: it runs from the moment of rest; -1 (:data:`DITHER_AUTO`, the default):
             the start measured best for the encoder (:func:`auto_dither_trigger`: from
-            rest below 5657 counts/rev, 1.5 counts from there on).
+            rest from 1415 to 5656 counts/rev, 1.5 counts elsewhere).
         integral_hold: law 0: the integrator holds its value from this long (s) after
             the reference came to rest, and integrates again for a while when the torque
             the observer holds changes (:mod:`sensorless.integral`: at rest the integral

@@ -254,7 +254,7 @@ class DampedPid:
                        if counts > 0.0 and q > 0.0 and math.isfinite(self.traj.t_end) else None)
         # ... started when the motor hunts at rest (a trigger > 0): a motor that sits in
         # its count is best left alone (the dither's count toggling costs the nominal rig
-        # 0.01 deg p-p), one that hunts is not; below 5657 counts/rev from rest (trigger 0)
+        # 0.01 deg p-p), one that hunts is not; from rest at 1415-5656 counts/rev (trigger 0)
         trigger = dither_trigger(cfg)
         self.hunt = (HuntDetector(q, trigger, self.traj.t_end + self.opt.hunt_after,
                                   max(1, int(round(self.opt.hunt_window / cfg.h))),

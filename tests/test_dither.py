@@ -139,7 +139,7 @@ def test_refuses_a_frequency_the_chain_follows() -> None:
         ControllerConfig.from_parameters({"dither": -0.5})
 
 
-@pytest.mark.parametrize("cpr,counts", [(1000, 1.5), (2000, 1.5), (3000, 1.75), (4000, 2.0),
+@pytest.mark.parametrize("cpr,counts", [(1000, 2.0), (1500, 1.5), (2000, 1.5), (3000, 1.75), (4000, 2.0),
                                         (6000, 1.75), (8000, 1.5), (20000, 1.5)])
 def test_the_default_amplitude_follows_the_encoder(cpr: int, counts: float) -> None:
     """``dither`` -1 (the default) resolves to the amplitude measured for the encoder
@@ -151,13 +151,14 @@ def test_the_default_amplitude_follows_the_encoder(cpr: int, counts: float) -> N
     assert dither_counts(ControllerConfig.from_parameters({"encoder_cpr": cpr, "dither": 3.0}), dm) == 3.0
 
 
-@pytest.mark.parametrize("cpr,trigger", [(1000, 0.0), (2000, 0.0), (4000, 0.0), (5600, 0.0),
-                                         (5700, 1.5), (8000, 1.5), (0, 1.5)])
+@pytest.mark.parametrize("cpr,trigger", [(1000, 1.5), (1400, 1.5), (1500, 0.0), (2000, 0.0),
+                                         (4000, 0.0), (5600, 0.0), (5700, 1.5), (8000, 1.5),
+                                         (0, 1.5)])
 def test_the_default_trigger_follows_the_encoder(cpr: int, trigger: float) -> None:
     """``dither_trigger`` -1 (the default) resolves to the start measured for the encoder
-    (``auto_dither_trigger``' docstring: from rest below the geometric mean of 4000 and
-    8000 counts, the hunting trigger from there on); a given value to itself; a
-    negative one other than -1 is refused."""
+    (``auto_dither_trigger``' docstring: from rest between the geometric means of 1000
+    and 2000 and of 4000 and 8000 counts, the hunting trigger elsewhere); a given value
+    to itself; a negative one other than -1 is refused."""
     from sensorless.dither import dither_trigger
     cfg = ControllerConfig.from_parameters({"encoder_cpr": cpr})
     assert cfg.control.dither_trigger == -1.0 and dither_trigger(cfg) == trigger
