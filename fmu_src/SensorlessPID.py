@@ -43,7 +43,7 @@ _REALS = (
     ("trajectory_freq", "rad/s", "angular frequency of the sine trajectory (trajectory = 2)"),
     ("forcing_amplitude", "A", "> 0: replace control by the Fig. 7 estimation test, a multi-sine "
                                "current through the resonances of this peak amplitude"),
-    ("dither", None, "law 0, once at rest and the motor hunts: the motor's amplitude (encoder "
+    ("dither", None, "law 0, once at rest (dither_trigger): the motor's amplitude (encoder "
                     "counts) of a sinusoidal dither the feedback does not see, so the motor "
                     "slides instead of sticking and slipping; 0 off (and off with an ideal "
                     "encoder); -1 (default): 2 counts below 1415 counts/rev, 1.5 from there to "

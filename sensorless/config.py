@@ -26,14 +26,22 @@ K_IMPEDANCE, K_PAPER_CORRECTED, K_PAPER_PRINTED = 0, 1, 2
 TRAJ_MOVE, TRAJ_SEGMENTS, TRAJ_SINE = 0, 1, 2
 #: Lines of experiment 2's multi-sine: f_init, 2 f_init, ... MULTISINE_LINES f_init.
 MULTISINE_LINES = 5
-#: ``dither`` value that asks for the amplitude :func:`auto_dither_counts` gives.
+#: ``dither`` and ``dither_trigger`` value that asks for the encoder's default
+#: (:func:`auto_dither_counts`, :func:`auto_dither_trigger`).
 DITHER_AUTO = -1.0
+
+#: The resolutions (counts/rev, from, below) where the default dither runs from the
+#: moment of rest (:func:`auto_dither_trigger`): the encoders it was measured better at
+#: (2000, 4000), to the geometric means with the neighbours it was measured worse at
+#: (1000, 8000).
+DITHER_FROM_REST = (1000.0 * math.sqrt(2.0), 4000.0 * math.sqrt(2.0))
 
 
 def auto_dither_counts(encoder_cpr: int) -> float:
     """The dither's amplitude (counts) for an encoder of ``encoder_cpr`` counts/rev, with
-    the default start (:func:`auto_dither_trigger`): 1.5 counts up to 2000 counts/rev, 2
-    at 4000, 1.5 from 8000 on, linear between.  Measured on the random rigs
+    the default start (:func:`auto_dither_trigger`): 2 counts below
+    ``DITHER_FROM_REST[0]`` (1415 counts/rev, the hunting trigger's), 1.5 from there to
+    2000, 2 at 4000, 1.5 from 8000 on, linear between.  Measured on the random rigs
     (``benchmarks/random_rigs.py``, rigs ending still).  At 2000 counts, the dither from
     rest (seven seeds of 200, 452 rigs): 1, 1.25, 1.5, 1.75 and 2 counts gave 374 (of
     390, six seeds), 448, 449, 441 and 440, 1.25 with the loads' p-p 90th percentile
@@ -41,11 +49,11 @@ def auto_dither_counts(encoder_cpr: int) -> float:
     trigger, 1.5, 2 and 2.5 counts had given 114, 119 and 113 of seeds 3 and 11's 125:
     a motor that already hunts needs more).  At 4000 counts, from rest: 1.5 and 2
     counts 471 of 471 either way, the loads' p-p the same rig for rig, the final
-    errors' 90th percentile 0.008-0.013 against 0.006-0.010 deg (with the trigger
+    errors' 90th percentile per seed 0.008-0.013 deg at 1.5 counts, 0.006-0.010 at 2
+    (with the trigger
     1.5-2.5 counts had given 148-151 of 151).  At 8000 counts, with the trigger: 1, 1.25,
     1.5, 1.75, 2 and 3 counts gave 111, 122, 124, 118, 119 and 113 of seeds 3 and 11's
-    124 rigs (seed 7: 77 of 77 at 1.5, 75 at 2).  Coarser than the range of the dither
-    from rest (:data:`DITHER_FROM_REST`) the hunting trigger's 2 counts."""
+    124 rigs (seed 7: 77 of 77 at 1.5, 75 at 2)."""
     if encoder_cpr < DITHER_FROM_REST[0]:
         return 2.0
     if encoder_cpr <= 2000:
@@ -57,11 +65,6 @@ def auto_dither_counts(encoder_cpr: int) -> float:
     return 2.0 - 0.5 * (encoder_cpr - 4000) / 4000.0
 
 
-#: The resolutions (counts/rev, from, below) where the default dither runs from the
-#: moment of rest (:func:`auto_dither_trigger`): the encoders it was measured better at
-#: (2000, 4000), to the geometric means with the neighbours it was measured worse at
-#: (1000, 8000).
-DITHER_FROM_REST = (1000.0 * math.sqrt(2.0), 4000.0 * math.sqrt(2.0))
 #: The default hunting trigger (counts) from that resolution on.
 DITHER_TRIGGER_COUNTS = 1.5
 
@@ -75,11 +78,12 @@ def auto_dither_trigger(encoder_cpr: int) -> float:
     hunting trigger the misses at 2000 and 4000 counts were mostly motors that toggle
     one count edge once arrived, which no hunting window sees, while the count noise's
     command shakes the chain 0.05-0.08 deg p-p.  From rest, 4000 counts: 471 of 471
-    against 467 (2 counts), the loads' p-p 25-30 % higher rig for rig (median 0.017
-    against 0.014 deg), the final errors' 90th percentile halved (0.008-0.009 against
-    0.018-0.023 deg); 2000 counts: 449 of 452 against 445 (1.5 counts from rest, 2
-    with the trigger), the p-p 25-50 % higher rig for rig, the final errors' 90th
-    percentile a third (0.009-0.014 against 0.028-0.048 deg).  At 8000 counts the
+    against 467 (2 counts), the loads' p-p 22-30 % higher rig for rig (median per seed
+    0.016-0.018 against 0.013-0.015 deg), the final errors' 90th percentile a third to
+    a half (0.006-0.010 against 0.018-0.026 deg); 2000 counts: 449 of 452 against 445
+    (1.5 counts from rest, 2 with the trigger), the p-p 25-53 % higher rig for rig
+    (median 0.025-0.028 against 0.018-0.020 deg), the final errors' 90th percentile
+    about a third (0.009-0.014 against 0.028-0.048 deg).  At 8000 counts the
     trigger misses none (477 of 477) and a dither from rest costs the rig's load 3
     0.0021 -> 0.0076 deg p-p.  At 1000 counts (the rig with its sensors, each load in
     turn, two noise seeds) from rest with 1.5 counts left 1 of 6 runs still with the

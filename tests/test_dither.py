@@ -139,7 +139,8 @@ def test_refuses_a_frequency_the_chain_follows() -> None:
         ControllerConfig.from_parameters({"dither": -0.5})
 
 
-@pytest.mark.parametrize("cpr,counts", [(1000, 2.0), (1500, 1.5), (2000, 1.5), (3000, 1.75), (4000, 2.0),
+@pytest.mark.parametrize("cpr,counts", [(1000, 2.0), (1414, 2.0), (1415, 1.5), (2000, 1.5),
+                                        (3000, 1.75), (4000, 2.0),
                                         (6000, 1.75), (8000, 1.5), (20000, 1.5)])
 def test_the_default_amplitude_follows_the_encoder(cpr: int, counts: float) -> None:
     """``dither`` -1 (the default) resolves to the amplitude measured for the encoder
@@ -151,26 +152,31 @@ def test_the_default_amplitude_follows_the_encoder(cpr: int, counts: float) -> N
     assert dither_counts(ControllerConfig.from_parameters({"encoder_cpr": cpr, "dither": 3.0}), dm) == 3.0
 
 
-@pytest.mark.parametrize("cpr,trigger", [(1000, 1.5), (1400, 1.5), (1500, 0.0), (2000, 0.0),
-                                         (4000, 0.0), (5600, 0.0), (5700, 1.5), (8000, 1.5),
+@pytest.mark.parametrize("cpr,trigger", [(1000, 1.5), (1414, 1.5), (1415, 0.0), (2000, 0.0),
+                                         (4000, 0.0), (5656, 0.0), (5657, 1.5), (8000, 1.5),
                                          (0, 1.5)])
 def test_the_default_trigger_follows_the_encoder(cpr: int, trigger: float) -> None:
     """``dither_trigger`` -1 (the default) resolves to the start measured for the encoder
     (``auto_dither_trigger``' docstring: from rest between the geometric means of 1000
     and 2000 and of 4000 and 8000 counts, the hunting trigger elsewhere); a given value
-    to itself; a negative one other than -1 is refused."""
+    to itself."""
     from sensorless.dither import dither_trigger
     cfg = ControllerConfig.from_parameters({"encoder_cpr": cpr})
     assert cfg.control.dither_trigger == -1.0 and dither_trigger(cfg) == trigger
     assert dither_trigger(ControllerConfig.from_parameters(
         {"encoder_cpr": cpr, "dither_trigger": 2.5})) == 2.5
+
+
+@pytest.mark.parametrize("value", [-0.5, -2.0, math.nan])
+def test_a_negative_trigger_other_than_auto_is_refused(value: float) -> None:
     with pytest.raises(ParameterError, match="dither_trigger"):
-        ControllerConfig.from_parameters({"dither_trigger": -0.5})
+        ControllerConfig.from_parameters({"dither_trigger": value})
 
 
-# A rig drawn by benchmarks/random_rigs.py (seed 17, draw 133): 4000 counts, 2.35x the
-# rig's Coulomb friction, a static load torque of -0.76 mN m, an 800 rad/s current loop,
-# load 1 controlled, the controller told the inertias within 2 %.
+# Rigs drawn by benchmarks/random_rigs.py (seed 17), the controller told the inertias
+# within 2 %, load 1 controlled, an 800 rad/s current loop.  Draw 133: 4000 counts, 2.35x
+# the rig's Coulomb friction, a static load torque of -0.76 mN m.  Draw 160: 2000 counts,
+# 1.6x the friction, -0.91 mN m.
 RIG_17_133 = dict(k=0.2250462402101588, B=1.882526604417059e-05,
                   J=(0.0004712157245417903, 0.0005773989494896108, 0.0007022303299717124),
                   k_t=0.04139191469376421, J_m=1.8400361025864447e-05,
@@ -179,22 +185,34 @@ RIG_17_133 = dict(k=0.2250462402101588, B=1.882526604417059e-05,
                   current_noise=0.0014585157229666209, current_bandwidth=800.0, seed=719385413)
 CTRL_17_133 = {"mode": 0, "controlled_mass": 1, "encoder_cpr": 4000,
                "J": [0.00047441483936680906, 0.0005731991231852437, 0.0007027489381148951]}
+RIG_17_160 = dict(k=0.20497481190556474, B=7.627708699144258e-06,
+                  J=(0.00048801726558375723, 0.0005046870216365874, 0.0005390833546043646),
+                  k_t=0.04058377653732935, J_m=2.0528735461376323e-05,
+                  tau_coulomb=0.00031895152577821186, b_visc=4.657061363480891e-06,
+                  tau_load=(0.0, 0.0, -0.0009080024742949167), encoder_cpr=2000,
+                  current_noise=0.0027191211320533896, current_bandwidth=800.0, seed=1727383912)
+CTRL_17_160 = {"mode": 0, "controlled_mass": 1, "encoder_cpr": 2000,
+               "J": [0.0004884497428922228, 0.0005044573774196633, 0.0005429060016719332]}
 
 
-def test_a_4000_count_drive_dithers_from_rest() -> None:
-    """On that rig the motor sits toggling one count edge once arrived, so the hunting
+@pytest.mark.parametrize("rig,par,final_max", [(RIG_17_133, CTRL_17_133, 0.05),
+                                               (RIG_17_160, CTRL_17_160, 0.1)],
+                         ids=["4000 counts", "2000 counts"])
+def test_a_coarse_encoders_drive_dithers_from_rest(rig: dict, par: dict, final_max: float) -> None:
+    """On those rigs the motor sits toggling one count edge once arrived, so the hunting
     trigger (1.5 counts) never starts the dither, and the count noise's command shakes
     the loads over 0.05 deg p-p in the last second of 10 s of control.  With the
-    default (at 4000 counts the dither from rest) every load ends still and load 1
-    within 0.05 deg, on the plant's true angles."""
+    default (at 2000 and 4000 counts the dither from rest) every load ends still and
+    load 1 within the final-error target (0.05 deg; 0.1 at 2000 counts), on the plant's
+    true angles."""
     from plain_loops import supervised_rest
-    p2p_hunt, _, c_hunt = supervised_rest(RIG_17_133, {**CTRL_17_133, "dither_trigger": 1.5})
-    p2p, err, c = supervised_rest(RIG_17_133, CTRL_17_133)
+    p2p_hunt, _, c_hunt = supervised_rest(rig, {**par, "dither_trigger": 1.5})
+    p2p, err, c = supervised_rest(rig, par)
     assert not c.out.fault and not c_hunt.out.fault, (c.messages, c_hunt.messages)
     assert not c_hunt.law.dithering and c.law.dithering and c.law.hunt is None
     assert p2p_hunt > 0.05, p2p_hunt
     assert p2p <= 0.05, p2p
-    assert abs(err) <= 0.05, err
+    assert abs(err) <= final_max, err
 
 
 @pytest.mark.parametrize("tau_c,dither,counts", [(6e-4, -1.0, 1.5), (1e-3, -1.0, 2.0),
