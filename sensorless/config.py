@@ -50,10 +50,9 @@ def auto_dither_counts(encoder_cpr: int) -> float:
     a motor that already hunts needs more).  At 4000 counts, from rest: 1.5 and 2
     counts 471 of 471 either way, the loads' p-p the same rig for rig, the final
     errors' 90th percentile per seed 0.008-0.013 deg at 1.5 counts, 0.006-0.010 at 2
-    (with the trigger
-    1.5-2.5 counts had given 148-151 of 151).  At 8000 counts, with the trigger: 1, 1.25,
-    1.5, 1.75, 2 and 3 counts gave 111, 122, 124, 118, 119 and 113 of seeds 3 and 11's
-    124 rigs (seed 7: 77 of 77 at 1.5, 75 at 2)."""
+    (with the trigger 1.5-2.5 counts had given 148-151 of 151).  At 8000 counts, with
+    the trigger: 1, 1.25, 1.5, 1.75, 2 and 3 counts gave 111, 122, 124, 118, 119 and 113
+    of seeds 3 and 11's 124 rigs (seed 7: 77 of 77 at 1.5, 75 at 2)."""
     if encoder_cpr < DITHER_FROM_REST[0]:
         return 2.0
     if encoder_cpr <= 2000:
@@ -65,7 +64,7 @@ def auto_dither_counts(encoder_cpr: int) -> float:
     return 2.0 - 0.5 * (encoder_cpr - 4000) / 4000.0
 
 
-#: The default hunting trigger (counts) from that resolution on.
+#: The default hunting trigger (counts) outside :data:`DITHER_FROM_REST`.
 DITHER_TRIGGER_COUNTS = 1.5
 
 

@@ -12,9 +12,9 @@ the dither's own motor velocity (:meth:`RestDither.motor_velocity`: the motor's 
 is the dither's, and that sign carries no count noise), compensated as while moving,
 and the loop sees no dead zone.
 
-When.  With a fine encoder (8000 counts/rev) only once the motor hunts
-(:class:`HuntDetector`; ``dither_trigger``): a motor that sits in its count is best
-left alone.  With a coarser one (2000, 4000) from the moment of rest
+When.  With a fine encoder (8000 counts/rev) or a very coarse one (1000) only once the
+motor hunts (:class:`HuntDetector`; ``dither_trigger``): a motor that sits in its count
+is best left alone.  With one in between (2000, 4000) from the moment of rest
 (:func:`~sensorless.config.auto_dither_trigger`): there a motor that toggles one count
 edge, which no hunting window sees, can still carry the count noise's command into the
 chain.  The dither's own count toggling is not
