@@ -205,6 +205,15 @@ def _content_guid(members: dict[str, bytes], spec: FmuSpec) -> str:
     return str(uuid.uuid5(_GUID_NAMESPACE, digest.hexdigest()))
 
 
+def fmi_headers() -> Path:
+    """The folder of the FMI 2.0 headers every C source here compiles with (the loader,
+    the C host in tests/): fmpy's copy of the standard's, ``<fmpy>/c-code``."""
+    include = Path(fmpy.__file__).resolve().parent / "c-code"
+    if not (include / "fmi2Functions.h").exists():
+        raise BuildError(f"fmpy's FMI 2.0 headers are missing from {include}")
+    return include
+
+
 def compile_loader(source: Path = LOADER_SOURCE) -> bytes:
     """The loader's shared library compiled from ``source`` with :data:`LOADER_CFLAGS`.
     The FMI 2.0 headers are fmpy's copy of the standard's."""
@@ -212,9 +221,7 @@ def compile_loader(source: Path = LOADER_SOURCE) -> bytes:
     if gcc is None:
         raise BuildError("gcc not found on PATH: the FMUs' Linux loader is compiled at build "
                          "time (Debian/Ubuntu: apt-get install gcc)")
-    include = Path(fmpy.__file__).resolve().parent / "c-code"
-    if not (include / "fmi2Functions.h").exists():
-        raise BuildError(f"fmpy's FMI 2.0 headers are missing from {include}")
+    include = fmi_headers()
     with tempfile.TemporaryDirectory(prefix="flexdrive_loader_") as tmp:
         out = Path(tmp) / "loader.so"
         cmd = [gcc, *LOADER_CFLAGS, f"-I{include}",

@@ -26,6 +26,7 @@ import json
 import importlib.util
 import os
 import re
+import shlex
 import shutil
 import stat
 import subprocess
@@ -77,14 +78,25 @@ def host(work: Path) -> Path:
     build = work / "host_build"
     (build / "tests").mkdir(parents=True)
     shutil.copy2(HOST_SOURCE, build / "tests" / HOST_SOURCE.name)
-    bin_dir = build / "bin"
-    bin_dir.mkdir()
-    (bin_dir / "python3").symlink_to(sys.executable)
+    bin_dir = python3_wrapper(build / "bin")
     proc = subprocess.run(["bash", "-c", HOST_COMPILE + " -Wall -Wextra -Werror"], cwd=build,
                           env={**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"},
                           capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     return build / "closed_loop_host"
+
+
+def test_host_compile_takes_the_builds_fmi_headers(tmp_path: Path) -> None:
+    """The README's compile command and the loader's build include one folder of FMI
+    headers (:func:`harness.build.fmi_headers`), found through the ``python3`` on PATH."""
+    from harness.build import fmi_headers
+
+    include = re.search(r'-I"(.*?)"', HOST_COMPILE).group(1)
+    bin_dir = python3_wrapper(tmp_path / "bin")
+    proc = subprocess.run(["bash", "-c", f'echo "{include}"'], capture_output=True, text=True,
+                          env={**os.environ, "PATH": f"{bin_dir}{os.pathsep}/usr/bin:/bin"})
+    assert proc.returncode == 0, proc.stderr
+    assert Path(proc.stdout.strip()).resolve() == fmi_headers().resolve()
 
 
 def extract(fmu: Path, dest: Path) -> Path:
@@ -130,8 +142,20 @@ def clean_env(path: list[str], **extra: str) -> dict[str, str]:
 
 
 def python_dir() -> str:
-    """The folder of this test's python, which has the FMUs' dependencies."""
-    return str(Path(sys.executable).resolve().parent)
+    """The folder of this test's python, which has the FMUs' dependencies.  Not
+    resolved: a venv's ``bin/python`` is a link to the base interpreter, which without
+    the venv's ``pyvenv.cfg`` beside the link has none of the venv's packages."""
+    return str(Path(sys.executable).parent)
+
+
+def python3_wrapper(bin_dir: Path) -> Path:
+    """``bin_dir/python3``: a script that execs this test's python (a symlink would not
+    do: a venv's interpreter called through a link outside the venv is the base one)."""
+    bin_dir.mkdir(parents=True)
+    wrapper = bin_dir / "python3"
+    wrapper.write_text(f'#!/bin/sh\nexec {shlex.quote(sys.executable)} "$@"\n')
+    wrapper.chmod(0o755)
+    return bin_dir
 
 
 def run_host(host: Path, args: list[str], env: dict[str, str], log: bool = False,
@@ -246,17 +270,16 @@ def test_c_host_runs_the_closed_loop_like_fmpy_bit_for_bit(
 
 def test_c_host_takes_python3_from_path(host: Path, work: Path, fmpy_reference: np.ndarray) -> None:
     """Without the build's python (a file naming none), ``python3`` on PATH: here a
-    symlink to this test's python in a folder of its own."""
+    script that execs this test's python, in a folder of its own."""
     dirs = {n: extract(DIST / f"{n}.fmu", work / "path_python" / n) for n in NAMES}
     for d in dirs.values():
         set_build_python(d, None)
-    bin_dir = work / "path_python" / "bin"
-    bin_dir.mkdir()
-    (bin_dir / "python3").symlink_to(sys.executable)
+    bin_dir = python3_wrapper(work / "path_python" / "bin")
     proc = run_host(host, host_args(dirs, REALISTIC, CONTROLLER, steps=300),
                     clean_env([str(bin_dir), "/usr/bin", "/bin"]), log=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert f"Python: {bin_dir / 'python3'} (from PATH" in proc.stderr, proc.stderr[-2000:]
+    # the loader names the interpreter the PATH's python3 reports as its sys.executable
+    assert f"Python: {sys.executable} (from PATH" in proc.stderr, proc.stderr[-2000:]
     np.testing.assert_array_equal(parse_rows(proc.stdout), fmpy_reference[:301])
 
 
