@@ -50,7 +50,10 @@ _REALS = (
                     "2000, 2 at 4000, 1.5 from 8000 on, linear between, and 2 against a high "
                     "friction"),
     ("dither_freq", "Hz", "the dither's frequency, above twice the chain's highest mode; the "
-                          "period is rounded to whole samples"),
+                          "period is rounded to whole samples; -1 (default): 3.5 times the "
+                          "identified highest mode (50 Hz on the paper's rig), at most a "
+                          "quarter of the sample rate, none where that is not above twice "
+                          "the highest mode"),
     ("dither_trigger", None, "the dither starts once the motor, 1 s after arriving, spans more "
                              "than this many counts in three of the last six 0.25 s windows (it "
                              "hunts); 0: from the moment of rest; -1 (default): from rest "

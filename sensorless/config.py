@@ -26,6 +26,8 @@ K_IMPEDANCE, K_PAPER_CORRECTED, K_PAPER_PRINTED = 0, 1, 2
 TRAJ_MOVE, TRAJ_SEGMENTS, TRAJ_SINE = 0, 1, 2
 #: Lines of experiment 2's multi-sine: f_init, 2 f_init, ... MULTISINE_LINES f_init.
 MULTISINE_LINES = 5
+#: ``f_init`` value that asks the chain to place experiment 2's band.
+F_INIT_AUTO = -1.0
 #: ``dither`` and ``dither_trigger`` value that asks for the encoder's default
 #: (:func:`auto_dither_counts`, :func:`auto_dither_trigger`).
 DITHER_AUTO = -1.0
@@ -162,28 +164,37 @@ class IdentificationConfig:
     """The off-line experiments.
 
     Attributes:
-        f_init: fundamental of experiment 2's excitation (rad/s), Table 1: 1.
+        f_init: fundamental of experiment 2's excitation (rad/s), Table 1: 1.  -1 (the
+            default, :data:`F_INIT_AUTO`): placed by the chain itself
+            (:func:`sensorless.experiments.band_for`): a first run at 1 rad/s, then
+            again on the band whose top line sits where the rig's does against the
+            identified first mode, until the band stands.
         excitation: 0 the paper's single sine at ``f_init``; 1 a multi-sine on
             ``f_init .. MULTISINE_LINES f_init``.
         k_source: the stiffness the controller uses: 0 the impedance fit, 1 Eq. 15
             corrected for n loads, 2 Eq. 15 as printed (both on the band below 4 rad/s).
     """
 
-    f_init: float = 1.0
+    f_init: float = -1.0
     excitation: int = 1
     k_source: int = K_IMPEDANCE
 
     def __post_init__(self) -> None:
-        require_positive("f_init", self.f_init)
+        if self.f_init != F_INIT_AUTO:
+            require_positive("f_init", self.f_init)
         _choice("excitation", self.excitation, {0: "sine", 1: "multi-sine"})
         _choice("k_source", self.k_source, {K_IMPEDANCE: "impedance fit",
                                             K_PAPER_CORRECTED: "Eq. 15 corrected for n",
                                             K_PAPER_PRINTED: "Eq. 15 as printed"})
 
     @property
-    def top_line(self) -> float:
-        """Highest excitation line (rad/s)."""
-        return self.f_init * (MULTISINE_LINES if self.excitation == 1 else 1)
+    def auto_band(self) -> bool:
+        """True when the chain places the band (``f_init`` -1)."""
+        return self.f_init == F_INIT_AUTO
+
+    def top_line(self, f_init: float) -> float:
+        """Highest excitation line (rad/s) at the fundamental ``f_init``."""
+        return f_init * (MULTISINE_LINES if self.excitation == 1 else 1)
 
 
 @dataclass(frozen=True)
@@ -253,7 +264,10 @@ class ControlConfig:
             amplitude measured best for the encoder (:func:`auto_dither_counts`; 2
             counts against a high friction, :func:`sensorless.dither.dither_counts`).
         dither_freq: the dither's frequency (Hz), above twice the chain's highest mode;
-            the period is rounded to a whole number of samples.
+            the period is rounded to a whole number of samples.  -1 (the default):
+            :data:`~sensorless.dither.DITHER_PER_TOP_MODE` times the identified chain's
+            highest mode (50 Hz on the rig), at most a quarter of the sample rate
+            (:func:`~sensorless.dither.dither_frequency`).
         dither_trigger: the dither starts once the motor, 1 s after the reference came
             to rest, spans more than this many counts within three of the last six 0.25 s
             windows (it hunts; a motor that sits toggles one count edge), and runs on;
@@ -278,7 +292,7 @@ class ControlConfig:
     trajectory_freq: float = 2.0
     fail_safe: int = 1
     dither: float = DITHER_AUTO
-    dither_freq: float = 50.0
+    dither_freq: float = DITHER_AUTO
     dither_trigger: float = DITHER_AUTO
     integral_hold: float = 2.0
 
@@ -287,7 +301,8 @@ class ControlConfig:
         require_non_negative("integral_hold", self.integral_hold)
         if self.dither != DITHER_AUTO:
             require_non_negative("dither", self.dither)
-        require_positive("dither_freq", self.dither_freq)
+        if self.dither_freq != DITHER_AUTO:
+            require_positive("dither_freq", self.dither_freq)
         if self.dither_trigger != DITHER_AUTO:
             require_non_negative("dither_trigger", self.dither_trigger)
         _choice("control_law", self.control_law, {LAW_PRODUCT: "the product's",

@@ -38,7 +38,7 @@ loads had then rang on with the motor stuck in its friction).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -49,13 +49,14 @@ from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError
 from sensorless.config import ControllerConfig
 from sensorless.dither import (HuntDetector, RestDither, current_pole, dither_counts,
-                               dither_trigger)
+                               dither_frequency, dither_trigger)
 from sensorless.feedforward import ChainFeedForward
 from sensorless.integral import IntegralHold
 from sensorless.kalman import ChainEstimates
 from sensorless.laws import ControlStart, make_reference
 from sensorless.measurement import Sample
 from sensorless.model import DiscreteModel
+from sensorless.scales import DriveScales
 from sensorless.trajectories import trajectory_from_dict
 
 
@@ -79,6 +80,14 @@ class LqrWeights:
     w_pos: float = 2e3
     w_int: float = 1e4
     r_du: float = 1000.0
+
+    def scaled(self, scales: DriveScales) -> "LqrWeights":
+        """These weights (the rig's) carried to a drive of ``scales``: the cost is
+        ``w E + u^2`` with the command in units of ``i_max`` and the energy in units of
+        the peak torque times a radian, the integral in units of the time scale."""
+        return replace(self, w_energy=self.w_energy * scales.factor(torque=-1, current=2),
+                       w_pos=self.w_pos * scales.factor(current=2),
+                       w_int=self.w_int * scales.factor(current=2, time=-2))
 
 
 @dataclass(frozen=True)
@@ -114,6 +123,10 @@ class ControlOptions:
             over ``hold_tau`` (s), moves by ``hold_torque`` (N m: 0.3 % of the motor's
             peak torque, above what the estimate's noise moves it by on the random
             rigs), and holds again ``hold_again`` (s) later.
+        dither_ramp: the dither's ramp-in time (s).
+
+    The values are the rig's (:data:`sensorless.scales.RIG`); :class:`DampedPid` uses
+    them :meth:`scaled` to its drive.
         dither_friction: with the dither running, the friction (the Coulomb term's sign
             and the viscous term) takes the dither's own motor velocity over the step the
             command is held
@@ -138,6 +151,18 @@ class ControlOptions:
     hold_tau: float = 0.2
     hold_again: float = 3.0
     dither_friction: bool = True
+    dither_ramp: float = 0.3
+
+    def scaled(self, scales: DriveScales) -> "ControlOptions":
+        """These options (the rig's values, :data:`sensorless.scales.RIG`) carried to a
+        drive of ``scales``: velocities by 1/time, times by time, torques by torque."""
+        ft = scales.factor(time=1)
+        return replace(self, weights=self.weights.scaled(scales),
+                       friction_eps=self.friction_eps * scales.factor(time=-1),
+                       hunt_after=self.hunt_after * ft, hunt_window=self.hunt_window * ft,
+                       hold_torque=self.hold_torque * scales.factor(torque=1),
+                       hold_tau=self.hold_tau * ft, hold_again=self.hold_again * ft,
+                       dither_ramp=self.dither_ramp * ft)
 
 
 def _augmented(dm: DiscreteModel, j: int) -> tuple[np.ndarray, np.ndarray]:
@@ -218,7 +243,9 @@ class DampedPid:
 
     def __init__(self, cfg: ControllerConfig, dm: DiscreteModel, start: ControlStart,
                  options: ControlOptions | None = None) -> None:
-        self.opt = options if options is not None else ControlOptions()
+        # the options are the rig's values, carried to this drive (sensorless.scales)
+        self.opt = (options if options is not None else ControlOptions()).scaled(
+            DriveScales.of(cfg.drive))
         mod = dm.model
         if mod.n != cfg.n:
             raise ParameterError("J", mod.J, "model and configuration differ in n")
@@ -249,8 +276,8 @@ class DampedPid:
         # identified chain, which the gains do not see
         q = cfg.drive.count
         counts = dither_counts(cfg, dm)
-        self.dither = (RestDither(dm, counts, c.dither_freq, q, self.traj.t_end,
-                                  current_pole=current_pole(cfg, dm))
+        self.dither = (RestDither(dm, counts, dither_frequency(cfg, dm), q, self.traj.t_end,
+                                  t_ramp=self.opt.dither_ramp, current_pole=current_pole(cfg, dm))
                        if counts > 0.0 and q > 0.0 and math.isfinite(self.traj.t_end) else None)
         # ... started when the motor hunts at rest (a trigger > 0): a motor that sits in
         # its count is best left alone (the dither's count toggling costs the nominal rig

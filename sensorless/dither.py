@@ -64,16 +64,45 @@ from sensorless.measurement import CountSpan
 from sensorless.model import DiscreteModel
 
 
+#: The default dither's frequency per the identified chain's highest mode: above the
+#: twice the dither's response model needs (the chain must not follow it), 50 Hz on the
+#: rig (top mode 14.3 Hz), where the dither was measured.
+DITHER_PER_TOP_MODE = 3.5
+#: The fewest samples per dither period (a quarter of the sample rate at most).
+DITHER_MIN_STEPS = 4
+
+
+def top_mode(dm: DiscreteModel) -> float:
+    """The identified chain's highest mode (rad/s)."""
+    mod = dm.model
+    return float(np.max(modal_frequencies(mod.J_m, mod.J, mod.k)))
+
+
+def dither_frequency(cfg: ControllerConfig, dm: DiscreteModel) -> float:
+    """The dither's frequency (Hz): ``dither_freq`` as given, or with ``dither_freq`` -1
+    :data:`DITHER_PER_TOP_MODE` times the identified top mode, at most
+    ``1 / (DITHER_MIN_STEPS h)``; 0 where even that is not above twice the top mode (a
+    chain too stiff for the sample time: no dither)."""
+    c = cfg.control
+    if c.dither_freq != DITHER_AUTO:
+        return c.dither_freq
+    f_top = top_mode(dm) / (2.0 * math.pi)
+    f_max = 1.0 / (DITHER_MIN_STEPS * dm.h)
+    if 2.0 * f_top >= f_max:
+        return 0.0
+    return min(DITHER_PER_TOP_MODE * f_top, f_max)
+
+
 def dither_period(dm: DiscreteModel, freq: float) -> int:
     """The dither's period (steps) at ``freq`` (Hz); refuses a frequency the identified
     chain follows (below twice its highest mode) or one of fewer than 4 steps."""
-    mod, h = dm.model, dm.h
+    h = dm.h
     n = int(round(1.0 / (freq * h)))
-    if n < 4:
+    if n < DITHER_MIN_STEPS:
         raise ParameterError("dither_freq", freq, f"a period of {n} steps at h = {h:g} s: "
                              "at least 4 are needed")
     w = 2.0 * math.pi / (n * h)
-    w_top = float(np.max(modal_frequencies(mod.J_m, mod.J, mod.k)))
+    w_top = top_mode(dm)
     if w < 2.0 * w_top:
         raise ParameterError("dither_freq", freq, f"must be above twice the identified "
                              f"chain's highest mode, {w_top / (2.0 * math.pi):.3g} Hz")
@@ -147,13 +176,16 @@ def dither_counts(cfg: ControllerConfig, dm: DiscreteModel) -> float:
     raised to :data:`HIGH_FRICTION_COUNTS` where its torque is below
     :data:`DITHER_FRICTION_RATIO` times the identified Coulomb friction."""
     c = cfg.control
+    freq = dither_frequency(cfg, dm)
+    if freq <= 0.0:
+        return 0.0
     if c.dither != DITHER_AUTO:
         return c.dither
     counts = auto_dither_counts(cfg.drive.encoder_cpr)
     q, tau_c = cfg.drive.count, dm.model.tau_coulomb
     if q <= 0.0 or tau_c <= 0.0 or counts >= HIGH_FRICTION_COUNTS:
         return counts
-    Xr, Xi = _periodic_response(dm, dither_period(dm, c.dither_freq), current_pole(cfg, dm))
+    Xr, Xi = _periodic_response(dm, dither_period(dm, freq), current_pole(cfg, dm))
     torque = counts * q / _motor_gain(Xr, Xi) * dm.model.k_t  # the command's torque amplitude (N m)
     return HIGH_FRICTION_COUNTS if torque < DITHER_FRICTION_RATIO * tau_c else counts
 

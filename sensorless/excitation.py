@@ -14,6 +14,7 @@ import numpy as np
 
 from flexdrive_common import fixed_math
 from sensorless.measurement import FirstOrderLag
+from sensorless.scales import DriveScales
 
 
 def ramp(tau: float, T: float) -> tuple[float, float, float]:
@@ -108,22 +109,37 @@ class MultiSine:
         return s, ds, -dds
 
 
+#: The motor loop's rigid-body bandwidth (1/s) and damping (N m s/rad) on the rig
+#: (:data:`sensorless.scales.RIG`), carried to a drive by its scales: ``wn`` = 0.29 / time,
+#: ``kd`` = 2 zeta J_total wn with zeta = 0.75 on the told inertia (kd near
+#: ``sqrt(k J_1)`` damps the modes; on the rig it is 0.55 of that).
+MOTOR_LOOP_WN, MOTOR_LOOP_KD = 2.0, 5e-3
+#: The loop's integral gain per proportional gain (1/s) on the rig (time^-1).
+MOTOR_LOOP_KI_PER_KP = 0.5
+#: The velocity filter's cut-off (rad/s) per sample rate: 300 rad/s at 1 ms, 0.3 / h
+#: (the count-difference velocity's noise is a property of the sampling).
+MOTOR_LOOP_GVEL_H = 0.3
+
+
 class MotorLoop:
     """Collocated PID on the motor's count angle with rigid-body feed-forward.
 
     Torque command ``J_ff a_ref + kp e + kd (w_ref - w_f) + ki int e + friction ff``,
     divided by ``k_t`` (A).  ``w_f`` is ``omega_m`` through a first-order lag at
-    ``g_vel`` (the count-difference velocity is quantised).  Collocated PD is passive,
-    so the loop is stable for any chain; ``kd`` near ``sqrt(k J_1)`` damps the modes.
+    ``MOTOR_LOOP_GVEL_H / h`` (the count-difference velocity is quantised).  Collocated
+    PD is passive, so the loop is stable for any chain.  The gains are the rig's carried
+    by ``scales`` (:mod:`sensorless.scales`: a drive scaled in torque or time gets the
+    same loop in its own units).
     """
 
-    def __init__(self, J_ff: float, k_t: float, h: float, i_max: float, wn: float = 2.0,
-                 kd: float = 5e-3, g_vel: float = 300.0) -> None:
+    def __init__(self, J_ff: float, k_t: float, h: float, i_max: float,
+                 scales: DriveScales) -> None:
         self.J_ff, self.k_t, self.h, self.i_max = J_ff, k_t, h, i_max
+        wn = MOTOR_LOOP_WN * scales.factor(time=-1)
         self.kp = J_ff * wn * wn
-        self.kd = kd
-        self.ki = self.kp * 0.5
-        self.vel = FirstOrderLag(g_vel, h)
+        self.kd = MOTOR_LOOP_KD * scales.factor(torque=1, time=1)
+        self.ki = self.kp * (MOTOR_LOOP_KI_PER_KP * scales.factor(time=-1))
+        self.vel = FirstOrderLag(MOTOR_LOOP_GVEL_H / h, h)
         self.integ = 0.0
 
     def step(self, theta_m: float, omega_m: float, ref: tuple[float, float, float],

@@ -23,16 +23,43 @@ Experiment 2, :class:`ChainExperiment` (stiffness and damping, Eq. 10-15).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
-from sensorless.config import MULTISINE_LINES, DriveData, IdentificationConfig
+from flexdrive_common.chain import modal_frequencies
+from sensorless.config import MULTISINE_LINES, NOMINAL_J, DriveData, IdentificationConfig
 from sensorless.estimates import ActuatorEstimate
 from sensorless.excitation import MotorLoop, MultiSine, VelocityProfile, ramp
 from sensorless.measurement import Sample
+from sensorless.scales import DriveScales
+
+#: The fundamental (rad/s) the chain experiment's times and amplitudes were measured at.
+F_INIT_RIG = 1.0
+#: The rig's first mode (rad/s, its nominal data): against it the rig's band,
+#: ``F_INIT_RIG`` .. 5 ``F_INIT_RIG``, tops out at 0.30 of the first mode, low enough to
+#: stay quasi-rigid and high enough for the ``w^2`` term that separates the torque
+#: scale from the stiffness (NOTES of docs/design.md, "Identification").
+W1_RIG = float(modal_frequencies(2.09e-5, NOMINAL_J, 0.1627)[0])
+#: Steps of the band per octave: a third of an octave (ISO 266's series), so a first
+#: mode known within +-12 % puts the band where the rig's stands.
+BAND_STEPS_PER_OCTAVE = 3
+#: Most runs of experiment 2 while the band is placed.
+BAND_RUNS = 4
+
+
+def band_for(w1: float) -> float:
+    """Experiment 2's fundamental (rad/s) for a chain whose first mode is ``w1`` (rad/s):
+    the rig's band moved with the mode, on a third-octave grid through ``F_INIT_RIG``
+    (exactly 1 rad/s for the rig's own).  A ``w1`` not finite and positive (the run did
+    not see the chain: its lines sat far below the modes) moves two octaves up."""
+    if not (math.isfinite(w1) and w1 > 0.0):
+        return math.nan
+    steps = round(BAND_STEPS_PER_OCTAVE * math.log2(w1 / W1_RIG))
+    return F_INIT_RIG * 2.0 ** (steps / BAND_STEPS_PER_OCTAVE)
 
 
 @dataclass(frozen=True)
@@ -128,10 +155,14 @@ class ActuatorExperiment(_Experiment):
 
     Args:
         drive: nominal ``J_m_nom``, ``k_t_nom``, the known ``J``, ``i_max``, ``h``.
-        speeds: the two plateau speeds (rad/s), each run in both directions.
+        speeds: the two plateau speeds (rad/s) on the rig, each run in both directions.
         t_ramp, t_plateau, t_window: ramp and plateau durations and the averaging window
-            at the end of each plateau (s).
-        t_rest, t_final: rest before the first ramp and after the last (s).
+            at the end of each plateau (s) on the rig.
+        t_rest, t_final: rest before the first ramp and after the last (s) on the rig.
+
+    The speeds and times are the rig's (:data:`sensorless.scales.RIG`), carried to the
+    drive by its time scale: speeds 0.29 and 0.86 / time, ramps 5.6 times, so the ramps
+    take the same share of the peak torque on any drive.
         cycloidal: cycloidal ramps (less ringing) instead of raised-cosine ones.
     """
 
@@ -145,7 +176,13 @@ class ActuatorExperiment(_Experiment):
             raise ParameterError("speeds", speeds, "two speeds, 0 < v1 < v2")
         if not t_window <= t_plateau:
             raise ParameterError("t_window", t_window, "must not exceed t_plateau")
-        v1, v2 = float(speeds[0]), float(speeds[1])
+        # the rig's speeds and times carried to this drive (sensorless.scales): the same
+        # share of the peak torque on the ramps, the same travel
+        scales = DriveScales.of(drive)
+        ft = scales.factor(time=1)
+        v1, v2 = float(speeds[0]) * scales.factor(time=-1), float(speeds[1]) * scales.factor(time=-1)
+        t_ramp, t_plateau, t_window = t_ramp * ft, t_plateau * ft, t_window * ft
+        t_rest, t_final = t_rest * ft, t_final * ft
         seg = [(t_rest, 0.0, 0.0), (t_ramp, 0.0, v1)]
         #: (first sample, last+1 sample, speed) of each plateau's averaging window
         self.plateaus: list[tuple[int, int, float]] = []
@@ -163,7 +200,7 @@ class ActuatorExperiment(_Experiment):
         self.profile = VelocityProfile(seg, cycloidal=cycloidal)
         self.n_steps = int(round(self.profile.duration / self.h))
         self.J_total = drive.J_m_nom + float(sum(drive.J))
-        self.loop = MotorLoop(self.J_total, drive.k_t_nom, self.h, drive.i_max)
+        self.loop = MotorLoop(self.J_total, drive.k_t_nom, self.h, drive.i_max, scales)
 
     def reference(self, k: int) -> tuple[float, float, float]:
         """The motor reference at step ``k`` (rad, rad/s, rad/s^2)."""
@@ -181,6 +218,8 @@ class ChainExperiment(_Experiment):
     Args:
         drive: the known drive data.
         ident: ``f_init`` and ``excitation``.
+        f_init: the fundamental of this run (rad/s); None: ``ident``'s, or with
+            ``f_init`` -1 the rig's first band (:data:`F_INIT_RIG`).
         actuator: experiment 1's result (the loop's ``k_t`` and friction feed-forward).
         n_lines: lines of the multi-sine.
         amplitude: motor-angle amplitude per line of the multi-sine (rad).
@@ -190,11 +229,17 @@ class ChainExperiment(_Experiment):
             closed loop's transients leak into the lines: 3 s keeps k's interval below
             0.5 % also on a heavier chain).
         t_final: rest at the end (s).
+
+    The amplitudes and times are the rig's with ``f_init`` = 1 rad/s
+    (:data:`sensorless.scales.RIG`): times scale with the excitation's period
+    (``t_settle`` 0.48 periods), the multi-sine's amplitude with ``1 / (time f_init)^2``
+    (the same share of the peak torque on every drive and band); the paper's single
+    sine keeps its angle.
         theta_m0: the count angle at the start (rad); the reference is absolute.
     """
 
     def __init__(self, drive: DriveData, ident: IdentificationConfig, actuator: ActuatorEstimate,
-                 n_lines: int = MULTISINE_LINES, amplitude: float = 0.3,
+                 f_init: float | None = None, n_lines: int = MULTISINE_LINES, amplitude: float = 0.3,
                  sine_amplitude: float = 2.0, drift: float = 1.25, t_ramp: float = 1.5,
                  t_settle: float = 3.0, t_final: float = 1.0, theta_m0: float = 0.0) -> None:
         super().__init__(drive.sample_time)
@@ -210,8 +255,19 @@ class ChainExperiment(_Experiment):
         self.act = actuator
         self.multisine = ident.excitation == 1
         h = self.h
-        self.sine = (MultiSine(ident.f_init, h, n_lines, amplitude) if self.multisine
-                     else MultiSine(ident.f_init, h, 1, sine_amplitude))
+        if f_init is None:
+            f_init = F_INIT_RIG if ident.auto_band else ident.f_init
+        require_positive("f_init", f_init)
+        self.f_init = float(f_init)
+        self.top_line = ident.top_line(self.f_init)
+        # the rig's values carried to this band and drive (sensorless.scales): times in
+        # periods of f_init, amplitudes for the same share of the peak torque (the
+        # rigid-body torque of a line is J_total a w^2, a share of torque = inertia/time^2)
+        per = F_INIT_RIG / self.f_init
+        t_ramp, t_settle, t_final = t_ramp * per, t_settle * per, t_final * per
+        amplitude = amplitude * (per / DriveScales.of(drive).factor(time=1)) ** 2
+        self.sine = (MultiSine(self.f_init, h, n_lines, amplitude) if self.multisine
+                     else MultiSine(self.f_init, h, 1, sine_amplitude))
         self.N0, self.lines_w = self.sine.N0, self.sine.w
         v_d = drift * self.sine.peak_speed
         T1 = t_settle + self.N0 * h
@@ -226,7 +282,8 @@ class ChainExperiment(_Experiment):
         self.windows = ((k_end1 - self.N0, k_end1), (k_end2 - self.N0, k_end2))
         self.n_steps = int(round(self.drift_profile.duration / h))
         self.S_total = float(sum(drive.J))
-        self.loop = MotorLoop(drive.J_m_nom + self.S_total, actuator.k_t, h, drive.i_max)
+        self.loop = MotorLoop(drive.J_m_nom + self.S_total, actuator.k_t, h, drive.i_max,
+                              DriveScales.of(drive))
         self.theta_m0 = float(theta_m0)
         self.w_hat = 0.0  # rigid-motion velocity (Eq. 10, c1 = c2 = 0), end of step
         self.theta_hat_rigid = 0.0

@@ -37,10 +37,14 @@ from sensorless.config import DriveData
 from sensorless.estimates import ActuatorEstimate, ChainEstimate
 from sensorless.current import fit_current_loop
 from sensorless.experiments import Records
+from sensorless.scales import DriveScales
 
 Window = tuple[int, int]
 #: Upper end (rad/s) of the band where the rigid-motion assumption holds (Fig. 5).
 PAPER_BAND = 4.0
+#: The impedance fit's unit of ``B`` on the rig (N m s/rad; the rig's B is 0.88 of it),
+#: carried to a drive by its torque and time scales.
+B_UNIT_RIG = 1e-5
 #: 10^(1/20), the ratio of fit_impedance's start grid (a literal: the same bits everywhere)
 _DECADE_20 = 1.1220184543019633
 
@@ -192,9 +196,11 @@ def fit_impedance(T: np.ndarray, Th: np.ndarray, wl: np.ndarray, drive: DriveDat
     Tp = (np.real(T).astype(float), np.imag(T).astype(float))
     Hp = (np.real(Th).astype(float), np.imag(Th).astype(float))
     best = (math.inf, 1.0 if k_start is None else float(k_start))
-    # the log grid 1e-3 .. 1e3, 20 points a decade, as a geometric sequence of exact
+    # the log grid 1e-3 .. 1e3 N m/rad on the rig, in the drive's torque scale
+    # (sensorless.scales), 20 points a decade, as a geometric sequence of exact
     # products (numpy's power, and libm's pow, have CPU-specific variants)
-    grid = [1e-3]
+    scales = DriveScales.of(drive)
+    grid = [1e-3 * scales.factor(torque=1)]
     for _ in range(120 if k_start is None else 0):
         grid.append(grid[-1] * _DECADE_20)
     grid = grid if k_start is None else []
@@ -208,10 +214,11 @@ def fit_impedance(T: np.ndarray, Th: np.ndarray, wl: np.ndarray, drive: DriveDat
             best = (cost, float(k_try))
     k0 = best[1]
     scale_T = float(np.sqrt(np.max(Tp[0] * Tp[0] + Tp[1] * Tp[1])))
+    B_unit = B_UNIT_RIG * scales.factor(torque=1, time=1)  # the fit's unit of B (N m s/rad)
 
     def residual(p: np.ndarray) -> np.ndarray:
         c = p[2] if fit_scale else 1.0
-        ZH = _cmul(_impedance_parts(wl, drive.J_m_nom, drive.J, p[0] * k0, p[1] * 1e-5, b_visc), Hp)
+        ZH = _cmul(_impedance_parts(wl, drive.J_m_nom, drive.J, p[0] * k0, p[1] * B_unit, b_visc), Hp)
         return np.concatenate([(Tp[0] - c * ZH[0]) / scale_T, (Tp[1] - c * ZH[1]) / scale_T])
 
     sol = least_squares(residual, np.array([1.0, 0.0, 1.0] if fit_scale else [1.0, 0.0]),
@@ -226,8 +233,8 @@ def fit_impedance(T: np.ndarray, Th: np.ndarray, wl: np.ndarray, drive: DriveDat
         s_hat, s_ci = 1.0 / c, c_ci / (c * c)
     else:
         s_hat, s_ci = 1.0, 0.0
-    return (np.array([sol.x[0] * k0, sol.x[1] * 1e-5, s_hat]),
-            np.array([ci[0] * k0, ci[1] * 1e-5, s_ci]), rms)
+    return (np.array([sol.x[0] * k0, sol.x[1] * B_unit, s_hat]),
+            np.array([ci[0] * k0, ci[1] * B_unit, s_ci]), rms)
 
 
 def told_stiffness(wl: np.ndarray, J_m: float, J: Sequence[float], k: float, B: float,

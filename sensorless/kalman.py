@@ -21,7 +21,7 @@ the same bits on every CPU.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -31,6 +31,7 @@ from flexdrive_common.errors import ParameterError, require_non_negative, requir
 from sensorless.current import CurrentLoopModel
 from sensorless.measurement import Sample
 from sensorless.model import DiscreteModel, IdentifiedModel
+from sensorless.scales import DriveScales
 
 
 #: the external torque's random walk (N m/s / sqrt(Hz)) with an encoder of
@@ -79,6 +80,11 @@ class KalmanTuning:
             motor angle (a constant d_m = -tau_ext only squeezes the chain): only
             transients separate them; a long but finite correlation time keeps the
             Riccati equation well posed.
+        t_bias: time constant (s) over which the measured current's deviation from the
+            identified current loop is tracked (:class:`~sensorless.current.CurrentLoopModel`).
+
+    The defaults are the rig's (:data:`sensorless.scales.RIG`); :meth:`scaled` carries
+    them to a drive (torque noise in its peak torque and time scale).
     """
 
     encoder_cpr: int = 8000
@@ -88,6 +94,7 @@ class KalmanTuning:
     w_dm: float = 2e-3
     w_ext: float | None = None
     t_leak: float = 100.0
+    t_bias: float = 0.2
 
     def __post_init__(self) -> None:
         if int(self.encoder_cpr) != self.encoder_cpr or self.encoder_cpr < 0:
@@ -96,8 +103,19 @@ class KalmanTuning:
             object.__setattr__(self, "w_ext", auto_w_ext(int(self.encoder_cpr)))
         require_positive("sigma_angle", self.sigma_angle)
         require_positive("t_leak", self.t_leak)
+        require_non_negative("t_bias", self.t_bias)
         for name in ("w_motor", "w_load", "w_dm", "w_ext"):
             require_non_negative(name, getattr(self, name))
+
+    def scaled(self, scales: DriveScales) -> "KalmanTuning":
+        """This tuning (the rig's values) carried to a drive of ``scales``: white torque
+        noise (N m sqrt(s)) by torque x time^1/2, random walks (N m/sqrt(s)) by torque x
+        time^-1/2, times by time; the angle noise is the encoder's."""
+        white, walk = scales.factor(torque=1, time=0.5), scales.factor(torque=1, time=-0.5)
+        ft = scales.factor(time=1)
+        return replace(self, w_motor=self.w_motor * white, w_load=self.w_load * white,
+                       w_dm=self.w_dm * walk, w_ext=self.w_ext * walk,
+                       t_leak=self.t_leak * ft, t_bias=self.t_bias * ft)
 
     @classmethod
     def for_estimation(cls, encoder_cpr: int = 8000) -> "KalmanTuning":
@@ -195,7 +213,7 @@ class KalmanChainObserver:
         self.tuning, self.dm = tuning, dm
         self.model = dm.model
         self.use_measured_current = bool(use_measured_current)
-        self.current = CurrentLoopModel(self.model.current_bandwidth, dm.h)
+        self.current = CurrentLoopModel(self.model.current_bandwidth, dm.h, tuning.t_bias)
         m, nc, nx, h = dm.m, dm.nc, dm.nx, dm.h
         self.m, self.nc, self.nx = m, nc, nx
         self.Phi = dm.Phi

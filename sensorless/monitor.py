@@ -25,7 +25,7 @@ measures and commands (never on the plant's truth).  Each check has a physical b
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from flexdrive_common import fixed_math
@@ -34,11 +34,13 @@ from flexdrive_common.errors import FlexDriveError, require_positive
 from sensorless.estimates import ChainEstimate
 from sensorless.measurement import CountSpan
 from sensorless.model import IdentifiedModel
+from sensorless.scales import DriveScales
 
 
 @dataclass(frozen=True)
 class MonitorConfig:
-    """Bounds of the checks (SI units); see the module docstring."""
+    """Bounds of the checks (SI units, the rig's: :meth:`scaled`); see the module
+    docstring."""
 
     t_limit: float = 0.5
     duty_limit: float = 0.5
@@ -55,6 +57,14 @@ class MonitorConfig:
     k_ci_max: float = 0.05
     #: identification: torque scale (true per nominal torque) accepted
     scale_range: tuple[float, float] = (0.7, 1.4)
+
+    def scaled(self, scales: DriveScales) -> "MonitorConfig":
+        """These bounds (the rig's) carried to a drive of ``scales``: the windows by its
+        time scale; ``t_limit`` at most the rig's 0.5 s (a motor is never left at its
+        limit for long, whatever the drive's size)."""
+        ft = scales.factor(time=1)
+        return replace(self, t_limit=min(self.t_limit * ft, self.t_limit),
+                       t_window=self.t_window * ft, t_settle=self.t_settle * ft)
 
     def __post_init__(self) -> None:
         for name in ("t_limit", "duty_limit", "t_window", "margin", "t_settle", "angle_still",

@@ -22,19 +22,21 @@ from typing import Any, Callable
 
 import numpy as np
 
+from flexdrive_common.chain import modal_frequencies
 from flexdrive_common.errors import FlexDriveError
 from sensorless.config import MODE_CONTROL, MODE_IDENTIFY, LAW_PAPER, LAW_PRODUCT, ControllerConfig
 from sensorless.damped_pid import DampedPid
 from sensorless.dither import PeriodMean, dither_counts
 from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
-from sensorless.experiments import ActuatorExperiment, ChainExperiment
+from sensorless.experiments import BAND_RUNS, ActuatorExperiment, ChainExperiment, band_for
 from sensorless.fits import fit_actuator, fit_chain
 from sensorless.kalman import KalmanTuning
 from sensorless.laws import ControlLaw, ControlStart, ForcingTest, PaperPid
 from sensorless.measurement import Measurement, Sample
 from sensorless.model import DiscreteModel, IdentifiedModel
-from sensorless.monitor import FaultDetected, Monitor, check_identification
+from sensorless.monitor import FaultDetected, Monitor, MonitorConfig, check_identification
 from sensorless.observers import ObserverBank
+from sensorless.scales import DriveScales
 
 PHASES: dict[int, str] = {
     0: "initialising",
@@ -93,9 +95,13 @@ class SensorlessController:
     def __init__(self, cfg: ControllerConfig) -> None:
         self.cfg = cfg
         self.h = cfg.h
+        self.scales = DriveScales.of(cfg.drive)
         self.measure = Measurement(cfg.measurement.g_dist, self.h)
         self.out = ControllerOutputs(n=cfg.n, k_t_hat=cfg.drive.k_t_nom)
         self.exp: ActuatorExperiment | ChainExperiment | None = None
+        #: experiment 2's fundamental (rad/s; None until it starts) and its runs so far
+        self.f_init: float | None = None
+        self.band_runs = 1
         self.actuator: ActuatorEstimate | None = None
         self.chain: ChainEstimate | None = None
         self.model: IdentifiedModel | None = None
@@ -140,7 +146,32 @@ class SensorlessController:
         self.measure.set_actuator(self.cfg.drive.J_m_nom, actuator.k_t,
                                   *actuator.friction_coefficients)
         self.exp = ChainExperiment(self.cfg.drive, self.cfg.identification, actuator,
-                                   theta_m0=theta_m0)
+                                   f_init=self.f_init, theta_m0=theta_m0)
+        self.f_init = self.exp.f_init
+
+    def _band_moves(self, k_hat: float) -> bool:
+        """With ``f_init`` -1: whether the first mode of the chain of stiffness ``k_hat``
+        (N m/rad: the upper end of the impedance fit's interval, so a run whose lines
+        sat too low to see the chain moves up as far as its data allow) and the told
+        inertias asks for another band
+        (:func:`~sensorless.experiments.band_for`); if so, experiment 2 runs again on it
+        from where the motor is (at most ``BAND_RUNS`` runs in all)."""
+        if not self.cfg.identification.auto_band or self.band_runs >= BAND_RUNS:
+            return False
+        d = self.cfg.drive
+        w1 = (float(modal_frequencies(d.J_m_nom, d.J, k_hat)[0])
+              if math.isfinite(k_hat) and k_hat > 0.0 else math.nan)
+        f_new = band_for(w1)
+        if not math.isfinite(f_new):
+            f_new = 4.0 * self.f_init
+        if f_new == self.f_init:
+            return False
+        self.messages.append(f"experiment 2 at f_init = {self.f_init:.4g} rad/s saw a first mode of "
+                             f"{w1:.4g} rad/s: again at f_init = {f_new:.4g} rad/s")
+        self.band_runs += 1
+        self.f_init = f_new
+        self._start_chain_experiment(self.actuator, self.measure.angle.value)
+        return True
 
     def _show_model(self, model: IdentifiedModel) -> None:
         """The model's values as outputs; ``B_hat`` is the fit's estimate (clipped at 0),
@@ -168,13 +199,15 @@ class SensorlessController:
         # The closed-loop tuning trades estimation accuracy for a quiet command; the
         # estimation test has no loop to disturb and uses the estimation preset.
         cpr = cfg.drive.encoder_cpr
-        tuning = KalmanTuning.for_estimation(cpr) if testing else KalmanTuning(encoder_cpr=cpr)
+        tuning = (KalmanTuning.for_estimation(cpr) if testing
+                  else KalmanTuning(encoder_cpr=cpr)).scaled(self.scales)
         self.dm = DiscreteModel(model, self.h, tuning.t_leak)
         self.measure.set_actuator(model.J_m, model.k_t, model.tau_coulomb, model.b_visc)
         self.observers = ObserverBank(cfg, self.dm, tuning, theta0)
         dither = (dither_counts(cfg, self.dm) * cfg.drive.count
                   if cfg.control.control_law == LAW_PRODUCT and not testing else 0.0)
         self.monitor = (Monitor(model, cfg.drive.i_max, self.h, cfg.drive.count,
+                                MonitorConfig().scaled(self.scales),
                                 at_rest_checks=not testing, dither=dither)
                         if cfg.control.fail_safe else None)
 
@@ -191,9 +224,11 @@ class SensorlessController:
         cfg, exp = self.cfg, self.exp
         self.chain = fit_chain(exp.records(), exp.windows, exp.lines_w, cfg.drive, self.actuator,
                                cfg.measurement.g_dist, exp.multisine)
+        if self._band_moves(self.chain.k_hat + self.chain.k_ci):
+            return
         model = identify(self.actuator, self.chain, cfg.drive, cfg.identification.k_source)
         if cfg.control.fail_safe:
-            check_identification(self.chain, model, cfg.identification.top_line)
+            check_identification(self.chain, model, exp.top_line)
         out = self.out
         out.k_hat_ci, out.B_hat_ci = self.chain.k_ci, self.chain.B_ci
         out.k_hat_paper = self.chain.k_hat_paper
@@ -308,7 +343,8 @@ class SensorlessController:
     def get_state(self) -> dict[str, Any]:
         """Everything needed to continue bit for bit (JSON-able): ``{block: state}``."""
         return {
-            "out": asdict(self.out), "t_now": self.t_now, "t_phase": self.t_phase, "theta_hold": self.theta_hold,
+            "out": asdict(self.out), "f_init": self.f_init, "band_runs": self.band_runs,
+            "t_now": self.t_now, "t_phase": self.t_phase, "theta_hold": self.theta_hold,
             "u_last": self.u_last, "tau_known": self.tau_known,
             "measure": self.measure.get_state(),
             "actuator": self.actuator.to_dict() if self.actuator else None,
@@ -332,6 +368,7 @@ class SensorlessController:
         self.model = IdentifiedModel.from_dict(st["model"]) if st["model"] else None
         self.measure = Measurement(cfg.measurement.g_dist, self.h)
         self.exp = self.observers = self.law = self.start = self.monitor = None
+        self.f_init, self.band_runs = st["f_init"], int(st["band_runs"])
         if self.phase == P_EXP1:
             self.exp = ActuatorExperiment(cfg.drive)
         elif self.phase == P_EXP2:

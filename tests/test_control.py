@@ -15,6 +15,8 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
+
+from sensorless.config import FF_SHARE
 import pytest
 
 from flexdrive_common.errors import ParameterError
@@ -250,8 +252,10 @@ def test_model_and_config_must_agree() -> None:
 
 def test_current_limit_holds_and_the_move_is_stretched() -> None:
     """With a current limit far below what a 2 s move of 90 deg needs without
-    stretching, the command stays within +-i_max (it touches it), the move is
-    stretched instead of running away, and load 3 still ends within 0.05 deg, still."""
+    stretching, the command stays within +-i_max, the move is stretched instead of
+    running away (its feed-forward takes the share of i_max it is given), and load 3
+    still ends within 0.05 deg, still.  (The gains are the rig's carried to this drive's
+    current limit, sensorless.scales: they no longer drive it into the limit.)"""
     plant = FlexibleDriveModel(DriveParameters(encoder_cpr=8000, current_noise=2e-3,
                                                tau_coulomb=2e-4, seed=3))
     i_max = 0.1
@@ -267,7 +271,7 @@ def test_current_limit_holds_and_the_move_is_stretched() -> None:
         th.append(y.theta.copy())
     cmds, th = np.array(cmds), np.degrees(np.array(th))
     assert np.max(np.abs(cmds)) <= i_max + 1e-12
-    assert np.sum(np.abs(cmds) >= i_max - 1e-9) > 0          # the limit is reached
+    assert np.max(np.abs(cmds)) > 0.9 * FF_SHARE * i_max       # the stretched move's budget
     assert ctrl.law.traj.T > 2.0                              # the move was stretched
     assert abs(th[-1000:, 2].mean() - 90.0) < 0.05
     assert np.ptp(th[-1000:], axis=0).max() < 0.05

@@ -1,0 +1,66 @@
+"""The drive's own units, from what the controller is told: no hidden units.
+
+Every default of the controller with a physical unit is a dimensionless number times
+these scales (docs/design.md, "No hidden units"):
+
+* ``torque`` (N m): the peak torque the command allows, ``k_t_nom i_max``;
+* ``current`` (A): the command's limit ``i_max`` (what a weight on the command is
+  relative to);
+* ``inertia`` (kg m^2): the whole drive, ``J_m_nom + sum J``;
+* ``time`` (s): ``sqrt(inertia / torque)``, the time the peak torque takes to turn the
+  resting drive by half a radian (``theta = tau t^2 / (2 J)``).
+
+Why these: a drive whose inertias, stiffness, damping, ``k_t`` and frictions are all
+scaled by one factor draws the same currents and counts as the paper's rig, so it must
+behave the same; and one whose stiffness, ``k_t`` and frictions are scaled by ``F^2``,
+damping by ``F`` and sample time by ``1/F`` must give the rig's trace in time ``t/F``.
+A constant in N m, N m s/rad, N m/sqrt(Hz) or s breaks both; ``torque`` and ``time``
+follow both scalings (``time`` by ``1/F``).
+
+The defaults were measured on the rig (``DriveData()``'s values), so each one is written
+as its rig value times :meth:`DriveScales.factor`, which is exactly 1.0 on the rig: the
+rig's traces stay bit for bit what they were.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from sensorless.config import DriveData
+
+
+@dataclass(frozen=True)
+class DriveScales:
+    """The drive's torque (N m), current (A) and inertia (kg m^2) scales; ``time`` (s)
+    follows."""
+
+    torque: float
+    current: float
+    inertia: float
+
+    @classmethod
+    def of(cls, drive: DriveData) -> "DriveScales":
+        """The scales of what ``drive`` tells (the data sheet's, not the plant's truth)."""
+        return cls(torque=drive.k_t_nom * drive.i_max, current=drive.i_max,
+                   inertia=drive.J_m_nom + math.fsum(drive.J))
+
+    @property
+    def time(self) -> float:
+        """``sqrt(inertia / torque)`` (s)."""
+        return math.sqrt(self.inertia / self.torque)
+
+    def factor(self, torque: float = 0.0, time: float = 0.0, current: float = 0.0) -> float:
+        """``(torque / rig's)^a (time / rig's)^b (current / rig's)^c`` for a quantity of
+        dimension ``(N m)^a s^b A^c`` (angles are dimensionless): the factor that carries
+        a value measured on the rig to this drive.  Exactly 1.0 on the rig."""
+        out = 1.0
+        for mine, rig, power in ((self.torque, RIG.torque, torque), (self.time, RIG.time, time),
+                                 (self.current, RIG.current, current)):
+            if power != 0:
+                out *= (mine / rig) ** power
+        return out
+
+
+#: The paper's rig as the controller is told it by default, where every default was
+#: measured: 0.0812 N m peak torque, 2.27e-3 kg m^2, 0.167 s.
+RIG = DriveScales.of(DriveData())
