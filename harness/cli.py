@@ -1,7 +1,10 @@
 """Command-line interface: ``flexdrive <command>`` (see ``flexdrive --help``).
 
 Exit codes: 0 pass, 1 a comparison or a target failed, 2 a usage or run error (with a
-one-line reason on stderr).
+one-line reason on stderr), 3 the controller faulted (its ``fault`` output, phase 9) or
+never reached the phase the scenario expects (control, phase 4; the identification's
+end, phase 3, in mode 1): the run completed and its trace is kept, and stderr gives the
+controller's message or the phase it stopped in.
 
 The commands are in :mod:`harness.commands`; each parses its arguments, calls
 :mod:`harness.workflows`, prints and returns the exit code. Adding one is one small
@@ -32,12 +35,14 @@ from pathlib import Path
 from typing import Callable, NoReturn, Sequence
 
 from flexdrive_common.errors import FlexDriveError
-from harness.errors import describe
+from harness.errors import ControllerFault, describe
 
 
 log = logging.getLogger("harness")
 
 ROOT = Path(__file__).resolve().parent.parent
+#: The exit code of a run whose controller faulted or never reached its phase.
+EXIT_FAULT = 3
 
 
 class _Parser(argparse.ArgumentParser):
@@ -90,7 +95,8 @@ def make_parser() -> argparse.ArgumentParser:
         prog="flexdrive",
         description="Build, run and check the sensorless flexible-drive FMUs. "
                     "Start with `flexdrive list`, then `flexdrive run SCENARIO`.",
-        epilog="exit codes: 0 pass, 1 a comparison or target failed, 2 usage or run error. "
+        epilog="exit codes: 0 pass, 1 a comparison or target failed, 2 usage or run error, "
+               "3 the controller faulted or never reached control (its message on stderr). "
                "`flexdrive COMMAND --help` explains each command.")
     parser.add_argument("-v", "--verbose", action="store_true",
                         help="log progress details and every FMU message")
@@ -106,7 +112,8 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; exit codes: 0 pass, 1 comparison or target failed, 2 usage or run error."""
+    """Entry point; exit codes: 0 pass, 1 comparison or target failed, 2 usage or run
+    error, 3 the controller faulted."""
     parser = make_parser()
     try:
         args = parser.parse_args(argv)
@@ -121,6 +128,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     fmu_log.setLevel(logging.DEBUG if args.verbose else logging.CRITICAL + 1)
     try:
         return args.func(args)
+    except ControllerFault as err:
+        err_line(args.command, describe(err))
+        return EXIT_FAULT
     except FlexDriveError as err:
         err_line(args.command, describe(err))
         return 2

@@ -7,7 +7,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from flexdrive_common.errors import FlexDriveError
-from harness.cli import ROOT, err_line, say, subcommand
+from harness.cli import EXIT_FAULT, ROOT, err_line, say, subcommand
+from harness.naming import point_label
 
 if TYPE_CHECKING:
     from harness.workflows import FmuChoice, PointRun, ReportOutcome
@@ -63,13 +64,16 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------- run
-def _fmu_args(p: argparse.ArgumentParser) -> None:
+def fmu_args(p: argparse.ArgumentParser, progress: bool = True) -> None:
+    """``--plant``, ``--controller`` (and ``--no-progress``) of every command that runs a
+    co-simulation."""
     p.add_argument("--plant", metavar="FMU", default=None,
-                   help="plant FMU (default dist/FlexibleDrive.fmu)")
+                   help="plant FMU (default dist/FlexibleDrive.fmu), for any number of loads")
     p.add_argument("--controller", metavar="FMU", default=None,
                    help="controller FMU for closed-loop scenarios (default "
                         "dist/SensorlessPID.fmu); any FMU following INTERFACE.md's coupling")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    if progress:
+        p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _workers_arg(p: argparse.ArgumentParser) -> None:
@@ -85,18 +89,23 @@ def _fmus(args: argparse.Namespace) -> "FmuChoice":
                      not getattr(args, "no_progress", False), getattr(args, "workers", None))
 
 
+def set_arg(p: argparse.ArgumentParser, what: str = "") -> None:
+    """``--set NAME=VALUE`` (repeatable) of every command that runs a co-simulation."""
+    p.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
+                   help="override a start value (plant.k=0.12, controller.kp=2) or "
+                        f"duration/step/seed{what}; repeatable")
+
+
 def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", metavar="SCENARIO",
                    help="a scenario name (see `flexdrive list`) or a path to a .toml file")
     p.add_argument("--out", metavar="DIR", default="runs",
                    help="folder for the trace, written as DIR/<scenario>.csv (default runs/)")
-    p.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
-                   help="override a start value (plant.k=0.12, controller.kp=2) or "
-                        "duration/step/seed; repeatable")
+    set_arg(p)
     p.add_argument("--check", action="store_true",
                    help="also compare the trace with the scenario's reference (exit 1 if "
                         "a signal leaves its tube)")
-    _fmu_args(p)
+    fmu_args(p)
     _workers_arg(p)
 
 
@@ -128,15 +137,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     from harness.workflows import run_and_check
 
     scn = load_scenario(args.scenario).with_overrides(parse_set(args.sets))
-    failed = 0
+    failed = faulted = 0
     for run, res, ref in run_and_check(scn, Path(args.out), _fmus(args), args.check):
         say(_summary(scn.name, run))
+        if run.fault:
+            err_line("run", f"{scn.name}{' ' + point_label(run.point) if run.point else ''}: "
+                            f"{run.fault}")
+            faulted += 1
         if res is not None:
             say(res.summary())
             if not res.passed:
                 err_line("run", f"{len(res.failures)} signals leave their tubes against {ref}")
                 failed += 1
-    return 1 if failed else 0
+    return EXIT_FAULT if faulted else (1 if failed else 0)
 
 
 # ------------------------------------------------------------------------- compare
@@ -182,7 +195,7 @@ def _reference_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("scenario", metavar="SCENARIO", nargs="?", help="the scenario to regenerate")
     g.add_argument("--all", action="store_true", help="regenerate every scenario's reference")
-    _fmu_args(p)
+    fmu_args(p)
 
 
 @subcommand("reference", help="regenerate tests/reference/<scenario>.csv",
@@ -224,7 +237,8 @@ def _report_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--from-csv", action="store_true",
                    help="do not run: read the traces a previous run wrote to DIR")
     p.add_argument("--no-plots", action="store_true", help="write no PNG files")
-    _fmu_args(p)
+    set_arg(p, " of every scenario")
+    fmu_args(p)
     _workers_arg(p)
 
 
@@ -234,6 +248,11 @@ def _print_report(outcome: "ReportOutcome") -> int:
     say(to_text(outcome.reports))
     say(f"wrote {outcome.markdown}"
          + (f" and {len(outcome.figures)} plots" if outcome.figures else ""))
+    for rep in outcome.reports:
+        if rep.fault:
+            err_line("report", f"{rep.scenario.name}: {rep.fault}")
+    if outcome.faulted:
+        return EXIT_FAULT
     if outcome.failed:
         err_line("report", f"targets failed in {', '.join(outcome.failed)}")
         return 1
@@ -255,7 +274,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from harness.workflows import report
 
     return _print_report(report(args.scenarios, Path(args.out), _fmus(args), args.from_csv,
-                                not args.no_plots))
+                                not args.no_plots, args.sets))
 
 
 # ---------------------------------------------------------------------------- demo
@@ -264,6 +283,8 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
                    help="the closed-loop scenario to run (default setpoint_load3)")
     p.add_argument("--out", metavar="DIR", default="runs", help="output folder (default runs/)")
     p.add_argument("--no-plots", action="store_true", help="write no PNG files")
+    set_arg(p)
+    fmu_args(p)
 
 
 @subcommand("demo", help="the main job: build the FMUs, run the closed loop, print the report",
@@ -271,26 +292,27 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
                         "scenario (mode 0 on the paper's rig with realistic sensors: both "
                         "off-line experiments, identification, then a sensorless 90 deg "
                         "set-point of load 3) and print its report; DIR gets the trace, the "
-                        "plot and report.md. Exit 1 if a target fails.",
+                        "plot and report.md. With --plant and --controller it builds "
+                        "nothing and runs those. Exit 1 if a target fails, 3 if the "
+                        "controller faults.",
             example="flexdrive demo\n  flexdrive demo --scenario fig8_setpoint_load1",
             configure=_demo_args)
 def cmd_demo(args: argparse.Namespace) -> int:
     from harness import build as b
-    from harness.workflows import FmuChoice, report
+    from harness.workflows import report
 
-    for path in b.build():
-        say(f"built {path}")
-    return _print_report(report([args.scenario], Path(args.out), FmuChoice(),
-                                plots=not args.no_plots))
+    if not (args.plant and args.controller):
+        for path in b.build():
+            say(f"built {path}")
+    return _print_report(report([args.scenario], Path(args.out), _fmus(args),
+                                plots=not args.no_plots, sets=args.sets))
 
 
 # ------------------------------------------------------------------------ identify
 def _identify_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
-                   help="plant or controller start values (plant.k=0.12, plant.k_t=0.0426, "
-                        "controller.J_m_nom=2e-5 ...); repeatable")
+    set_arg(p, " (plant.k_t=0.0426, controller.J_m_nom=2e-5 ...)")
     p.add_argument("--out", metavar="DIR", default="runs", help="folder for the trace")
-    _fmu_args(p)
+    fmu_args(p)
 
 
 @subcommand("identify", help="run the two off-line experiments and print what they identify",
@@ -299,13 +321,18 @@ def _identify_args(p: argparse.ArgumentParser) -> None:
                         "by --set (default: the paper's rig with realistic sensors), print "
                         "k_hat and B_hat with their 95 % intervals, the torque constant, the "
                         "friction, the paper's own regression, the true values, and the "
-                        "start values for a mode-2 run.",
+                        "start values for a mode-2 run. Exit 3 if the controller faults "
+                        "(its message on stderr).",
             example="flexdrive identify\n  flexdrive identify --set plant.k=0.2 --set plant.k_t=0.0426",
             configure=_identify_args)
 def cmd_identify(args: argparse.Namespace) -> int:
     from harness.workflows import identify
 
-    for line in identify(args.sets, Path(args.out), _fmus(args)).lines():
+    found = identify(args.sets, Path(args.out), _fmus(args))
+    if found.fault:
+        err_line("identify", f"{found.fault}; trace: {found.trace}")
+        return EXIT_FAULT
+    for line in found.lines():
         say(line)
     return 0
 

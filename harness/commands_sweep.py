@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from harness.cli import say, subcommand
+from harness.cli import EXIT_FAULT, say, subcommand
+from harness.commands import fmu_args, set_arg
 from harness.naming import sweep_dir
 
 
@@ -22,8 +23,8 @@ def _sweep_args(p: argparse.ArgumentParser) -> None:
                         "is the scenario's (--set seed=N, --vary seed=1,2,3)")
     p.add_argument("--sampler", choices=("halton", "sobol"), default="halton",
                    help="scrambled quasi-random sequence (scipy.stats.qmc; default halton)")
-    p.add_argument("--set", metavar="NAME=VALUE", action="append", default=[], dest="sets",
-                   help="override a start value or duration/step/seed for every point; repeatable")
+    set_arg(p, " for every point")
+    fmu_args(p, progress=False)
     where = p.add_mutually_exclusive_group()
     where.add_argument("--workers", type=int, default=None, metavar="W",
                        help="a local Dask cluster of W worker processes (default: one per core)")
@@ -56,7 +57,8 @@ def _sweep_args(p: argparse.ArgumentParser) -> None:
                         "on); a restart with the same arguments skips the points it holds. "
                         "Prints and writes the summary (pass rate, the worst points) and "
                         "DIR/sweep.png (pass/fail and the metric over two varied names). "
-                        "Exit 0 when every point ran and met every target, 1 if not.",
+                        "Exit 0 when every point ran and met every target, 3 if the "
+                        "controller faulted at a point, else 1 if not.",
             example="flexdrive sweep setpoint_load3 --vary plant.k=0.12:0.2 "
                     "--vary plant.tau_coulomb=0:4e-4 --samples 32\n"
                     "  flexdrive sweep setpoint_load3 --vary controller.controlled_mass=1,2,3 "
@@ -69,10 +71,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                      args.metric, tuple(a.strip() for a in args.axes.split(",")) if args.axes
                      else None, args.limit, not args.no_plots)
     out = Path(args.out) if args.out else sweep_dir(args.scenario)
-    res = sweep(args.scenario, spec, out, args.workers, args.scheduler)
+    res = sweep(args.scenario, spec, out, args.workers, args.scheduler, args.plant,
+                args.controller)
     for line in res.summary.lines():
         say(line)
     say(f"ran {res.ran} points ({res.skipped} were in the table already); wrote {res.table}, "
         f"{res.summary_path}" + (f", {res.figure}" if res.figure else ""))
     s = res.summary
+    if res.faulted:
+        return EXIT_FAULT
     return 0 if s.passed == s.points else 1

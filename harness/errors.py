@@ -62,6 +62,17 @@ class RunInterrupted(HarnessError):
         return (type(self), (self.signal_name,))
 
 
+class ControllerFault(HarnessError):
+    """The run completed, but the controller stopped itself (``fault``, phase 9) or
+    never reached the phase the scenario expects: the message says which and why
+    (the CLI's exit code 3)."""
+
+
+def is_fault(text: str) -> bool:
+    """Whether an error text (a sweep row's) is a :class:`ControllerFault`'s."""
+    return text.startswith(("fault: ", "the controller never entered"))
+
+
 class RecordingError(HarnessError):
     """A trace file cannot be written or read."""
 

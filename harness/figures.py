@@ -27,10 +27,12 @@ class PlotError(HarnessError):
 
 
 class Ctx:
-    """What a kind's plotter needs to name its errors: the scenario and the figure."""
+    """What a kind's plotter needs: the scenario, the figure (to name its errors) and
+    whether the paper's own figures belong beside the run's."""
 
-    def __init__(self, scn: "Scenario", figure: str) -> None:
+    def __init__(self, scn: "Scenario", figure: str, paper: bool = True) -> None:
         self.scn, self.figure = scn, figure
+        self.paper = paper  # the paper's experiment on its rig: draw the paper's figures
 
     def fail(self, what: str) -> PlotError:
         return PlotError(f"{self.scn.name} ({self.scn.kind}, {self.figure}): {what}")

@@ -94,3 +94,25 @@ def near_names(name: str, pool: Sequence[str], what: str = "name") -> str:
     """``near names: a, b`` (close matches of ``name`` in ``pool``), else a list of ``pool``."""
     near = difflib.get_close_matches(name, list(pool), n=6, cutoff=0.4)
     return f"near names: {', '.join(near)}" if near else f"{what}s: {', '.join(list(pool)[:20])}"
+
+
+def n_loads(md: Any) -> int:
+    """The number of load inertias of an FMU: its ``J[i]`` parameters (0: none)."""
+    return sum(1 for v in md.modelVariables if v.name.startswith("J[") and v.causality == "parameter")
+
+
+def parameter_starts(md: Any) -> dict[str, str]:
+    """Every parameter's start value by name (as the model description spells it)."""
+    return {v.name: str(v.start) for v in md.modelVariables if v.causality == "parameter"}
+
+
+def is_paper_plant(plant: str | Path | None) -> bool:
+    """Whether the plant FMU ``plant`` (None: dist/'s) has the paper's rig: the same
+    parameters and start values as dist/FlexibleDrive.fmu (n = 3, Table 1)."""
+    from harness.naming import PLANT_FMU
+
+    if plant is None or Path(plant).resolve() == PLANT_FMU.resolve():
+        return True
+    if not PLANT_FMU.is_file():
+        return False
+    return parameter_starts(model_description(plant)) == parameter_starts(model_description(PLANT_FMU))

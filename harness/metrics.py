@@ -15,8 +15,9 @@ from flexdrive_common.errors import FlexDriveError
 
 Trace = Mapping[str, np.ndarray]
 
-#: Controller phase in which the loop controls the loads (INTERFACE.md: `phase` 4, control).
-CONTROL_PHASE = 4
+#: The controller's phases (INTERFACE.md, its `phase` output): identified, the motor
+#: released (mode 1 ends here); control of the loads; the forcing test (Fig. 7); fault.
+IDENTIFIED_PHASE, CONTROL_PHASE, FORCING_PHASE, FAULT_PHASE = 3, 4, 5, 9
 
 
 class MetricError(FlexDriveError):
@@ -37,7 +38,11 @@ def control_start(trace: Trace) -> float:
     phase = signal(trace, "controller.phase")
     idx = np.flatnonzero(phase == CONTROL_PHASE)
     if idx.size == 0:
-        raise MetricError("the controller never entered its control phase")
+        last = int(phase[-1]) if phase.size else None
+        why = ("it stopped itself (phase 9, fault: `flexdrive run` prints its message)"
+               if last == FAULT_PHASE else f"its last phase was {last}")
+        raise MetricError(f"the controller never entered its control phase ({CONTROL_PHASE}): "
+                          + why)
     return float(signal(trace, "time")[idx[0]])
 
 

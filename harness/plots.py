@@ -42,9 +42,10 @@ def draw_scenario(scn: "Scenario", runs: Sequence[tuple[dict, Mapping[str, np.nd
     kind = _kind(scn.kind, scn.name)
     if not runs:
         raise PlotError(f"{scn.name}: no runs to plot")
-    caption = kind.caption(scn)
+    paper = all(scn.on_paper_rig(p) for p, _ in runs)
+    caption = kind.caption(scn) if paper else f"{kind.name}, on a drive other than the paper's rig"
     fig = new_figure(kind.figure_size(len(runs)))
-    note = kind.plot(Ctx(scn, caption), runs, fig)
+    note = kind.plot(Ctx(scn, caption, paper), runs, fig)
     title(fig, scn, caption, note or "")
     return fig
 

@@ -34,11 +34,22 @@ class ScenarioReport:
 
     scenario: "Scenario"
     rows: list[Row] = field(default_factory=list)
+    fault: str = ""  # the controller faulted or never reached its phase (harness.runner)
 
     @property
     def passed(self) -> bool:
-        """No target failed."""
-        return all(r.passed is not False for r in self.rows)
+        """No fault, and no target failed."""
+        return not self.fault and all(r.passed is not False for r in self.rows)
+
+    @property
+    def verdict(self) -> str:
+        """``fault: ...`` (or why the controller stopped short), ``FAIL``, ``no targets``
+        or ``pass``."""
+        if self.fault:
+            return self.fault if self.fault.startswith("fault: ") else f"fault: {self.fault}"
+        if not self.passed:
+            return "FAIL"
+        return "pass" if self.scenario.targets else "no targets"
 
     def value(self, metric: str) -> float:
         """The value of ``metric`` (the first row of that name)."""
@@ -49,9 +60,17 @@ class ScenarioReport:
                            f"(has {[r.metric for r in self.rows]})")
 
 
-def evaluate(scn: "Scenario", runs: Sequence[tuple[dict, Trace]]) -> ScenarioReport:
-    """Metrics of ``runs`` (``(sweep point, traces)`` pairs) and the scenario's targets."""
+def evaluate(scn: "Scenario", runs: Sequence[tuple[dict, Trace]], fault: str = "") -> ScenarioReport:
+    """Metrics of ``runs`` (``(sweep point, traces)`` pairs) and the scenario's targets;
+    a ``fault`` (the controller's, :func:`harness.runner.controller_verdict`) stands in
+    for them. The paper's figures are kept only for the paper's experiment on its rig
+    (:meth:`Scenario.on_paper_rig`)."""
+    if fault:
+        return ScenarioReport(scn, [], fault)
     rows = get_kind(scn.kind).rows(scn, runs)
+    if not all(scn.on_paper_rig(p) for p, _ in runs):
+        for r in rows:
+            r.paper = ""
     report = ScenarioReport(scn, rows)
     for name, tgt in scn.targets.items():
         try:
@@ -78,7 +97,7 @@ def to_markdown(reports: Sequence[ScenarioReport], figures: Mapping[str, Path] |
     lines = ["# Sensorless flexible drive: report", ""]
     for rep in reports:
         scn = rep.scenario
-        verdict = "pass" if rep.passed else "**FAIL**"
+        verdict = "**FAIL**" if rep.verdict == "FAIL" else rep.verdict
         lines += [f"## {scn.name} ({verdict})", "", scn.description, "",
                   "| metric | this product | unit | paper | target | |",
                   "|---|---|---|---|---|---|"]
@@ -95,7 +114,7 @@ def to_text(reports: Sequence[ScenarioReport]) -> str:
     """A plain-text table for the terminal."""
     out = []
     for rep in reports:
-        out.append(f"{rep.scenario.name}: {'pass' if rep.passed else 'FAIL'}")
+        out.append(f"{rep.scenario.name}: {rep.verdict}")
         w = max((len(r.metric) for r in rep.rows), default=10)
         for r in rep.rows:
             mark = "" if r.passed is None else ("  ok" if r.passed else "  FAIL")

@@ -8,6 +8,7 @@ steps (:func:`harness.observers.stop_on_signals`); the trace says where.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -18,7 +19,8 @@ from harness.comparison import ComparisonResult, compare_traces
 from harness.errors import HarnessError
 from harness.observers import stop_on_signals
 from harness.naming import CONTROLLER_FMU, PLANT_FMU
-from harness.scenario_check import check_scenario, descriptions
+from harness.metrics import CONTROL_PHASE, FORCING_PHASE, IDENTIFIED_PHASE
+from harness.scenario_check import check_scenario, descriptions, fit_to_loads
 from harness.scenarios import Scenario
 
 
@@ -78,7 +80,8 @@ def run_scenario(scn: Scenario, csv_path: str | Path | None = None, *,
     from harness.recording import CsvTraceWriter, MemoryTrace
 
     if sim is None:
-        plant_path, ctrl_path = _fmu_paths(scn, plant, controller)
+        plant_path, ctrl_path = _fmu_paths(scn, plant or scn.plant_fmu,
+                                           controller or scn.controller_fmu)
         check_scenario(scn, descriptions(scn, plant_path, ctrl_path))
         with CoSimulation(plant_path, ctrl_path, cache_dir=cache_dir) as own:
             return run_scenario(scn, csv_path, sim=own, progress=progress,
@@ -87,6 +90,7 @@ def run_scenario(scn: Scenario, csv_path: str | Path | None = None, *,
         raise HarnessError(f"scenario {scn.name} is {'closed-loop' if scn.closed_loop else 'plant-only'}"
                            " but the co-simulation " + ("has no" if scn.closed_loop else "has a")
                            + " controller")
+    scn = fit_to_loads(scn, {u.role: u.md for u in sim.units})
     check_scenario(scn, {u.role: u.md for u in sim.units})
     p_start, c_start = start_values(sim, scn)
     mem = MemoryTrace()
@@ -103,7 +107,51 @@ def run_scenario(scn: Scenario, csv_path: str | Path | None = None, *,
                      else "")
             err.add_note(f"partial trace: {writer.partial} ({writer.rows} rows){older}")
         raise
+    result.extra["fault"] = controller_verdict(sim, scn)
     return ScenarioRun(scn, result, writer.path if writer else None, mem.arrays())
+
+
+def _phase_labels(unit: Any) -> dict[int, str]:
+    """The controller's phases by number, from its ``phase`` output's description
+    ("0 initialising; 1 experiment 1 (...); ...")."""
+    text = unit.variables["phase"].description or ""
+    return {int(m[1]): m[2].strip() for m in re.finditer(r"(?:^|;)\s*(\d+) ([^;]+)",
+                                                          text.partition(": ")[2] or text)}
+
+
+def expected_phase(scn: Scenario, unit: Any) -> int | None:
+    """The phase the project's controller ends a run of ``scn`` in when all went well:
+    3 in mode 1 (identification only), 5 with a forcing test, else 4 (control); None
+    for a controller without ``mode`` and ``phase``."""
+    if "phase" not in unit.variables or "mode" not in unit.variables:
+        return None
+
+    def value(name: str, default: float) -> float:
+        v = unit.variables.get(name)
+        return float(scn.controller.get(name, v.start if v is not None else default))
+    if value("mode", 0) == 1:
+        return IDENTIFIED_PHASE
+    return FORCING_PHASE if value("forcing_amplitude", 0.0) > 0 else CONTROL_PHASE
+
+
+def controller_verdict(sim: Any, scn: Scenario) -> str:
+    """Why the controller did not end the run where ``scn`` expects ("" if it did): its
+    fault (``fault`` true: the message it logged), or the phase it stopped in."""
+    unit = sim.controller
+    if unit is None or "phase" not in unit.variables:
+        return ""
+    names = ["phase", *(["fault"] if "fault" in unit.variables else [])]
+    values = unit.reader(names)()
+    phase = int(values[0])
+    if len(values) > 1 and values[1]:
+        said = [m.text for m in unit.messages if "fault" in m.text] or [unit.last_message()]
+        return "fault: " + (" ".join(said[-1].split()) or "(the controller logged nothing)")
+    want = expected_phase(scn, unit)
+    if want is None or phase == want:
+        return ""
+    labels = _phase_labels(unit)
+    return (f"the controller never entered its phase {want} ({labels.get(want, '?')}) in "
+            f"{scn.duration:g} s: its last phase was {phase} ({labels.get(phase, '?')})")
 
 
 def check_reference(scn: Scenario, traces: Mapping[str, np.ndarray],

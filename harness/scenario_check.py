@@ -21,16 +21,21 @@ stands for every ``J[i]``; ``"n"`` as an upper bound is the number of loads (the
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import logging
+import re
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
 from harness.errors import ScenarioError
-from harness.fmu_files import model_description, near_names, settable_names
+from harness.fmu_files import model_description, n_loads, near_names, settable_names
 from harness.naming import CONTROLLER_FMU, PLANT_FMU
 
 if TYPE_CHECKING:
     from harness.scenarios import Scenario
+
+log = logging.getLogger(__name__)
+_INDEXED = re.compile(r"(\w+)\.(\w+)\[(\d+)\]")
 
 
 @dataclass(frozen=True)
@@ -112,10 +117,9 @@ def check_value(role: str, md: Any, name: str, value: Any, key: str, where: str)
                             f"({near_names(name, settable, 'settable name')})")
     reason = _type_violation(v, value)
     if not reason:
-        n_loads = sum(1 for x in md.modelVariables if x.name.startswith("J[")
-                      and x.causality == "parameter")
-        rng = _range(role, v, n_loads)
-        reason = rng.violation(float(value), n_loads) if rng is not None else ""
+        n = n_loads(md)
+        rng = _range(role, v, n)
+        reason = rng.violation(float(value), n) if rng is not None else ""
         if reason:
             reason = f"{value!r} is out of range: {reason}"
     if reason:
@@ -124,16 +128,18 @@ def check_value(role: str, md: Any, name: str, value: Any, key: str, where: str)
 
 def descriptions(scn: "Scenario", plant: str | Path | None = None,
                  controller: str | Path | None = None) -> dict[str, Any]:
-    """The model descriptions of the scenario's FMUs (role -> description)."""
-    out = {"plant": model_description(plant or PLANT_FMU)}
+    """The model descriptions of the scenario's FMUs (role -> description): ``plant``,
+    ``controller``, else the scenario's own (:meth:`Scenario.on_fmus`), else dist/'s."""
+    out = {"plant": model_description(plant or scn.plant_fmu or PLANT_FMU)}
     if scn.closed_loop:
-        out["controller"] = model_description(controller or CONTROLLER_FMU)
+        out["controller"] = model_description(controller or scn.controller_fmu or CONTROLLER_FMU)
     return out
 
 
 def check_scenario(scn: "Scenario", mds: Mapping[str, Any]) -> None:
-    """Check ``scn`` (and every point of its sweep) against the model descriptions
-    ``mds`` (role -> description); raises :class:`ScenarioError`."""
+    """Check ``scn`` (and every point of its sweep, its record fitted to the FMUs' loads:
+    :func:`fit_to_loads`) against the model descriptions ``mds`` (role -> description);
+    raises :class:`ScenarioError`."""
     where = scn.where()
     for point in scn.sweep_points():
         s = scn.with_overrides(point)
@@ -143,7 +149,7 @@ def check_scenario(scn: "Scenario", mds: Mapping[str, Any]) -> None:
             for name, value in values.items():
                 key = f"sweep {role}.{name}" if f"{role}.{name}" in point else f"{role}.{name}"
                 check_value(role, mds[role], name, value, key, where)
-    recorded = _check_signals(scn, mds)
+    recorded = _check_signals(fit_to_loads(scn, mds), mds)
     for name in scn.own_tolerances:
         if name not in recorded:
             raise ScenarioError(f"{where}: tolerances.{name!r}: the scenario does not record "
@@ -170,3 +176,46 @@ def _check_signals(scn: "Scenario", mds: Mapping[str, Any]) -> set[str]:
             raise ScenarioError(f"{where}: record: {name!r}: the {role} FMU has no such "
                                 f"variable ({near_names(var, names, 'variable')})")
     return set(scn.record)
+
+
+def _fitted_indices(recorded: list[int], have: list[int]) -> list[int]:
+    """The indices of a recorded family (``theta[1..3]``) on an FMU whose family has
+    ``have``: every one if the scenario records 1..m, else those below its highest one
+    that the FMU has, and the FMU's highest in place of its highest (first and last)."""
+    top, n = max(recorded), have[-1]
+    if sorted(recorded) == list(range(1, top + 1)):
+        return list(have)
+    return sorted({i for i in recorded if i < top and i in have} | {n})
+
+
+def fit_to_loads(scn: "Scenario", mds: Mapping[str, Any]) -> "Scenario":
+    """``scn`` with its recorded per-load signals (``plant.theta[3]``,
+    ``controller.theta_hat[2]`` ...) fitted to the FMUs' number of loads (see
+    :func:`_fitted_indices`): the packaged scenarios name the paper's three loads."""
+    if scn.record is None:
+        return scn
+    families: dict[tuple[str, str], list[int]] = {}
+    for name in scn.record:
+        m = _INDEXED.fullmatch(name)
+        if m:
+            families.setdefault((m[1], m[2]), []).append(int(m[3]))
+    fitted: dict[tuple[str, str], list[int]] = {}
+    for (role, base), idx in families.items():
+        pattern = re.compile(re.escape(base) + r"\[(\d+)\]")
+        have = sorted(int(m[1]) for v in (mds[role].modelVariables if role in mds else ())
+                      if (m := pattern.fullmatch(v.name)))
+        if have:
+            fitted[(role, base)] = _fitted_indices(idx, have)
+    record: list[str] = []
+    for name in scn.record:
+        m = _INDEXED.fullmatch(name)
+        key = (m[1], m[2]) if m else None
+        if key not in fitted:
+            record.append(name)
+        elif not any(r.startswith(f"{key[0]}.{key[1]}[") for r in record):
+            record += [f"{key[0]}.{key[1]}[{i}]" for i in fitted[key]]
+    if tuple(record) == scn.record:
+        return scn
+    log.info("%s: recording %s for the FMUs' loads", scn.name, ", ".join(record))
+    kept = tuple(t for t in scn.own_tolerances if t in record or not _INDEXED.fullmatch(t))
+    return replace(scn, record=tuple(record), own_tolerances=kept)

@@ -58,6 +58,7 @@ from typing import Any, Mapping, Sequence
 from harness import naming
 from harness.comparison import Tolerance
 from harness.errors import ScenarioError
+from harness.fmu_files import is_paper_plant
 from harness.kinds import KINDS as _KINDS
 from harness.naming import CONTROLLER_FMU, PLANT_FMU, SCENARIO_DIR  # noqa: F401 (public)
 from harness.scenario_fields import (InputSignal, input_signal, integer, number, pairs,
@@ -99,6 +100,9 @@ class Scenario:
     source: Path | None = None
     report: dict[str, float] = field(default_factory=dict)
     own_tolerances: tuple[str, ...] = ()
+    plant_fmu: Path | None = None       # the FMUs it runs on (None: dist/'s)
+    controller_fmu: Path | None = None
+    changed_plant: tuple[str, ...] = ()  # plant start values --set or a sweep changed
 
     def reference_path(self, point: Mapping[str, Any] | None = None) -> Path:
         """``tests/reference/<reference>`` (of a sweep ``point``: beside it)."""
@@ -125,9 +129,26 @@ class Scenario:
             else:
                 raise ScenarioError(f"{self.where()}: --set {key}: unknown key (use plant.NAME, "
                                     "controller.NAME, duration, step or seed)")
-        out = replace(self, plant=plant, controller=ctrl, **top)
+        changed = tuple(dict.fromkeys([*self.changed_plant, *(
+            k.partition(".")[2] for k in sets if k.startswith("plant."))]))
+        out = replace(self, plant=plant, controller=ctrl, changed_plant=changed, **top)
         _steps(out.duration, out.step, self.where())
         return out
+
+    def on_fmus(self, plant: str | Path | None, controller: str | Path | None) -> "Scenario":
+        """A copy that runs on the ``plant``/``controller`` files (None: dist/'s)."""
+        return replace(self, plant_fmu=Path(plant) if plant else None,
+                       controller_fmu=Path(controller) if controller else None)
+
+    def on_paper_rig(self, point: Mapping[str, Any] | None = None) -> bool:
+        """Whether this run is the paper's experiment on the paper's rig: a packaged
+        scenario whose plant values no ``--set`` or sweep ``point`` changed, on a plant
+        FMU with the parameters of dist/'s (n = 3, the paper's Table 1)."""
+        if self.changed_plant or any(k.startswith("plant.") for k in (point or {})):
+            return False
+        if self.source is None or self.source.resolve().parent != SCENARIO_DIR.resolve():
+            return False
+        return is_paper_plant(self.plant_fmu)
 
     def sweep_points(self) -> list[dict[str, Any]]:
         """The sweep's runs as ``--set`` dicts (one empty dict without a sweep)."""

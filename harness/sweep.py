@@ -42,7 +42,7 @@ from typing import Any, Callable, Iterator, Sequence
 import numpy as np
 
 from flexdrive_common.errors import FlexDriveError
-from harness.errors import HarnessError, describe
+from harness.errors import ControllerFault, HarnessError, describe
 from harness.naming import point_label, trace_path
 from harness.runner import run_scenario
 from harness.scenario_check import check_scenario, descriptions
@@ -61,6 +61,7 @@ class SweepRun:
     csv_path: Path | None
     traces: dict[str, np.ndarray]
     error: str = ""
+    fault: str = ""  # the run completed, but the controller faulted (harness.runner)
 
 
 def _run_point(scn: Scenario, point: dict[str, Any], csv_path: Path | None) -> SweepRun:
@@ -68,7 +69,7 @@ def _run_point(scn: Scenario, point: dict[str, Any], csv_path: Path | None) -> S
         run = run_scenario(scn.with_overrides(point), csv_path, progress=False)
     except FlexDriveError as err:  # returned, not raised: the caller names the point
         return SweepRun(point, csv_path, {}, describe(err))
-    return SweepRun(point, csv_path, run.traces)
+    return SweepRun(point, csv_path, run.traces, fault=run.result.extra["fault"])
 
 
 def run_sweep(scn: Scenario, out_dir: str | Path | None = None, *,
@@ -206,6 +207,8 @@ def evaluate_point(scn: Scenario, index: int, point: dict[str, Any], plant: FmuF
         s = scn.with_overrides(point)
         sim, res.fresh = worker_cosimulation(plant, controller)
         run = run_scenario(s, None, sim=sim, progress=False)
+        if run.result.extra["fault"]:
+            raise ControllerFault(run.result.extra["fault"])
         rep = evaluate(s, [({}, run.traces)])
         res.metrics = {r.metric: float(r.value) for r in rep.rows}
         for name, tgt in s.targets.items():
@@ -271,8 +274,9 @@ def run_map(scn: Scenario, todo: Sequence[tuple[int, dict[str, Any]]],
 
     if not todo:
         return
-    p = FmuFile.read(plant or PLANT_FMU)
-    c = FmuFile.read(controller or CONTROLLER_FMU) if scn.closed_loop else None
+    p = FmuFile.read(plant or scn.plant_fmu or PLANT_FMU)
+    c = (FmuFile.read(controller or scn.controller_fmu or CONTROLLER_FMU) if scn.closed_loop
+         else None)
     if client is not None:
         _gather(client, scn, todo, on_result, p, c)
         return

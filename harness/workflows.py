@@ -10,7 +10,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from harness.comparison import ComparisonResult, compare_files
-from harness.errors import HarnessError
+from harness.errors import HarnessError, is_fault
 from harness.naming import figure_path, point_label, report_path, trace_path
 from harness.scenarios import DEFAULT_TOLERANCE, Scenario, list_scenarios, load_scenario, parse_set
 
@@ -26,6 +26,7 @@ class PointRun:
     path: Path
     traces: dict[str, np.ndarray]
     result: Any = None
+    fault: str = ""  # why the controller did not end where expected (harness.runner)
 
 
 @dataclass(frozen=True)
@@ -48,13 +49,11 @@ def run_points(scn: Scenario, out_dir: Path, fmus: FmuChoice = FmuChoice(),
     from harness.runner import run_scenario
     from harness.sweep import run_sweep
 
+    scn = scn.on_fmus(fmus.plant, fmus.controller)
     if not scn.sweep:
         out = scn.reference_path() if as_reference else trace_path(out_dir, scn.name)
-        run = run_scenario(scn, out, plant=fmus.plant, controller=fmus.controller,
-                           progress=fmus.progress)
-        return [PointRun({}, out, run.traces, run.result)]
-    if fmus.plant or fmus.controller:
-        raise HarnessError("a sweep runs dist/'s FMUs (--plant/--controller apply to single runs)")
+        run = run_scenario(scn, out, progress=fmus.progress)
+        return [PointRun({}, out, run.traces, run.result, run.result.extra["fault"])]
     target = scn.reference_path().parent if as_reference else out_dir
     runs = run_sweep(scn, target, scheduler="sync" if fmus.workers == 1 else "processes",
                      workers=fmus.workers)
@@ -63,7 +62,7 @@ def run_points(scn: Scenario, out_dir: Path, fmus: FmuChoice = FmuChoice(),
         path = scn.reference_path(r.point) if as_reference else r.csv_path
         if as_reference and r.csv_path != path:
             r.csv_path.replace(path)
-        out.append(PointRun(r.point, path, r.traces))
+        out.append(PointRun(r.point, path, r.traces, fault=r.fault))
     log.info("sweep %s: %s", scn.name, ", ".join(point_label(r.point) for r in runs))
     return out
 
@@ -105,6 +104,11 @@ class ReportOutcome:
     def failed(self) -> list[str]:
         return [r.scenario.name for r in self.reports if not r.passed]
 
+    @property
+    def faulted(self) -> list[str]:
+        """The scenarios in which the controller faulted or never reached its phase."""
+        return [r.scenario.name for r in self.reports if r.fault]
+
 
 def _traces_from_csv(scn: Scenario, out_dir: Path) -> list[tuple[dict, dict]]:
     from harness.recording import read_trace_info
@@ -122,9 +126,10 @@ def _traces_from_csv(scn: Scenario, out_dir: Path) -> list[tuple[dict, dict]]:
 
 
 def report(names: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice(),
-           from_csv: bool = False, plots: bool = True) -> ReportOutcome:
-    """Run (or read, ``from_csv``) each scenario (default: every closed-loop one),
-    evaluate its metrics and targets, write ``report.md`` and one PNG per scenario."""
+           from_csv: bool = False, plots: bool = True, sets: Sequence[str] = ()) -> ReportOutcome:
+    """Run (or read, ``from_csv``) each scenario (default: every closed-loop one) with
+    the ``--set`` items ``sets``, evaluate its metrics and targets, write ``report.md``
+    and one PNG per scenario (none for a run whose controller faulted)."""
     from harness.report import evaluate, to_markdown
 
     scns = ([load_scenario(n) for n in names] if names
@@ -132,10 +137,16 @@ def report(names: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice(),
     out_dir.mkdir(parents=True, exist_ok=True)
     reports, figures = [], {}
     for scn in scns:
-        runs = (_traces_from_csv(scn, out_dir) if from_csv
-                else [(r.point, r.traces) for r in run_points(scn, out_dir, fmus)])
-        reports.append(evaluate(scn, runs))
-        if plots:
+        scn = scn.with_overrides(parse_set(sets)).on_fmus(fmus.plant, fmus.controller)
+        if from_csv:
+            runs, faults = _traces_from_csv(scn, out_dir), []
+        else:
+            done = run_points(scn, out_dir, fmus)
+            runs = [(r.point, r.traces) for r in done]
+            faults = [f"{point_label(r.point)}: {r.fault}" if r.point else r.fault
+                      for r in done if r.fault]
+        reports.append(evaluate(scn, runs, "; ".join(faults)))
+        if plots and not faults:
             from harness.plots import plot_scenario
 
             figures[scn.name] = plot_scenario(scn, runs, figure_path(out_dir, scn.name))
@@ -152,6 +163,7 @@ class Identification:
     scenario: Scenario
     values: dict[str, float]
     trace: Path
+    fault: str = ""
 
     def lines(self) -> list[str]:
         """The identification for a person, and the ``--set`` flags of a mode-2 run."""
@@ -163,7 +175,7 @@ class Identification:
             f"k_hat  = {v['k_hat']:.6g} +- {v['k_hat_ci']:.2g} N.m/rad   (plant: {k:.6g}, "
             f"error {100 * (v['k_hat'] - k) / k:+.3f} %)",
             f"B_hat  = {v['B_hat']:.3g} +- {v['B_hat_ci']:.2g} N.m.s/rad   (plant: "
-            f"{true('B'):.3g}; barely identifiable, NOTES.md)",
+            f"{true('B'):.3g}; barely identifiable at the experiments' frequencies)",
             f"k_t    = {v['k_t_hat']:.6g} N.m/A      (plant: {true('k_t'):.6g})",
             f"tau_c  = {v['tau_coulomb_hat']:.3g} N.m        (plant: {true('tau_coulomb'):.3g})",
             f"b_visc = {v['b_visc_hat']:.3g} N.m.s/rad  (plant: {true('b_visc'):.3g})",
@@ -185,12 +197,19 @@ def identify(sets: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice()) 
     """Run the controller's mode 1 (``table2_identification`` without its sweep) on the
     plant ``sets`` give (``--set`` items)."""
     scn = load_scenario("table2_identification")
-    scn = replace(scn, name="identify", sweep={}).with_overrides(parse_set(sets))
+    scn = replace(scn, name="identify", sweep={}, record=(*scn.record, *(
+        f"controller.{n}" for n in IDENTIFIED if f"controller.{n}" not in scn.record)))
+    scn = scn.with_overrides(parse_set(sets)).on_fmus(fmus.plant, fmus.controller)
     (run,) = run_points(scn, out_dir, fmus)
     tr = run.traces
     values = {k.removeprefix("controller."): float(tr[k][-1]) for k in tr
               if k.startswith("controller.")}
-    return Identification(scn, values, run.path)
+    return Identification(scn, values, run.path, run.fault)
+
+
+#: The controller's outputs ``identify`` prints (mode 1 sets them in experiments 1, 2).
+IDENTIFIED = ("k_hat", "k_hat_ci", "B_hat", "B_hat_ci", "k_t_hat", "tau_coulomb_hat",
+              "b_visc_hat", "current_bandwidth_hat", "current_noise_hat", "k_hat_paper")
 
 
 @dataclass
@@ -203,6 +222,11 @@ class SweepOutcome:
     summary: Any  # harness.sweep_report.SweepSummary
     ran: int
     skipped: int
+
+    @property
+    def faulted(self) -> list[str]:
+        """The errors of the points whose controller faulted (or stopped short)."""
+        return [e for _, e in self.summary.failed_runs if is_fault(e)]
 
 
 @dataclass(frozen=True)
@@ -239,9 +263,11 @@ def _sweep_metric(scn: Scenario, spec: SweepSpec) -> str:
 
 
 def sweep(scenario: str, spec: SweepSpec, out_dir: Path, workers: int | None = None,
-          scheduler: str | None = None) -> SweepOutcome:
+          scheduler: str | None = None, plant: str | None = None,
+          controller: str | None = None) -> SweepOutcome:
     """Run a robustness sweep of ``scenario`` (``flexdrive sweep``): check every point,
-    run the ones ``out_dir``'s table lacks on Dask, writing each row as it arrives,
+    run the ones ``out_dir``'s table lacks on Dask (on the ``plant``/``controller``
+    files, None: dist/'s), writing each row as it arrives,
     then write the summary and the map. Raises :class:`HarnessError` (or its
     :class:`ScenarioError`) before anything runs if an argument or a point is bad."""
     from harness import sweep_table as T
@@ -253,7 +279,7 @@ def sweep(scenario: str, spec: SweepSpec, out_dir: Path, workers: int | None = N
         raise HarnessError(f"--workers {workers}: must be >= 1")
     base = load_scenario(scenario)
     sets = parse_set(spec.sets)
-    scn = base.with_overrides(sets)
+    scn = base.with_overrides(sets).on_fmus(plant, controller)
     varies = parse_vary(spec.vary)
     names = [v.name for v in varies]
     metric = _sweep_metric(scn, spec)

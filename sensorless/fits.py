@@ -32,7 +32,7 @@ from scipy.stats import t as student_t
 from flexdrive_common import fixed_math
 from flexdrive_common import fixed_linalg
 from flexdrive_common.chain import chain_matrices
-from flexdrive_common.errors import ParameterError
+from flexdrive_common.errors import require_identified
 from sensorless.config import DriveData
 from sensorless.estimates import ActuatorEstimate, ChainEstimate
 from sensorless.current import fit_current_loop
@@ -137,8 +137,8 @@ def fit_actuator(rec: Records, plateaus: Sequence[tuple[int, int, float]],
     d = feats[1:] - feats[:1]
     x, ci = ols(d[:, :4], d[:, 4])
     k_t, tau_c, b_v, tau_L = (float(v) for v in x)
-    if not k_t > 0.0:
-        raise ParameterError("k_t_hat", k_t, "experiment 1 found no positive torque constant")
+    require_identified("k_t", k_t, "N m/A", True,
+                       "experiment 1 (friction, torque constant) does not fit this drive")
     loop = fit_current_loop(rec.i_ref, i, h)
     return ActuatorEstimate(current_bandwidth=loop.bandwidth, current_noise=loop.noise,
                             k_t=k_t, i_coulomb=tau_c / k_t, i_visc=b_v / k_t,

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from flexdrive_common.chain import chain_state_space, zoh
-from flexdrive_common.errors import require_non_negative, require_positive
+from flexdrive_common.errors import require_identified, require_positive
 from sensorless.measurement import coulomb_viscous
 
 
@@ -48,11 +48,13 @@ class IdentifiedModel:
     current_bandwidth: float = 0.0
 
     def __post_init__(self) -> None:
-        require_positive("J_m", self.J_m)
-        require_positive("k", self.k)
-        require_positive("k_t", self.k_t)
-        for name in ("B", "tau_coulomb", "b_visc", "current_bandwidth"):
-            require_non_negative(name, getattr(self, name))
+        require_positive("J_m", self.J_m)  # nominal (given), the rest identified
+        why = "the off-line experiments do not fit this drive's model"
+        for name, unit, positive in (("k", "N m/rad", True), ("k_t", "N m/A", True),
+                                     ("B", "N m s/rad", False), ("tau_coulomb", "N m", False),
+                                     ("b_visc", "N m s/rad", False),
+                                     ("current_bandwidth", "rad/s", False)):
+            require_identified(name, getattr(self, name), unit, positive, why)
 
     @property
     def n(self) -> int:

@@ -81,13 +81,13 @@ def _pattern(template: str) -> str:
 # ------------------------------------------------------------------ shared helpers
 def plant_parameter(scn: "Scenario", name: str, point: Mapping[str, Any] | None = None) -> float:
     """The plant's true ``name`` in this run: the sweep point's, the scenario's, or the
-    plant FMU's default (read from its model description)."""
+    default of the plant FMU it runs on (read from its model description)."""
     point = point or {}
     if f"plant.{name}" in point:
         return float(point[f"plant.{name}"])
     if name in scn.plant:
         return float(scn.plant[name])
-    md = model_description(PLANT_FMU)
+    md = model_description(scn.plant_fmu or PLANT_FMU)
     return float(next(v.start for v in md.modelVariables if v.name == name))
 
 
@@ -106,8 +106,9 @@ def kind_option(scn: "Scenario", name: str, point: Mapping[str, Any] | None = No
     point = point or {}
     if f"controller.{name}" in point or name in scn.controller:
         return controller_value(scn, name, 0.0, point)
-    if CONTROLLER_FMU.is_file():
-        md = model_description(CONTROLLER_FMU)
+    fmu = scn.controller_fmu or CONTROLLER_FMU
+    if fmu.is_file():
+        md = model_description(fmu)
         start = next((v.start for v in md.modelVariables if v.name == name), None)
         if start is not None:
             return float(start)

@@ -75,11 +75,12 @@ def plot(ctx: Ctx, runs: Runs, fig: Any) -> None:
         kp = np.array([tr["controller.k_hat_paper"][-1] for _, tr in runs], dtype=float)
         ax_k.plot(x, kp, "s", color="tab:orange", mfc="none",
                   label="the paper's regression (Eq. 15), gamma-corrected")
-    pk = np.asarray(PAPER["k_table2"], dtype=float)
-    ax_k.plot(np.arange(1, pk.size + 1), pk, "x", color="tab:red", ms=8,
-              label=f"paper Table 2 (mean {pk.mean():.4f})")
-    ax_k.axhline(PAPER["k_theory"], color="tab:red", ls=":", lw=1,
-                 label=f"paper Eq. 23 (theory) {PAPER['k_theory']:.4f}")
+    pk = np.asarray(PAPER["k_table2"] if ctx.paper else (), dtype=float)
+    if ctx.paper:
+        ax_k.plot(np.arange(1, pk.size + 1), pk, "x", color="tab:red", ms=8,
+                  label=f"paper Table 2 (mean {pk.mean():.4f})")
+        ax_k.axhline(PAPER["k_theory"], color="tab:red", ls=":", lw=1,
+                     label=f"paper Eq. 23 (theory) {PAPER['k_theory']:.4f}")
     ax_k.set_title(f"joint stiffness per run: mean k_hat {k.mean():.5f} N m/rad, "
                    f"error {100 * (k.mean() - np.mean(k_true)) / np.mean(k_true):+.3f} %",
                    fontsize=9)
@@ -88,17 +89,19 @@ def plot(ctx: Ctx, runs: Runs, fig: Any) -> None:
               color="k", lw=1.2, label="plant's true B")
     ax_b.errorbar(x, B, yerr=B_ci, fmt="o", color="tab:blue", capsize=4,
                   label="B_hat (this product)" + (" with its 95 % CI" if B_ci is not None else ""))
-    pB = np.asarray(PAPER["B_table2"], dtype=float)
-    ax_b.plot(np.arange(1, pB.size + 1), pB, "x", color="tab:red", ms=8,
-              label=f"paper Table 2 (mean {pB.mean():.3g})")
-    ax_b.set_title("joint damping per run (barely identifiable at these frequencies, "
-                   "NOTES.md)", fontsize=9)
+    if ctx.paper:
+        pB = np.asarray(PAPER["B_table2"], dtype=float)
+        ax_b.plot(np.arange(1, pB.size + 1), pB, "x", color="tab:red", ms=8,
+                  label=f"paper Table 2 (mean {pB.mean():.3g})")
+    ax_b.set_title("joint damping per run (barely identifiable at these frequencies)",
+                   fontsize=9)
     for ax, unit in ((ax_k, "k (N m/rad)"), (ax_b, "B (N m s/rad)")):
         n_ticks = max(len(runs), pk.size)
         ax.set_xticks(np.arange(1, n_ticks + 1))
         ax.set_xticklabels([labels[i] if i < len(labels) else f"paper {i + 1}"
                             for i in range(n_ticks)], fontsize=8)
-        style(ax, unit, xlabel="run (sweep point); paper: experiment number", legend=False)
+        style(ax, unit, xlabel="run (sweep point)" + ("; paper: experiment number" if ctx.paper
+                                                       else ""), legend=False)
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
 
 

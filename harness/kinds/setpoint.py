@@ -134,8 +134,11 @@ def plot(ctx: Ctx, runs: Runs, fig: Any) -> str:
     k0 = int(near[0]) if near.size else max(0, t.size - t.size // 3)
     z = slice(k0, None)
     final = float(np.mean(err[t >= t[-1] - 1.0]))
-    for ax, loads, tag in ((fig.add_subplot(gs[1, 0]), [load], "b"),
-                           (fig.add_subplot(gs[1, 1]), [i for i in range(1, n + 1) if i != load], "c")):
+    others = [i for i in range(1, n + 1) if i != load]
+    panels = [(fig.add_subplot(gs[1, 0] if others else gs[1, :]), [load], "b")]
+    if others:  # one load: no panel of the others
+        panels.append((fig.add_subplot(gs[1, 1]), others, "c"))
+    for ax, loads, tag in panels:
         ax.axhspan(-BAND_DEG, BAND_DEG, color="tab:green", alpha=0.15,
                    label=f"+-{BAND_DEG} deg band")
         ax.axhline(0.0, color="tab:red", ls=":", lw=1.0, label="set-point")
