@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from harness.cli import EXIT_FAULT, say, subcommand
+from harness.cli import EXIT_FAULT, err_line, say, subcommand
 from harness.commands import fmu_args, set_arg
 from harness.naming import sweep_dir
 
@@ -79,5 +79,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         f"{res.summary_path}" + (f", {res.figure}" if res.figure else ""))
     s = res.summary
     if res.faulted:
+        err_line("sweep", f"the controller faulted or stopped short at {len(res.faulted)} of "
+                          f"{s.points} points; first: {res.faulted[0]}")
         return EXIT_FAULT
     return 0 if s.passed == s.points else 1

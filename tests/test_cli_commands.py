@@ -121,8 +121,9 @@ def _expect(argv: list[str], n: int) -> tuple[int, str]:
         return 2, "does not exist (run `flexdrive reference pd_check`)"
     names = _scenario_names(argv)
     scns = [load_scenario(s) for s in names]
+    varied = " ".join(argv)
     for s in scns:
-        if int(s.controller.get("controlled_mass", 1)) > n:
+        if int(s.controller.get("controlled_mass", 1)) > n and "controlled_mass=" not in varied:
             return 2, f"controlled_mass: {s.controller['controlled_mass']} is out of range"
     if cmd == "reference" or not any(s.closed_loop for s in scns):
         return 0, ""
