@@ -68,7 +68,7 @@ def _fmu_args(p: argparse.ArgumentParser) -> None:
                    help="plant FMU (default dist/FlexibleDrive.fmu)")
     p.add_argument("--controller", metavar="FMU", default=None,
                    help="controller FMU for closed-loop scenarios (default "
-                        "dist/SensorlessPID.fmu); any FMU following INTERFACE.md's coupling")
+                        "dist/SensorlessPID.fmu); any FMU following docs/interface.md's coupling")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -163,7 +163,7 @@ class Identification:
             f"k_hat  = {v['k_hat']:.6g} +- {v['k_hat_ci']:.2g} N.m/rad   (plant: {k:.6g}, "
             f"error {100 * (v['k_hat'] - k) / k:+.3f} %)",
             f"B_hat  = {v['B_hat']:.3g} +- {v['B_hat_ci']:.2g} N.m.s/rad   (plant: "
-            f"{true('B'):.3g}; barely identifiable, NOTES.md)",
+            f"{true('B'):.3g}; barely identifiable, docs/design.md)",
             f"k_t    = {v['k_t_hat']:.6g} N.m/A      (plant: {true('k_t'):.6g})",
             f"tau_c  = {v['tau_coulomb_hat']:.3g} N.m        (plant: {true('tau_coulomb'):.3g})",
             f"b_visc = {v['b_visc_hat']:.3g} N.m.s/rad  (plant: {true('b_visc'):.3g})",
@@ -181,11 +181,19 @@ class Identification:
             f"--set controller.current_bandwidth_start={v['current_bandwidth_hat']!r}"]
 
 
+#: the outputs :meth:`Identification.lines` reads beyond ``table2_identification``'s record
+IDENTIFY_EXTRA = ("current_bandwidth_hat", "current_noise_hat")
+
+
 def identify(sets: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice()) -> Identification:
     """Run the controller's mode 1 (``table2_identification`` without its sweep) on the
     plant ``sets`` give (``--set`` items)."""
     scn = load_scenario("table2_identification")
     scn = replace(scn, name="identify", sweep={}).with_overrides(parse_set(sets))
+    # the printout also needs the current loop's fit, which Table 2's scenario does not record
+    extra = tuple(f"controller.{n}" for n in IDENTIFY_EXTRA if f"controller.{n}" not in (scn.record or ()))
+    if scn.record is not None and extra:
+        scn = replace(scn, record=scn.record + extra)
     (run,) = run_points(scn, out_dir, fmus)
     tr = run.traces
     values = {k.removeprefix("controller."): float(tr[k][-1]) for k in tr
