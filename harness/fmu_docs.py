@@ -7,12 +7,21 @@ is converted from Markdown by :func:`markdown_to_html`, a small converter for th
 subset the readmes use (headings, paragraphs, lists, tables, indented and fenced code,
 inline code, bold, italics, links).  Then a section on what a host needs and how to run the FMU
 from fmpy, libcosim, ecos and a Modelica tool.
+
+The same variable rows also make ``docs/reference.md``, every variable of both FMUs in
+Markdown (:func:`reference_markdown`); ``python3.11 -m harness.fmu_docs`` writes it from
+``dist/``'s model descriptions (``--check`` only compares, exit 1 when it is stale).
 """
 from __future__ import annotations
 
+import argparse
 import html
 import re
+import sys
+import zipfile
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
 from xml.etree import ElementTree as ET
 
 #: The variable that names the interpreter (read by loader/fmu_loader.c).
@@ -30,6 +39,7 @@ class Variable:
     unit: str
     start: str
     description: str
+    value_reference: str = ""
 
 
 def variables(description: bytes) -> list[Variable]:
@@ -40,8 +50,24 @@ def variables(description: bytes) -> list[Variable]:
         typ = next(iter(sv))
         out.append(Variable(sv.get("name", ""), sv.get("causality", "local"),
                             sv.get("variability", "continuous"), typ.tag, typ.get("unit", ""),
-                            typ.get("start", ""), sv.get("description", "")))
+                            typ.get("start", ""), sv.get("description", ""),
+                            sv.get("valueReference", "")))
     return out
+
+
+#: The variables table's columns (heading, attribute of :class:`Variable`), as the FMU's
+#: ``documentation/index.html`` shows them.
+COLUMNS = (("name", "name"), ("causality", "causality"), ("variability", "variability"),
+           ("type", "type"), ("unit", "unit"), ("start", "start"),
+           ("description", "description"))
+
+
+def variable_rows(vs: list[Variable], columns: Sequence[tuple[str, str]] = COLUMNS
+                  ) -> tuple[list[str], list[list[str]]]:
+    """The variables table as plain text: its headings and one row of cells per
+    variable (the HTML page and the Markdown reference render the same rows)."""
+    head = [h for h, _ in columns]
+    return head, [[getattr(v, attr) for _, attr in columns] for v in vs]
 
 
 # ---------------------------------------------------------------- Markdown subset
@@ -145,11 +171,10 @@ _STYLE = ("body{font-family:sans-serif;max-width:60em;margin:2em auto;line-heigh
 
 
 def _variables_table(vs: list[Variable]) -> str:
-    head = ("name", "causality", "variability", "type", "unit", "start", "description")
+    head, cells = variable_rows(vs)
     rows = ["<table id=\"variables\">", "<tr>" + "".join(f"<th>{h}</th>" for h in head) + "</tr>"]
-    for v in vs:
-        cells = (v.name, v.causality, v.variability, v.type, v.unit, v.start, v.description)
-        rows.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
+    for row in cells:
+        rows.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>")
     return "\n".join(rows + ["</table>"])
 
 
@@ -246,3 +271,117 @@ def index_html(description: bytes, readme: str, modules: list[str], min_python: 
         "</body></html>",
     ]
     return ("\n".join(parts) + "\n").encode("utf-8")
+
+
+# ---------------------------------------------------------------- docs/reference.md
+#: The FMUs docs/reference.md describes, in its order.
+REFERENCE_FMUS = ("FlexibleDrive.fmu", "SensorlessPID.fmu")
+#: The Markdown reference's columns: the page's, with the value reference a C host needs.
+REFERENCE_COLUMNS = (("name", "name"), ("vr", "value_reference"), ("unit", "unit"),
+                     ("start", "start"), ("variability", "variability"), ("type", "type"),
+                     ("description", "description"))
+#: Sections of the reference, by causality.
+_SECTIONS = (("Inputs", ("input",)), ("Outputs", ("output",)), ("Parameters", ("parameter",)),
+             ("Other variables", ("calculatedParameter", "local", "independent")))
+
+
+def _md_cell(text: str) -> str:
+    text = " ".join(text.split()).replace("|", "\\|")
+    return text.replace("<", "&lt;").replace(">", "&gt;")
+
+
+def _md_table(vs: list[Variable]) -> list[str]:
+    head, rows = variable_rows(vs, REFERENCE_COLUMNS)
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in rows:
+        cells = [f"`{row[0]}`"] + [_md_cell(c) for c in row[1:]]
+        out.append("| " + " | ".join(cells) + " |")
+    return out
+
+
+def _md_step(root: ET.Element, vs: list[Variable]) -> str:
+    cs = root.find("CoSimulation")
+    variable = cs is not None and cs.get("canHandleVariableCommunicationStepSize") == "true"
+    sample = next((v for v in vs if v.name == "sample_time"), None)
+    if sample is not None and not variable:
+        return (f"Communication step: fixed, equal to the parameter `sample_time` (default "
+                f"{sample.start} s); another step ends the run with fmi2Fatal. With fmpy pass "
+                f"`--output-interval {sample.start}`.")
+    exp = root.find("DefaultExperiment")
+    default = exp.get("stepSize") if exp is not None else None
+    return ("Communication step: any (the plant integrates exactly over the step it is given"
+            + (f"; the default experiment's is {default} s" if default else "") + ").")
+
+
+def reference_markdown(descriptions: Sequence[tuple[str, bytes]]) -> str:
+    """``docs/reference.md``: for each ``(file name, modelDescription.xml)`` its model's
+    description, communication step and every variable (name, value reference, unit,
+    start, variability, type, description), by causality, in the model description's
+    order."""
+    out = ["# Variable reference", "",
+           "Every variable of both FMUs as their model descriptions state it (`vr`: the value",
+           "reference; `start`: the default). Generated from `dist/`'s FMUs by",
+           "`python3.11 -m harness.fmu_docs`, the code that writes each FMU's",
+           "`documentation/index.html`: do not edit by hand. The contract these names follow,",
+           "and the coupling, are in [interface.md](interface.md).", ""]
+    for filename, description in descriptions:
+        root = ET.fromstring(description)
+        vs = variables(description)
+        model = root.get("modelName", "")
+        out += [f"## {model} (`dist/{filename}`)", "",
+                _md_cell(root.get("description", "")), "",
+                f"FMI {root.get('fmiVersion', '')} co-simulation, generated by "
+                f"{root.get('generationTool', '')}; {len(vs)} variables. " + _md_step(root, vs), ""]
+        for title, causalities in _SECTIONS:
+            chosen = [v for v in vs if v.causality in causalities]
+            if chosen:
+                out += [f"### {model}: {title.lower()}", ""] + _md_table(chosen) + [""]
+    return "\n".join(out).rstrip("\n") + "\n"
+
+
+def model_description(fmu: Path) -> bytes:
+    """An FMU's ``modelDescription.xml``."""
+    with zipfile.ZipFile(fmu) as zf:
+        return zf.read("modelDescription.xml")
+
+
+def write_reference(dist: Path, out: Path) -> Path:
+    """Write :func:`reference_markdown` of ``dist``'s FMUs to ``out``."""
+    text = reference_markdown([(name, model_description(dist / name)) for name in REFERENCE_FMUS])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text, encoding="utf-8")
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python3.11 -m harness.fmu_docs [--dist DIR] [--out FILE] [--check]``."""
+    root = Path(__file__).resolve().parent.parent
+    p = argparse.ArgumentParser(prog="python3.11 -m harness.fmu_docs",
+                                description="Write docs/reference.md (every variable of both "
+                                            "FMUs) from the FMUs' model descriptions.")
+    p.add_argument("--dist", type=Path, default=root / "dist", help="folder of the FMUs (default dist/)")
+    p.add_argument("--out", type=Path, default=root / "docs" / "reference.md",
+                   help="the Markdown file to write (default docs/reference.md)")
+    p.add_argument("--check", action="store_true",
+                   help="write nothing; exit 1 if --out differs from what the FMUs give")
+    args = p.parse_args(argv)
+    try:
+        text = reference_markdown([(n, model_description(args.dist / n)) for n in REFERENCE_FMUS])
+    except (OSError, KeyError, zipfile.BadZipFile, ET.ParseError) as err:
+        print(f"harness.fmu_docs: {err}", file=sys.stderr)
+        return 2
+    if args.check:
+        current = args.out.read_text(encoding="utf-8") if args.out.exists() else ""
+        if current != text:
+            print(f"harness.fmu_docs: {args.out} is stale: run python3.11 -m harness.fmu_docs",
+                  file=sys.stderr)
+            return 1
+        return 0
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text, encoding="utf-8")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
