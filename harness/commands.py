@@ -71,7 +71,7 @@ def fmu_args(p: argparse.ArgumentParser, progress: bool = True) -> None:
                    help="plant FMU (default dist/FlexibleDrive.fmu), for any number of loads")
     p.add_argument("--controller", metavar="FMU", default=None,
                    help="controller FMU for closed-loop scenarios (default "
-                        "dist/SensorlessPID.fmu); any FMU following INTERFACE.md's coupling")
+                        "dist/SensorlessPID.fmu); any FMU following docs/interface.md's coupling")
     if progress:
         p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
