@@ -10,7 +10,7 @@
  * correctly rounded on every CPU, and nothing here is reordered or fused: the build
  * compiles this file with -ffp-contract=off and without -ffast-math (no FMA, no
  * reassociated sums; x86-64 has no FMA in its baseline anyway).  So the bits are those
- * of the Python fallback, on any CPU (../shared/NOTES.md, "Determinism").
+ * of the Python fallback, on any CPU (docs/design.md, "Determinism").
  *
  * Horner: polynomials evaluated at one x as sensorless.trajectories._horner does.
  *

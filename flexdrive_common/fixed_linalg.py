@@ -4,7 +4,7 @@ OpenBLAS picks its kernels per CPU (or as ``OPENBLAS_CORETYPE`` forces); they su
 different orders and some fuse multiply-adds, so ``@``, ``np.dot``, ``np.convolve`` (a
 BLAS ``ddot``), ``expm``, ``solve``, ``solve_discrete_are``, ``eigh`` and least squares
 differ in their last bits from one CPU to the next, and a closed loop with an encoder
-amplifies those bits (``../shared/NOTES.md``, "Determinism").  Everything here is built
+amplifies those bits (``docs/design.md``, "Determinism").  Everything here is built
 from elementwise IEEE operations (correctly rounded on every CPU) and sums in an order
 fixed by the code, never by a kernel: same inputs, same bits.  Sizes are the controller's
 (up to ~25 states), where these are fast enough for one-off computations (milliseconds).

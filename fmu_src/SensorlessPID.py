@@ -1,7 +1,7 @@
 """FMI 2.0 co-simulation facade of the sensorless estimation-based controller.
 
 Everything runs in the plain-Python package :mod:`sensorless` (no FMI); this class maps
-the contract's variables (``../shared/INTERFACE.md``) onto it: the parameters onto
+the contract's variables (``docs/interface.md``) onto it: the parameters onto
 :class:`sensorless.config.ControllerConfig` (validated at initialisation), the inputs
 onto :meth:`SensorlessController.step`, its outputs and its log messages back.
 ``n_loads`` is a build option (``flexdrive build --controller-n N``).

@@ -193,9 +193,6 @@ class Identification:
             f"--set controller.current_bandwidth_start={v['current_bandwidth_hat']!r}"]
 
 
-#: the outputs :meth:`Identification.lines` reads beyond ``table2_identification``'s record
-
-
 def identify(sets: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice()) -> Identification:
     """Run the controller's mode 1 (``table2_identification`` without its sweep) on the
     plant ``sets`` give (``--set`` items)."""

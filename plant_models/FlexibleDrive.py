@@ -1,7 +1,7 @@
 """FMI 2.0 co-simulation facade of the flexible drive (built with PythonFMU).
 
 All physics lives in :mod:`plant_models.flexible_drive_model`; this class maps the
-contract's variables (``../shared/INTERFACE.md``) onto it.  ``n_loads`` is a build
+contract's variables (``docs/interface.md``) onto it.  ``n_loads`` is a build
 option (``flexdrive build --plant-n N``).
 
 No ``from __future__ import annotations`` here: for a build option PythonFMU 0.7

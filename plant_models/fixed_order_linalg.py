@@ -3,7 +3,7 @@
 ``numpy``'s ``@`` and ``scipy.linalg.expm`` call OpenBLAS/LAPACK, whose kernels (chosen
 per CPU, or forced by ``OPENBLAS_CORETYPE``) sum in different orders and may fuse
 multiply-adds: their last bits differ from one CPU to the next, and a closed loop with
-an encoder or Coulomb friction amplifies them (``../shared/NOTES.md``, "Determinism").
+an encoder or Coulomb friction amplifies them (``docs/design.md``, "Determinism").
 Here every product is an elementwise multiply followed by additions in a fixed order
 (elementwise IEEE operations are correctly rounded on every CPU), and the per-step
 affine map is a fixed-order sum (:func:`flexdrive_common.fixed_linalg.matvec`).  Same inputs, same bits.

@@ -1,6 +1,6 @@
 """Configuration of the sensorless controller: one section per block, each validated once.
 
-The FMU's parameters (``../shared/INTERFACE.md`` names, SI units) are flat; the blocks
+The FMU's parameters (``docs/interface.md`` names, SI units) are flat; the blocks
 take only their own section.  :meth:`ControllerConfig.from_parameters` maps the flat
 names onto the sections and :meth:`ControllerConfig.parameters` back, so the facade
 never lists them twice.  Every section checks itself in ``__post_init__``; the few

@@ -219,7 +219,7 @@ class ChainExperiment(_Experiment):
         drive: the known drive data.
         ident: ``f_init`` and ``excitation``.
         f_init: the fundamental of this run (rad/s); None: ``ident``'s, or with
-            ``f_init`` -1 the rig's first band (:data:`F_INIT_RIG`).
+            ``f_init`` -1 the rig's first band (:data:`F_INIT_RIG`) in the drive's time.
         actuator: experiment 1's result (the loop's ``k_t`` and friction feed-forward).
         n_lines: lines of the multi-sine.
         amplitude: motor-angle amplitude per line of the multi-sine (rad).
@@ -255,8 +255,9 @@ class ChainExperiment(_Experiment):
         self.act = actuator
         self.multisine = ident.excitation == 1
         h = self.h
-        if f_init is None:
-            f_init = F_INIT_RIG if ident.auto_band else ident.f_init
+        if f_init is None:  # the first band of f_init -1: the rig's, in this drive's time
+            f_init = (F_INIT_RIG * DriveScales.of(drive).factor(time=-1) if ident.auto_band
+                      else ident.f_init)
         require_positive("f_init", f_init)
         self.f_init = float(f_init)
         self.top_line = ident.top_line(self.f_init)

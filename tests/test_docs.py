@@ -36,14 +36,7 @@ PAGES = sorted([README, ROOT / "CHANGELOG.md", *(ROOT / "docs").glob("*.md")])
 OUTSIDE = "../" + "shared/"
 #: files that still refer to it, with why they are left: each owner is to point it at
 #: docs/interface.md or docs/design.md; remove the entry then (the test says so)
-OUTSIDE_REFERENCES_LEFT = {
-    "flexdrive_common/fastpath.c": "a comment; the source ships inside the FMUs",
-    "flexdrive_common/fixed_linalg.py": "a docstring; ships inside the FMUs",
-    "fmu_src/SensorlessPID.py": "a docstring; fmu_src/*.py is another engineer's",
-    "plant_models/FlexibleDrive.py": "a docstring; plant_models/ is another engineer's",
-    "plant_models/fixed_order_linalg.py": "a docstring; plant_models/ is another engineer's",
-    "sensorless/config.py": "a docstring; sensorless/ is another engineer's",
-}
+OUTSIDE_REFERENCES_LEFT: dict[str, str] = {}
 
 _LINK = re.compile(r"!?\[[^\]]*\]\(\s*<?([^)\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
 _FENCE = re.compile(r"^```.*?^```", re.S | re.M)
