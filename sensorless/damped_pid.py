@@ -242,10 +242,10 @@ class DampedPid:
     """
 
     def __init__(self, cfg: ControllerConfig, dm: DiscreteModel, start: ControlStart,
-                 options: ControlOptions | None = None) -> None:
+                 options: ControlOptions | None = None, scales: DriveScales | None = None) -> None:
         # the options are the rig's values, carried to this drive (sensorless.scales)
         self.opt = (options if options is not None else ControlOptions()).scaled(
-            DriveScales.of(cfg.drive))
+            scales if scales is not None else DriveScales.of(cfg.drive))
         mod = dm.model
         if mod.n != cfg.n:
             raise ParameterError("J", mod.J, "model and configuration differ in n")

@@ -44,6 +44,12 @@ class DriveScales:
         return cls(torque=drive.k_t_nom * drive.i_max, current=drive.i_max,
                    inertia=drive.J_m_nom + math.fsum(drive.J))
 
+    def with_time(self, time: float) -> "DriveScales":
+        """These scales with another time scale (s): the control's, which the chain's
+        first mode sets (:meth:`sensorless.supervisor.SensorlessController.control_scales`)."""
+        return DriveScales(torque=self.torque, current=self.current,
+                           inertia=self.torque * time * time)
+
     @property
     def time(self) -> float:
         """``sqrt(inertia / torque)`` (s)."""

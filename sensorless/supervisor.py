@@ -28,7 +28,8 @@ from sensorless.config import MODE_CONTROL, MODE_IDENTIFY, LAW_PAPER, LAW_PRODUC
 from sensorless.damped_pid import DampedPid
 from sensorless.dither import PeriodMean, dither_counts
 from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
-from sensorless.experiments import BAND_RUNS, ActuatorExperiment, ChainExperiment, band_for
+from sensorless.experiments import (BAND_RUNS, F_INIT_RIG, ActuatorExperiment, ChainExperiment,
+                                    band_for)
 from sensorless.fits import fit_actuator, fit_chain
 from sensorless.kalman import KalmanTuning
 from sensorless.laws import ControlLaw, ControlStart, ForcingTest, PaperPid
@@ -36,7 +37,7 @@ from sensorless.measurement import Measurement, Sample
 from sensorless.model import DiscreteModel, IdentifiedModel
 from sensorless.monitor import FaultDetected, Monitor, MonitorConfig, check_identification
 from sensorless.observers import ObserverBank
-from sensorless.scales import DriveScales
+from sensorless.scales import RIG, DriveScales
 
 PHASES: dict[int, str] = {
     0: "initialising",
@@ -200,7 +201,7 @@ class SensorlessController:
         # estimation test has no loop to disturb and uses the estimation preset.
         cpr = cfg.drive.encoder_cpr
         tuning = (KalmanTuning.for_estimation(cpr) if testing
-                  else KalmanTuning(encoder_cpr=cpr)).scaled(self.scales)
+                  else KalmanTuning(encoder_cpr=cpr)).scaled(self.control_scales(model))
         self.dm = DiscreteModel(model, self.h, tuning.t_leak)
         self.measure.set_actuator(model.J_m, model.k_t, model.tau_coulomb, model.b_visc)
         self.observers = ObserverBank(cfg, self.dm, tuning, theta0)
@@ -211,13 +212,25 @@ class SensorlessController:
                                 at_rest_checks=not testing, dither=dither)
                         if cfg.control.fail_safe else None)
 
+    def control_scales(self, model: IdentifiedModel) -> DriveScales:
+        """The scales the observers and the law are carried to the drive by: its torque,
+        and the time of the chain's first mode, on the band's third-octave grid
+        (:func:`~sensorless.experiments.band_for`: the rig's time times 1 rad/s over the
+        band).  The first mode, not the rigid-body time: a softer chain at the same
+        torque is a slower one, and the law's and the observer's rig tuning was made
+        against the rig's modes (on a chain 4x softer the rigid-body time left the
+        loads 0.09-0.24 deg p-p, its first mode's 0.044).  Exactly the drive's own on
+        the rig."""
+        w1 = float(modal_frequencies(model.J_m, model.J, model.k)[0])
+        return self.scales.with_time(RIG.time * F_INIT_RIG / band_for(w1))
+
     def _make_law(self, start: ControlStart) -> ControlLaw:
         cfg = self.cfg
         if self.phase == P_FORCING:
             return ForcingTest(cfg, self.model, start)
         if cfg.control.control_law == LAW_PAPER:
             return PaperPid(cfg, self.model, start)
-        return DampedPid(cfg, self.dm, start)
+        return DampedPid(cfg, self.dm, start, scales=self.control_scales(self.model))
 
     def _finish_identification(self) -> None:
         assert isinstance(self.exp, ChainExperiment) and self.actuator is not None
