@@ -13,7 +13,16 @@ and of what the told inertias allow: :func:`sensorless.fits.told_stiffness`), fi
 peak-to-peak over the last second, no fault.
 
     python benchmarks/random_rigs.py [--draws 200] [--seed 1] [--workers 2]
-        [--tau-coulomb N_m] [--encoder CPR]
+        [--tau-coulomb N_m] [--encoder CPR] [--widened]
+
+``--widened`` draws any drive (issue "Any drive"): besides the ranges above, the drive's
+size S log-uniform over 1e-2 .. 1e3 (every torque-like quantity of the plant and of what
+the controller is told times S), the stiffness factor log-uniform over 0.1 .. 25 (modes
+0.3 .. 5x the rig's), n 1 .. 5 loads, the sample time log-uniform over 0.25 .. 2 ms (the
+current loop's bandwidth 0, 0.8 or 3 / h), i_max such that the peak torque per inertia
+is 0.3 .. 3x the rig's (log-uniform), encoders of 500 .. 2^20 counts/rev.  The final-error
+target is 0.1 deg where a count is coarser than 0.05 deg at the load (below 7200
+counts/rev), else 0.05 deg.
 
 ``--tau-coulomb`` sets every drawn rig's motor Coulomb friction (N m; beyond the range
 above: 1e-3 is 5x the paper's rig), ``--encoder`` keeps only the rigs drawn with that
@@ -51,6 +60,45 @@ def draw(rng: np.random.Generator) -> tuple[dict, dict]:
     return plant, ctrl
 
 
+#: the widened benchmark's encoders (counts/rev): incremental ones and 14-, 17- and
+#: 20-bit absolute ones
+WIDE_ENCODERS = (500, 1000, 2000, 4000, 8000, 2 ** 14, 2 ** 17, 2 ** 20)
+
+
+def _log_uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
+    return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+
+
+def draw_widened(rng: np.random.Generator) -> tuple[dict, dict]:
+    """One drive of any size, stiffness, n, sample time, current limit and encoder:
+    (plant parameters, controller parameters)."""
+    n = int(rng.integers(1, 6))
+    S = _log_uniform(rng, 1e-2, 1e3)
+    K = _log_uniform(rng, 0.1, 25.0)
+    h = _log_uniform(rng, 2.5e-4, 2e-3)
+    i_max = 2.0 * _log_uniform(rng, 0.3, 3.0)
+    J = tuple(S * 5.15299e-4 * float(rng.uniform(0.85, 1.15)) for _ in range(n))
+    told = [float(j * rng.uniform(0.98, 1.02)) for j in J]
+    cpr = int(rng.choice(WIDE_ENCODERS))
+    plant = dict(k=S * K * float(rng.uniform(0.11, 0.25)), B=S * math.sqrt(K) * float(rng.uniform(4e-6, 3e-5)),
+                 J=J, k_t=S * 0.0406 * float(rng.uniform(0.92, 1.08)),
+                 J_m=S * 2.09e-5 * float(rng.uniform(0.85, 1.15)),
+                 tau_coulomb=S * float(rng.uniform(0.0, 6e-4)), b_visc=S * float(rng.uniform(0.0, 8e-6)),
+                 tau_load=(0.0,) * (n - 1) + (S * float(rng.uniform(-1e-3, 1e-3)),), encoder_cpr=cpr,
+                 current_noise=float(rng.uniform(1e-3, 4e-3)),
+                 current_bandwidth=float(rng.choice([0.0, 0.8, 3.0])) / h,
+                 seed=int(rng.integers(1, 2**31)))
+    ctrl = {"mode": 0, "controlled_mass": int(rng.integers(1, n + 1)), "encoder_cpr": cpr,
+            "J": told, "J_m_nom": S * 2.09e-5, "k_t_nom": S * 0.0406, "i_max": i_max,
+            "sample_time": h}
+    return plant, ctrl
+
+
+def final_error_target(cpr: int) -> float:
+    """The final-error target (deg): 0.1 where a count is coarser than 0.05 deg."""
+    return 0.1 if 360.0 / cpr > 0.05 else 0.05
+
+
 def run_one(args: tuple[int, dict, dict]) -> dict:
     """Identify and control one rig; metrics on the true angles."""
     from plant_models.flexible_drive_model import DriveParameters
@@ -58,12 +106,12 @@ def run_one(args: tuple[int, dict, dict]) -> dict:
     from sensorless.fits import told_stiffness
 
     i, plant, ctrl = args
-    p2p, err, c = supervised_rest(plant, ctrl)
+    p2p, err, c = supervised_rest(plant, ctrl, t_max=600.0)
     cfg = c.cfg
     j = cfg.control.controlled_mass
     pl = DriveParameters(**plant)  # the plant's parameters, defaults filled in
     k_err = 100.0 * (c.out.k_hat / pl.k - 1.0) if c.out.k_hat else math.nan
-    final_max = 0.1 if plant["encoder_cpr"] == 2000 else 0.05
+    final_max = final_error_target(plant["encoder_cpr"])
     still = not c.out.fault and abs(err) <= final_max and p2p <= 0.05
     ok = still and abs(k_err) <= 0.5
     # what k_hat can reach with the inertias the controller is told (fits.told_stiffness);
@@ -76,7 +124,14 @@ def run_one(args: tuple[int, dict, dict]) -> dict:
                 dithered=dithered,
                 k_told_pct=100.0 * (k_told / pl.k - 1.0), k_err_told=k_err_told,
                 ok_told=still and abs(k_err_told) <= 0.5,
-                why=(c.messages or [""])[0][:120], plant=plant, load=j)
+                why=next((m for m in c.messages if "fault" in m), "")[:160], plant=plant, load=j,
+                drive=(f"S {ctrl.get('k_t_nom', 0.0406) / 0.0406:.3g} h {1e3 * cfg.h:.3g} ms "
+                       f"i_max {cfg.drive.i_max:.3g} A w1 {_first_mode(pl):.3g} rad/s"))
+
+
+def _first_mode(pl) -> float:
+    from flexdrive_common.chain import modal_frequencies
+    return float(modal_frequencies(pl.J_m, pl.J, pl.k)[0])
 
 
 #: Coulomb friction (N m) above which a rig counts as high-friction in the breakdown:
@@ -91,7 +146,7 @@ def print_classes(res: list[dict]) -> None:
         n = sum(r["still"] for r in group)
         return f"{n}/{len(group)} ({100.0 * n / len(group):.0f} %)" if group else "-"
 
-    for cpr in (2000, 4000, 8000):
+    for cpr in sorted({r["plant"]["encoder_cpr"] for r in res}):
         g = [r for r in res if r["plant"]["encoder_cpr"] == cpr]
         lo = [r for r in g if r["plant"]["tau_coulomb"] <= HIGH_FRICTION]
         hi = [r for r in g if r["plant"]["tau_coulomb"] > HIGH_FRICTION]
@@ -107,9 +162,12 @@ def main() -> None:
     ap.add_argument("--tau-coulomb", type=float, default=None,
                     help="every rig's motor Coulomb friction (N m)")
     ap.add_argument("--encoder", type=int, default=None, help="only the rigs with this encoder")
+    ap.add_argument("--widened", action="store_true",
+                    help="drives of any size, stiffness, n, sample time, i_max and encoder")
     a = ap.parse_args()
     rng = np.random.default_rng(a.seed)
-    jobs = [(i, *draw(rng)) for i in range(a.draws)]
+    drawer = draw_widened if a.widened else draw
+    jobs = [(i, *drawer(rng)) for i in range(a.draws)]
     if a.encoder is not None:
         jobs = [j for j in jobs if j[1]["encoder_cpr"] == a.encoder]
     if not jobs:
@@ -124,9 +182,9 @@ def main() -> None:
     for r in res:
         if not r["ok"]:
             pl = r["plant"]
-            print(f"  miss #{r['i']}: load {r['load']} k {pl['k']:.3f} B {pl['B']:.1e} cpr "
-                  f"{pl['encoder_cpr']} tau_c {1e3 * pl['tau_coulomb']:.2f} mN m tau_L "
-                  f"{1e3 * pl['tau_load'][2]:+.2f} mN m bw {pl['current_bandwidth']:.0f}: k_err "
+            print(f"  miss #{r['i']}: n {len(pl['J'])} load {r['load']} k {pl['k']:.3g} B {pl['B']:.1e} cpr "
+                  f"{pl['encoder_cpr']} tau_c {1e3 * pl['tau_coulomb']:.3g} mN m tau_L "
+                  f"{1e3 * pl['tau_load'][-1]:+.3g} mN m bw {pl['current_bandwidth']:.0f} {r['drive']}: k_err "
                   f"{r['k_err']:+.3f} % err {r['err']:+.4f} deg p2p {r['p2p']:.4f} deg"
                   + (f" FAULT {r['why']}" if r["fault"] else ""))
     for key in ("err", "p2p", "k_err"):

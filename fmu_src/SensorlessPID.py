@@ -18,13 +18,22 @@ from sensorless.supervisor import PHASES, SensorlessController
 
 _P, _IN, _OUT = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
 
+#: What starts a note in the log (status OK: what the experiments need, a band moved).
+NOTE = "note: "
+
 #: Real parameters: (name, unit, description).
 _REALS = (
     ("J_m_nom", "kg.m2", "nominal rotor inertia (data sheet; Table 1: 209 g cm^2)"),
     ("k_t_nom", "N.m/A", "nominal torque constant (data sheet; Table 1: 40.6 mN m/A)"),
     ("g_dist", "rad/s", "disturbance-observer cut-off (Table 1: 100 rad/s)"),
     ("g_lpf", "rad/s", "velocity-filter cut-off (Table 1: 100 rad/s); Eq. 22's derivative filter"),
-    ("f_init", "rad/s", "fundamental of the identification excitation (Table 1: 1 rad/s)"),
+    ("f_init", "rad/s", "fundamental of the identification excitation (Table 1: 1 rad/s); -1 "
+                        "(default): placed by the chain, experiment 2 running again on the "
+                        "third-octave band whose top line sits at 0.3 of the identified first "
+                        "mode (1 rad/s on the paper's rig)"),
+    ("travel_limit", "rad", "the farthest the motor may turn from its start in the experiments; "
+                            "0 (default): it turns freely; an experiment needing more is "
+                            "refused before it starts (the log names what each needs)"),
     ("k_hat_start", "N.m/rad", "joint stiffness to control with in mode 2"),
     ("B_hat_start", "N.m.s/rad", "joint damping to control with in mode 2"),
     ("tau_coulomb_start", "N.m", "motor Coulomb friction to control with in mode 2"),
@@ -188,6 +197,13 @@ class SensorlessPID(FacadeBase):
             self.ctrl = SensorlessController(self.config())
         except FlexDriveError as err:
             self.fail(err, "initialisation")
+        self._log_notes()
+
+    def _log_notes(self) -> None:
+        """The controller's notes (what the experiments need, ...) at status OK."""
+        for msg in self.ctrl.notes:
+            self.log(f"{self.instance_name}: {NOTE}{msg}", Fmi2Status.ok)
+        self.ctrl.notes.clear()
 
     def do_step(self, current_time: float, step_size: float) -> bool:
         h = self.par["sample_time"]
@@ -207,6 +223,7 @@ class SensorlessPID(FacadeBase):
             for msg in self.ctrl.messages:
                 self.log(f"{self.instance_name}: {msg}", Fmi2Status.warning)
             self.ctrl.messages.clear()
+            self._log_notes()
         return True
 
     def _get_fmu_state(self) -> dict[str, Any]:

@@ -40,6 +40,9 @@ from harness.fmu import FmuUnit
 from harness.observers import Observer, Progress, Recorder, TraceSink, split_name
 from harness.recording import Stop
 
+#: how the controller FMU starts a note in its log (fmu_src/SensorlessPID.py's NOTE)
+NOTE = "note: "
+
 log = logging.getLogger(__name__)
 
 #: plant output -> controller input (the measurements).
@@ -199,8 +202,10 @@ class CoSimulation:
         log.info("ran %d steps of %g s in %.3f s (%.1f us/step)", n_steps, step, wall,
                  1e6 * wall / n_steps)
         warnings = {u.role: sum(1 for m in u.messages if m.status >= 1) for u in self.units}
+        notes = [m.text.split(NOTE, 1)[1] for u in self.units for m in u.messages
+                 if m.status == 0 and NOTE in m.text]
         return RunResult([], n_steps, n_steps, 0, wall, step, start_time,
-                         {"fmu_warnings": warnings})
+                         {"fmu_warnings": warnings, "fmu_notes": notes})
 
     def _external_inputs(self, inputs: Inputs) -> dict[str, Callable[[float], float]]:
         ext = {k.removeprefix("plant."): f for k, f in inputs.items()}

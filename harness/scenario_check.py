@@ -72,7 +72,7 @@ RANGES: dict[str, dict[str, Range]] = {
         "mode": Range(0, 2), "controlled_mass": Range(1, "n"), "control_law": Range(0, 1),
         "observer": Range(0, 1), "trajectory": Range(0, 2), "excitation": Range(0, 1),
         "J_m_nom": POSITIVE, "k_t_nom": POSITIVE, "J[]": POSITIVE, "g_dist": POSITIVE,
-        "g_lpf": POSITIVE, "f_init": POSITIVE, "i_max": POSITIVE, "sample_time": POSITIVE,
+        "g_lpf": POSITIVE, "f_init": Range(-1.0), "travel_limit": NON_NEGATIVE, "i_max": POSITIVE, "sample_time": POSITIVE,
         "k_hat_start": NON_NEGATIVE, "B_hat_start": NON_NEGATIVE,
         "tau_coulomb_start": NON_NEGATIVE, "b_visc_start": NON_NEGATIVE,
         "current_bandwidth_start": NON_NEGATIVE,

@@ -164,6 +164,8 @@ class Identification:
     values: dict[str, float]
     trace: Path
     fault: str = ""
+    #: the controller's notes: what each experiment needed (travel, peak current, time)
+    notes: tuple[str, ...] = ()
 
     def lines(self) -> list[str]:
         """The identification for a person, and the ``--set`` flags of a mode-2 run."""
@@ -171,7 +173,7 @@ class Identification:
 
         v, true = self.values, (lambda name: plant_parameter(self.scenario, name))
         k = true("k")
-        return [
+        return [*self.notes,
             f"k_hat  = {v['k_hat']:.6g} +- {v['k_hat_ci']:.2g} N.m/rad   (plant: {k:.6g}, "
             f"error {100 * (v['k_hat'] - k) / k:+.3f} %)",
             f"B_hat  = {v['B_hat']:.3g} +- {v['B_hat_ci']:.2g} N.m.s/rad   (plant: "
@@ -204,7 +206,8 @@ def identify(sets: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice()) 
     tr = run.traces
     values = {k.removeprefix("controller."): float(tr[k][-1]) for k in tr
               if k.startswith("controller.")}
-    return Identification(scn, values, run.path, run.fault)
+    notes = tuple(run.result.extra.get("fmu_notes", ())) if run.result is not None else ()
+    return Identification(scn, values, run.path, run.fault, notes)
 
 
 #: The controller's outputs ``identify`` prints (mode 1 sets them in experiments 1, 2).

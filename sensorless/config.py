@@ -173,16 +173,21 @@ class IdentificationConfig:
             ``f_init .. MULTISINE_LINES f_init``.
         k_source: the stiffness the controller uses: 0 the impedance fit, 1 Eq. 15
             corrected for n loads, 2 Eq. 15 as printed (both on the band below 4 rad/s).
+        travel_limit: the farthest the motor may turn from its start in the experiments
+            (rad; 0: it turns freely); an experiment that needs more is refused before it
+            starts (:func:`sensorless.plan.check_travel`).  The user's choice.
     """
 
     f_init: float = -1.0
     excitation: int = 1
     k_source: int = K_IMPEDANCE
+    travel_limit: float = 0.0
 
     def __post_init__(self) -> None:
         if self.f_init != F_INIT_AUTO:
             require_positive("f_init", self.f_init)
         _choice("excitation", self.excitation, {0: "sine", 1: "multi-sine"})
+        require_non_negative("travel_limit", self.travel_limit)
         _choice("k_source", self.k_source, {K_IMPEDANCE: "impedance fit",
                                             K_PAPER_CORRECTED: "Eq. 15 corrected for n",
                                             K_PAPER_PRINTED: "Eq. 15 as printed"})

@@ -26,6 +26,7 @@ from sensorless.config import (FF_SHARE, LAW_PAPER, TRAJ_MOVE, TRAJ_SEGMENTS, TR
 from sensorless.feedforward import ChainFeedForward
 from sensorless.kalman import ChainEstimates
 from sensorless.measurement import Sample
+from sensorless.scales import DriveScales
 from sensorless.model import IdentifiedModel
 from sensorless.trajectories import (MultiMove, SineTrajectory, SmoothMove, Trajectory,
                                      smoothstep, smoothstep_peak_acceleration,
@@ -205,6 +206,8 @@ class PaperPid:
 #: Lines of the Fig. 7 forcing (rad/s): through the rig's 16.8 and 30.2 rad/s modes,
 #: below the band where the recursive chain's inverse blows noise up (~45 rad/s).
 FORCING_LINES = tuple(4.0 + 2.0 * i for i in range(18))
+#: The weak motor loop's bandwidth (rad/s) under the forcing, on the rig.
+FORCING_WB = 2.0
 
 
 class ForcingTest:
@@ -215,19 +218,24 @@ class ForcingTest:
     gains = (0.0, 0.0, 0.0)
     t_rest = math.inf  # the forcing never rests
 
-    def __init__(self, cfg: ControllerConfig, model: IdentifiedModel, start: ControlStart) -> None:
+    def __init__(self, cfg: ControllerConfig, model: IdentifiedModel, start: ControlStart,
+                 scales: DriveScales | None = None) -> None:
         self.amp, self.i_max = cfg.test.forcing_amplitude, cfg.drive.i_max
         self.model, self.t0, self.theta_hold = model, start.t_phase, start.theta_hold
         self.theta_ref_now = 0.0
+        # the rig's lines and motor loop, carried by the control's time (its first mode)
+        rate = (scales if scales is not None else DriveScales.of(cfg.drive)).factor(time=-1)
+        self.wb = FORCING_WB * rate
         L = len(FORCING_LINES)  # Schroeder phases, once
-        self._lines = [(w, math.pi * i * (i - 1) / L) for i, w in enumerate(FORCING_LINES, start=1)]
+        self._lines = [(w * rate, math.pi * i * (i - 1) / L)
+                       for i, w in enumerate(FORCING_LINES, start=1)]
 
     def step(self, t: float, est: ChainEstimates, s: Sample) -> float:
         tau = t - self.t0
         x = sum(fixed_math.sin(w * tau - ph) for w, ph in self._lines)
         L = len(FORCING_LINES)
         J_tot = self.model.J_m + sum(self.model.J)
-        wb = 2.0
+        wb = self.wb
         tau_pd = -J_tot * (wb * wb * (s.theta_m - self.theta_hold) + 1.4 * wb * s.omega_m)
         u = self.amp * x / math.sqrt(L) + tau_pd / self.model.k_t
         return min(max(u, -self.i_max), self.i_max)

@@ -37,6 +37,7 @@ from sensorless.measurement import Measurement, Sample
 from sensorless.model import DiscreteModel, IdentifiedModel
 from sensorless.monitor import FaultDetected, Monitor, MonitorConfig, check_identification
 from sensorless.observers import ObserverBank
+from sensorless.plan import chain_needs, check_travel, experiment_needs
 from sensorless.scales import RIG, DriveScales
 
 PHASES: dict[int, str] = {
@@ -116,8 +117,10 @@ class SensorlessController:
         self.u_last = 0.0  # the command the plant applies over the coming step (A)
         self.tau_known = 0.0  # the motor torque the observer is told of (N m)
         self.ext_mean: PeriodMean | None = None  # tau_ext_hat's reading while the dither runs
-        #: what the controller has to say (the FMU logs and clears it after each step)
+        #: what the controller has to say (the FMU logs and clears it after each step):
+        #: warnings and faults, and notes (what the experiments need, ...)
         self.messages: list[str] = []
+        self.notes: list[str] = []
         self._handlers: dict[int, Callable[[Sample], float]] = {
             P_EXP1: self._step_actuator, P_EXP2: self._step_chain,
             P_CONTROL: self._step_control, P_FORCING: self._step_control}
@@ -128,6 +131,9 @@ class SensorlessController:
                 k_t=cfg.drive.k_t_nom, tau_coulomb=s.tau_coulomb_start, b_visc=s.b_visc_start,
                 current_bandwidth=s.current_bandwidth_start))
         else:
+            for needs in experiment_needs(cfg):
+                check_travel(cfg, needs)
+                self.notes.append(needs.line(cfg.drive.i_max))
             self.exp = ActuatorExperiment(cfg.drive)
             self._set_phase(P_EXP1)
 
@@ -148,6 +154,10 @@ class SensorlessController:
                                   *actuator.friction_coefficients)
         self.exp = ChainExperiment(self.cfg.drive, self.cfg.identification, actuator,
                                    f_init=self.f_init, theta_m0=theta_m0)
+        if self.f_init is not None:  # a band of its own: what it needs, before it starts
+            needs = chain_needs(self.cfg, self.exp)
+            check_travel(self.cfg, needs)
+            self.notes.append(needs.line(self.cfg.drive.i_max))
         self.f_init = self.exp.f_init
 
     def _band_moves(self, k_hat: float) -> bool:
@@ -167,7 +177,7 @@ class SensorlessController:
             f_new = 4.0 * self.f_init
         if f_new == self.f_init:
             return False
-        self.messages.append(f"experiment 2 at f_init = {self.f_init:.4g} rad/s saw a first mode of "
+        self.notes.append(f"experiment 2 at f_init = {self.f_init:.4g} rad/s saw a first mode of "
                              f"{w1:.4g} rad/s: again at f_init = {f_new:.4g} rad/s")
         self.band_runs += 1
         self.f_init = f_new
@@ -227,7 +237,7 @@ class SensorlessController:
     def _make_law(self, start: ControlStart) -> ControlLaw:
         cfg = self.cfg
         if self.phase == P_FORCING:
-            return ForcingTest(cfg, self.model, start)
+            return ForcingTest(cfg, self.model, start, self.control_scales(self.model))
         if cfg.control.control_law == LAW_PAPER:
             return PaperPid(cfg, self.model, start)
         return DampedPid(cfg, self.dm, start, scales=self.control_scales(self.model))
@@ -406,3 +416,4 @@ class SensorlessController:
             self.ext_mean = PeriodMean(len(st["ext_mean"]["buf"]))
             self.ext_mean.set_state(st["ext_mean"])
         self.messages = []
+        self.notes = []

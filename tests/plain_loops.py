@@ -217,22 +217,24 @@ def supervised_rest(rig: dict, par: dict, seconds: float = 10.0,
     ``par`` (its FMU parameters), as benchmarks/random_rigs.py judges a rig: the loads'
     p-p (deg, the worst load) and the controlled load's error from its set-point (deg)
     over the last second of ``seconds`` of control (or of a fault), on the plant's true
-    angles, and the controller.  Ends at ``t_max`` (s) if control never starts."""
+    angles, and the controller.  Ends at ``t_max`` (s) if control never starts.  The
+    plant steps at the controller's sample time."""
     ctrl = SensorlessController(ControllerConfig.from_parameters(par))
     plant = FlexibleDriveModel(DriveParameters(**rig))
+    h = ctrl.cfg.h
     y, u, k, t_ctrl, th = plant.outputs, 0.0, 0, None, []
     while True:
         o = ctrl.step(y.i_a, y.omega_m)
-        t = k * H
+        t = k * h
         if t_ctrl is None and o.phase in (4, 9):  # control, or a fault
             t_ctrl = t
-        y = plant.step(u, 0.0, H)
+        y = plant.step(u, 0.0, h)
         u = o.i_ref
         th.append(y.theta)
         k += 1
         if (t_ctrl is not None and t >= t_ctrl + seconds) or t > t_max:
             break
-    last = np.array(th[-1000:])
+    last = np.array(th[-int(round(1.0 / h)):])
     j = ctrl.cfg.control.controlled_mass
     err = math.degrees(float(last[:, j - 1].mean()) - ctrl.cfg.control.theta_ref)
     return math.degrees(float(np.ptp(last, axis=0).max())), err, ctrl
