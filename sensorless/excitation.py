@@ -114,6 +114,9 @@ class MultiSine:
 #: ``kd`` = 2 zeta J_total wn with zeta = 0.75 on the told inertia (kd near
 #: ``sqrt(k J_1)`` damps the modes; on the rig it is 0.55 of that).
 MOTOR_LOOP_WN, MOTOR_LOOP_KD = 2.0, 5e-3
+#: The loop's damping per ``sqrt(k J_1)`` once the chain's stiffness is known (the rig's
+#: 5e-3 N m s/rad per its sqrt(0.1627 x 5.153e-4)): it damps the first mode as on the rig.
+MOTOR_LOOP_KD_PER_SQRT_KJ = MOTOR_LOOP_KD / math.sqrt(0.1627 * 5.15299e-4)
 #: The loop's integral gain per proportional gain (1/s) on the rig (time^-1).
 MOTOR_LOOP_KI_PER_KP = 0.5
 #: The velocity filter's cut-off (rad/s) per sample rate: 300 rad/s at 1 ms, 0.3 / h
@@ -129,15 +132,17 @@ class MotorLoop:
     ``MOTOR_LOOP_GVEL_H / h`` (the count-difference velocity is quantised).  Collocated
     PD is passive, so the loop is stable for any chain.  The gains are the rig's carried
     by ``scales`` (:mod:`sensorless.scales`: a drive scaled in torque or time gets the
-    same loop in its own units).
+    same loop in its own units); ``chain_kd`` (N m s/rad), once a stiffness is known,
+    damps the chain's first mode as the rig's ``kd`` damps the rig's.
     """
 
     def __init__(self, J_ff: float, k_t: float, h: float, i_max: float,
-                 scales: DriveScales) -> None:
+                 scales: DriveScales, chain_kd: float | None = None) -> None:
         self.J_ff, self.k_t, self.h, self.i_max = J_ff, k_t, h, i_max
         wn = MOTOR_LOOP_WN * scales.factor(time=-1)
         self.kp = J_ff * wn * wn
-        self.kd = MOTOR_LOOP_KD * scales.factor(torque=1, time=1)
+        self.kd = (MOTOR_LOOP_KD * scales.factor(torque=1, time=1) if chain_kd is None
+                   else chain_kd)
         self.ki = self.kp * (MOTOR_LOOP_KI_PER_KP * scales.factor(time=-1))
         self.vel = FirstOrderLag(MOTOR_LOOP_GVEL_H / h, h)
         self.integ = 0.0

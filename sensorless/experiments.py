@@ -33,7 +33,7 @@ from flexdrive_common.errors import ParameterError, require_non_negative, requir
 from flexdrive_common.chain import modal_frequencies
 from sensorless.config import MULTISINE_LINES, NOMINAL_J, DriveData, IdentificationConfig
 from sensorless.estimates import ActuatorEstimate
-from sensorless.excitation import MotorLoop, MultiSine, VelocityProfile, ramp
+from sensorless.excitation import MOTOR_LOOP_KD_PER_SQRT_KJ, MotorLoop, MultiSine, VelocityProfile, ramp
 from sensorless.measurement import Sample
 from sensorless.scales import DriveScales
 
@@ -60,6 +60,20 @@ def band_for(w1: float) -> float:
         return math.nan
     steps = round(BAND_STEPS_PER_OCTAVE * math.log2(w1 / W1_RIG))
     return F_INIT_RIG * 2.0 ** (steps / BAND_STEPS_PER_OCTAVE)
+
+
+#: How far (octaves) a band may sit from the rig's placement against the first mode
+#: before experiment 2 runs again: half an octave either way (the stiffness half to twice
+#: the rig's at its inertias), which holds the rig's band over the range it was validated
+#: on (k -32 .. +54 %) and keeps every line below 0.42 of the first mode (the
+#: identification check asks for 0.6).
+BAND_TOLERANCE_OCTAVES = 0.5
+
+
+def band_stands(f_init: float, w1: float) -> bool:
+    """Whether the band on ``f_init`` (rad/s) suits a chain whose first mode is ``w1``
+    (rad/s): within :data:`BAND_TOLERANCE_OCTAVES` of the rig's placement."""
+    return abs(math.log2((f_init / w1) / (F_INIT_RIG / W1_RIG))) <= BAND_TOLERANCE_OCTAVES
 
 
 @dataclass(frozen=True)
@@ -218,6 +232,8 @@ class ChainExperiment(_Experiment):
     Args:
         drive: the known drive data.
         ident: ``f_init`` and ``excitation``.
+        k_est: a stiffness estimate (N m/rad) from an earlier run: the motor loop's
+            damping is then made for it (:data:`~sensorless.excitation.MOTOR_LOOP_KD_PER_SQRT_KJ`).
         f_init: the fundamental of this run (rad/s); None: ``ident``'s, or with
             ``f_init`` -1 the rig's first band (:data:`F_INIT_RIG`) in the drive's time.
         actuator: experiment 1's result (the loop's ``k_t`` and friction feed-forward).
@@ -231,15 +247,17 @@ class ChainExperiment(_Experiment):
         t_final: rest at the end (s).
 
     The amplitudes and times are the rig's with ``f_init`` = 1 rad/s
-    (:data:`sensorless.scales.RIG`): times scale with the excitation's period
-    (``t_settle`` 0.48 periods), the multi-sine's amplitude with ``1 / (time f_init)^2``
-    (the same share of the peak torque on every drive and band); the paper's single
-    sine keeps its angle.
+    (:data:`sensorless.scales.RIG`): times scale with the slower of the excitation's
+    period and the drive's time (``t_settle`` 0.48 periods on the rig), the multi-sine's
+    amplitude with ``1 / (time f_init)^2`` above the rig's band (the same share of the
+    peak torque) and not beyond the rig's 0.3 rad below it; the paper's single sine keeps
+    its angle.
         theta_m0: the count angle at the start (rad); the reference is absolute.
     """
 
     def __init__(self, drive: DriveData, ident: IdentificationConfig, actuator: ActuatorEstimate,
-                 f_init: float | None = None, n_lines: int = MULTISINE_LINES, amplitude: float = 0.3,
+                 f_init: float | None = None, k_est: float | None = None,
+                 n_lines: int = MULTISINE_LINES, amplitude: float = 0.3,
                  sine_amplitude: float = 2.0, drift: float = 1.25, t_ramp: float = 1.5,
                  t_settle: float = 3.0, t_final: float = 1.0, theta_m0: float = 0.0) -> None:
         super().__init__(drive.sample_time)
@@ -265,13 +283,23 @@ class ChainExperiment(_Experiment):
         # periods of f_init, amplitudes for the same share of the peak torque (the
         # rigid-body torque of a line is J_total a w^2, a share of torque = inertia/time^2)
         per = F_INIT_RIG / self.f_init
-        t_ramp, t_settle, t_final = t_ramp * per, t_settle * per, t_final * per
-        amplitude = amplitude * (per / DriveScales.of(drive).factor(time=1)) ** 2
+        ft = DriveScales.of(drive).factor(time=1)
+        # settling: the slower of the band's and the motor loop's time (the loop's
+        # transients leak into the lines; its gains are in the drive's time)
+        slow = max(per, ft)
+        t_ramp, t_settle, t_final = t_ramp * slow, t_settle * slow, t_final * slow
+        # at most the rig's share of the peak torque, and at most the rig's angle
+        amplitude = amplitude * min(1.0, (per / ft) ** 2)
         self.sine = (MultiSine(self.f_init, h, n_lines, amplitude) if self.multisine
                      else MultiSine(self.f_init, h, 1, sine_amplitude))
         self.N0, self.lines_w = self.sine.N0, self.sine.w
+        # whole periods analysed per direction: as many as take the rig's one period in
+        # this drive's time (a band above the rig's gets more periods: the same data)
+        rig_period = 2.0 * math.pi / F_INIT_RIG * DriveScales.of(drive).factor(time=1)
+        self.periods = max(1, int(round(rig_period / (self.N0 * h))))
+        n_win = self.periods * self.N0
         v_d = drift * self.sine.peak_speed
-        T1 = t_settle + self.N0 * h
+        T1 = t_settle + n_win * h
         seg = [(t_ramp, 0.0, v_d), (T1, v_d, v_d), (t_ramp, v_d, -v_d), (T1, -v_d, -v_d),
                (t_ramp, -v_d, 0.0), (t_final, 0.0, 0.0)]
         self.drift_profile = VelocityProfile(seg)
@@ -280,11 +308,13 @@ class ChainExperiment(_Experiment):
         k_end1 = int(round((t_ramp + T1) / h))
         k_end2 = int(round((2 * t_ramp + 2 * T1) / h))
         #: the analysis periods (first sample, last+1), forward and backward
-        self.windows = ((k_end1 - self.N0, k_end1), (k_end2 - self.N0, k_end2))
+        self.windows = ((k_end1 - n_win, k_end1), (k_end2 - n_win, k_end2))
         self.n_steps = int(round(self.drift_profile.duration / h))
         self.S_total = float(sum(drive.J))
+        chain_kd = (None if k_est is None
+                    else MOTOR_LOOP_KD_PER_SQRT_KJ * math.sqrt(k_est * drive.J[0]))
         self.loop = MotorLoop(drive.J_m_nom + self.S_total, actuator.k_t, h, drive.i_max,
-                              DriveScales.of(drive))
+                              DriveScales.of(drive), chain_kd)
         self.theta_m0 = float(theta_m0)
         self.w_hat = 0.0  # rigid-motion velocity (Eq. 10, c1 = c2 = 0), end of step
         self.theta_hat_rigid = 0.0

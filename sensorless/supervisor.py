@@ -29,7 +29,7 @@ from sensorless.damped_pid import DampedPid
 from sensorless.dither import PeriodMean, dither_counts
 from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
 from sensorless.experiments import (BAND_RUNS, F_INIT_RIG, ActuatorExperiment, ChainExperiment,
-                                    band_for)
+                                    band_for, band_stands)
 from sensorless.fits import fit_actuator, fit_chain
 from sensorless.kalman import KalmanTuning
 from sensorless.laws import ControlLaw, ControlStart, ForcingTest, PaperPid
@@ -104,6 +104,7 @@ class SensorlessController:
         #: experiment 2's fundamental (rad/s; None until it starts) and its runs so far
         self.f_init: float | None = None
         self.band_runs = 1
+        self.k_est: float | None = None  # the last run's stiffness (N m/rad), for the next
         self.actuator: ActuatorEstimate | None = None
         self.chain: ChainEstimate | None = None
         self.model: IdentifiedModel | None = None
@@ -153,25 +154,27 @@ class SensorlessController:
         self.measure.set_actuator(self.cfg.drive.J_m_nom, actuator.k_t,
                                   *actuator.friction_coefficients)
         self.exp = ChainExperiment(self.cfg.drive, self.cfg.identification, actuator,
-                                   f_init=self.f_init, theta_m0=theta_m0)
+                                   f_init=self.f_init, k_est=self.k_est, theta_m0=theta_m0)
         if self.f_init is not None:  # a band of its own: what it needs, before it starts
             needs = chain_needs(self.cfg, self.exp)
             check_travel(self.cfg, needs)
             self.notes.append(needs.line(self.cfg.drive.i_max))
         self.f_init = self.exp.f_init
 
-    def _band_moves(self, k_hat: float) -> bool:
-        """With ``f_init`` -1: whether the first mode of the chain of stiffness ``k_hat``
-        (N m/rad: the upper end of the impedance fit's interval, so a run whose lines
-        sat too low to see the chain moves up as far as its data allow) and the told
-        inertias asks for another band
+    def _band_moves(self, k_hat: float, k_ci: float) -> bool:
+        """With ``f_init`` -1: whether the first mode of the chain of stiffness
+        ``k_hat + k_ci`` (N m/rad: the upper end of the impedance fit's interval, so a
+        run whose lines sat too low to see the chain moves up as far as its data allow)
+        and the told inertias asks for another band
         (:func:`~sensorless.experiments.band_for`); if so, experiment 2 runs again on it
         from where the motor is (at most ``BAND_RUNS`` runs in all)."""
         if not self.cfg.identification.auto_band or self.band_runs >= BAND_RUNS:
             return False
-        d = self.cfg.drive
-        w1 = (float(modal_frequencies(d.J_m_nom, d.J, k_hat)[0])
-              if math.isfinite(k_hat) and k_hat > 0.0 else math.nan)
+        d, k_up = self.cfg.drive, k_hat + k_ci
+        w1 = (float(modal_frequencies(d.J_m_nom, d.J, k_up)[0])
+              if math.isfinite(k_up) and k_up > 0.0 else math.nan)
+        if math.isfinite(w1) and band_stands(self.f_init, w1):
+            return False
         f_new = band_for(w1)
         if not math.isfinite(f_new):
             f_new = 4.0 * self.f_init
@@ -181,6 +184,7 @@ class SensorlessController:
                              f"{w1:.4g} rad/s: again at f_init = {f_new:.4g} rad/s")
         self.band_runs += 1
         self.f_init = f_new
+        self.k_est = k_hat if math.isfinite(k_hat) and k_hat > 0.0 else None
         self._start_chain_experiment(self.actuator, self.measure.angle.value)
         return True
 
@@ -232,7 +236,8 @@ class SensorlessController:
         loads 0.09-0.24 deg p-p, its first mode's 0.044).  Exactly the drive's own on
         the rig."""
         w1 = float(modal_frequencies(model.J_m, model.J, model.k)[0])
-        return self.scales.with_time(RIG.time * F_INIT_RIG / band_for(w1))
+        band = F_INIT_RIG if band_stands(F_INIT_RIG, w1) else band_for(w1)
+        return self.scales.with_time(RIG.time * F_INIT_RIG / band)
 
     def _make_law(self, start: ControlStart) -> ControlLaw:
         cfg = self.cfg
@@ -247,7 +252,7 @@ class SensorlessController:
         cfg, exp = self.cfg, self.exp
         self.chain = fit_chain(exp.records(), exp.windows, exp.lines_w, cfg.drive, self.actuator,
                                cfg.measurement.g_dist, exp.multisine)
-        if self._band_moves(self.chain.k_hat + self.chain.k_ci):
+        if self._band_moves(self.chain.k_hat, self.chain.k_ci):
             return
         model = identify(self.actuator, self.chain, cfg.drive, cfg.identification.k_source)
         if cfg.control.fail_safe:
@@ -367,6 +372,7 @@ class SensorlessController:
         """Everything needed to continue bit for bit (JSON-able): ``{block: state}``."""
         return {
             "out": asdict(self.out), "f_init": self.f_init, "band_runs": self.band_runs,
+            "k_est": self.k_est,
             "t_now": self.t_now, "t_phase": self.t_phase, "theta_hold": self.theta_hold,
             "u_last": self.u_last, "tau_known": self.tau_known,
             "measure": self.measure.get_state(),
@@ -391,7 +397,7 @@ class SensorlessController:
         self.model = IdentifiedModel.from_dict(st["model"]) if st["model"] else None
         self.measure = Measurement(cfg.measurement.g_dist, self.h)
         self.exp = self.observers = self.law = self.start = self.monitor = None
-        self.f_init, self.band_runs = st["f_init"], int(st["band_runs"])
+        self.f_init, self.band_runs, self.k_est = st["f_init"], int(st["band_runs"]), st["k_est"]
         if self.phase == P_EXP1:
             self.exp = ActuatorExperiment(cfg.drive)
         elif self.phase == P_EXP2:
