@@ -62,6 +62,10 @@ _REALS = (
                            "(the integral and the motor's friction make a stick-slip limit "
                            "cycle at rest), and integrates again for 3 s when the torque the "
                            "observer holds moves by 0.3 mN m; 0: it always integrates"),
+    ("fault_hold_time", "s", "fault_reaction 1: the hold of the motor after a fault releases "
+                             "(i_ref 0) this long after the fault; 0 (default): never"),
+    ("tau_load_start", "N.m", "static load-side torque to control with in mode 2 (tau_load_hat "
+                              "of an earlier run; positive in +theta, like tau_ext)"),
 )
 #: Integer parameters: (name, description).
 _INTEGERS = (
@@ -87,7 +91,12 @@ _INTEGERS = (
     ("excitation", "experiment 2's input: 0 the paper's sine at f_init, 1 a multi-sine on "
                    "multiples of f_init below the first resonance"),
     ("fail_safe", "1: the controller checks that its model fits the plant and stops itself "
-                  "(fault, i_ref 0) where it does not; 0: never (to measure a law as it is)"),
+                  "(fault, fault_reaction) where it does not; 0: never (to measure a law as it "
+                  "is)"),
+    ("fault_reaction", "on a fault: 1 (default) the command ramps into a hold of the motor at "
+                       "its angle at the fault (a collocated loop on the motor's count, the "
+                       "static torque fed forward), released after fault_hold_time or when "
+                       "the command sits 0.5 s at its limit; 0 release (i_ref 0 at once)"),
 )
 #: Real outputs beyond the per-load arrays: (name, unit, description).
 _OUTPUTS = (
@@ -170,7 +179,8 @@ class SensorlessPID(FacadeBase):
         self.register_variable(Boolean(
             "fault", causality=_OUT, variability=Fmi2Variability.discrete, initial=Fmi2Initial.exact,
             description="true once the controller has stopped itself because its model does not "
-                        "fit the plant (i_ref 0 from then on; the log names the check)",
+                        "fit the plant (then the motor is held at its angle, or released with "
+                        "fault_reaction 0; the log names the check and the reaction)",
             getter=lambda: bool(self.ctrl.out.fault) if self.ctrl else False))
 
     def _out(self, name: str, i: int | None = None) -> float:

@@ -279,6 +279,12 @@ class ControlConfig:
             the observer holds changes (:mod:`sensorless.integral`: at rest the integral
             and the motor's friction make a stick-slip limit cycle); 0: it always
             integrates.
+        fault_reaction: on a fault (phase 9): 1 hold the motor at its angle at the fault
+            (:mod:`sensorless.fault_reaction`), 0 release it (command 0 at once).
+        fault_hold_time: the hold releases this long after the fault (s); 0: never.
+        tau_load_start: mode 2's static load-side torque (N m, +theta, like
+            ``tau_ext``; ``tau_load_hat`` of an identification): the observer starts
+            with the chain deflected by it.
     """
 
     control_law: int = LAW_PRODUCT
@@ -295,9 +301,16 @@ class ControlConfig:
     dither_freq: float = DITHER_AUTO
     dither_trigger: float = DITHER_AUTO
     integral_hold: float = 2.0
+    fault_reaction: int = 1
+    fault_hold_time: float = 0.0
+    tau_load_start: float = 0.0
 
     def __post_init__(self) -> None:
         _choice("fail_safe", self.fail_safe, {0: "off", 1: "on"})
+        _choice("fault_reaction", self.fault_reaction, {0: "release", 1: "hold"})
+        require_non_negative("fault_hold_time", self.fault_hold_time)
+        if not math.isfinite(self.tau_load_start):
+            raise ParameterError("tau_load_start", self.tau_load_start, "must be finite")
         require_non_negative("integral_hold", self.integral_hold)
         if self.dither != DITHER_AUTO:
             require_non_negative("dither", self.dither)

@@ -130,6 +130,9 @@ class Monitor:
         self.sign = 0.0
         self.duty = 0.0  # averaged share of samples at a limit
         self.nu = 0.0  # averaged |innovation|
+        #: the command averaged over t_window (A): the static torque the loop held, for
+        #: the fault reaction (sensorless.fault_reaction)
+        self.u_mean = 0.0
         self.k = 0
         self._at_limit = self.i_max * (1.0 - 1e-9)
 
@@ -148,6 +151,7 @@ class Monitor:
             self.run = 0
         self.sign = s
         self.duty = a * self.duty + (1.0 - a) * (1.0 if at else 0.0)
+        self.u_mean = a * self.u_mean + (1.0 - a) * u
         # the count angle's span over consecutive windows of t_window
         self.window.add(theta_m)
         self.nu = a * self.nu + (1.0 - a) * abs(innovation)
@@ -180,10 +184,12 @@ class Monitor:
                                     f"{math.degrees(self.span_max):.3g} deg)")
 
     def get_state(self) -> dict[str, Any]:
-        return {**{k: getattr(self, k) for k in ("run", "sign", "duty", "nu", "k", "swinging")},
+        return {**{k: getattr(self, k) for k in ("run", "sign", "duty", "nu", "k", "swinging",
+                                                 "u_mean")},
                 **self.window.get_state()}
 
     def set_state(self, st: dict[str, Any]) -> None:
         self.run, self.k, self.swinging = int(st["run"]), int(st["k"]), int(st["swinging"])
         self.sign, self.duty, self.nu = (float(st[k]) for k in ("sign", "duty", "nu"))
+        self.u_mean = float(st.get("u_mean", 0.0))
         self.window.set_state(st)

@@ -11,8 +11,9 @@ the control law (:mod:`~sensorless.laws`).
 
 Phases (the FMU's ``phase`` output, :data:`PHASES`): mode 0 runs 1 -> 2 -> 4 (or 5),
 mode 1 runs 1 -> 2 -> 3, mode 2 starts in 4 (or 5) with the start values.  Phase 9:
-the controller has stopped itself (``out.fault``, command 0 from then on, the reason in
-:attr:`SensorlessController.messages`).
+the controller has stopped itself (``out.fault``, the reason in
+:attr:`SensorlessController.messages`); the command then holds the motor at its angle
+(``fault_reaction`` 1, :mod:`~sensorless.fault_reaction`) or is 0 (``fault_reaction`` 0).
 """
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ from sensorless.config import MODE_CONTROL, MODE_IDENTIFY, LAW_PAPER, LAW_PRODUC
 from sensorless.damped_pid import DampedPid
 from sensorless.dither import PeriodMean, dither_counts
 from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
+from sensorless.fault_reaction import REACTION_HOLD, FaultHold
 from sensorless.experiments import BAND_RUNS, ActuatorExperiment, ChainExperiment, band_for
 from sensorless.fits import fit_actuator, fit_chain
 from sensorless.kalman import KalmanTuning
@@ -45,7 +47,8 @@ PHASES: dict[int, str] = {
     3: "identified, motor released (mode 1 ends here)",
     4: "control",
     5: "estimation test: forcing through the resonances (Fig. 7)",
-    9: "fault: the controller stopped itself (command 0; the log says which check failed)",
+    9: "fault: the controller stopped itself (the motor held at its angle, or released with "
+       "fault_reaction 0; the log says which check failed)",
 }
 P_INIT, P_EXP1, P_EXP2, P_IDENTIFIED, P_CONTROL, P_FORCING = range(6)
 P_FAULT = 9
@@ -115,17 +118,20 @@ class SensorlessController:
         self.u_last = 0.0  # the command the plant applies over the coming step (A)
         self.tau_known = 0.0  # the motor torque the observer is told of (N m)
         self.ext_mean: PeriodMean | None = None  # tau_ext_hat's reading while the dither runs
+        self.reaction: FaultHold | None = None  # the hold after a fault (fault_reaction 1)
         #: what the controller has to say (the FMU logs and clears it after each step)
         self.messages: list[str] = []
         self._handlers: dict[int, Callable[[Sample], float]] = {
             P_EXP1: self._step_actuator, P_EXP2: self._step_chain,
-            P_CONTROL: self._step_control, P_FORCING: self._step_control}
+            P_CONTROL: self._step_control, P_FORCING: self._step_control,
+            P_FAULT: self._step_fault}
         if cfg.mode == MODE_CONTROL:
             s = cfg.start
             self._enter_control(IdentifiedModel(
                 J_m=cfg.drive.J_m_nom, J=tuple(cfg.drive.J), k=s.k_hat_start, B=s.B_hat_start,
                 k_t=cfg.drive.k_t_nom, tau_coulomb=s.tau_coulomb_start, b_visc=s.b_visc_start,
-                current_bandwidth=s.current_bandwidth_start))
+                current_bandwidth=s.current_bandwidth_start,
+                tau_load=cfg.control.tau_load_start))
         else:
             self.exp = ActuatorExperiment(cfg.drive)
             self._set_phase(P_EXP1)
@@ -241,12 +247,47 @@ class SensorlessController:
             self._enter_control(model)
 
     def fault(self, check: str, detail: str) -> None:
-        """Stop: command 0 from now on, phase 9, ``out.fault``; says which check failed."""
+        """Stop: phase 9, ``out.fault``, the reaction (``fault_reaction``: hold or
+        release); says which check failed and what the reaction does."""
+        if self.cfg.control.fault_reaction == REACTION_HOLD:
+            self.reaction = self._fault_hold()
+            what = (f"it holds the motor at its angle {self.reaction.theta0:.6g} rad, "
+                    f"{-self.reaction.tau_static:+.4g} N m fed forward (fault_reaction 1)")
+        else:
+            what = "i_ref = 0 from now on (fault_reaction 0)"
         self.messages.append(f"fault at t = {self.t_now:.3f} s: {check}: {detail}; "
-                             "the controller has stopped itself (i_ref = 0 from now on)")
+                             f"the controller has stopped itself: {what}")
         self.exp = self.observers = self.law = self.monitor = None
         self.out.fault = True
         self._set_phase(P_FAULT)
+
+    def _fault_hold(self) -> FaultHold:
+        """The hold of the motor where it is now, on what the controller knows: the
+        static torque the loop held in control (the command's mean over the monitor's
+        window: on a chain that swings, the observer's disturbance estimates at one
+        instant are off by several times it) or, before control, the identified load
+        torque; the torque constant and first mode of the model, else of experiment 1
+        and the data sheet."""
+        cfg, model, act = self.cfg, self.model, self.actuator
+        k_t = model.k_t if model else (act.k_t if act else cfg.drive.k_t_nom)
+        if self.monitor is not None and self.monitor.k > 0:
+            tau_static = -k_t * self.monitor.u_mean
+        else:
+            tau_static = model.tau_load if model else (act.tau_load if act else 0.0)
+        ramp_time = self.scales.time
+        if model is not None:
+            ramp_time = 2.0 * math.pi / float(modal_frequencies(model.J_m, model.J, model.k)[0])
+        return FaultHold(cfg.drive, k_t, self.t_now, self.measure.angle.value, self.u_last,
+                         tau_static, ramp_time, cfg.control.fault_hold_time,
+                         MonitorConfig().scaled(self.scales).t_limit)
+
+    def _step_fault(self, s: Sample) -> float:
+        if self.reaction is None:
+            return 0.0
+        u, msg = self.reaction.step(s.t, s.theta_m, s.omega_m)
+        if msg is not None:
+            self.messages.append(msg)
+        return u
 
     # ------------------------------------------------------------------ per step
     def step(self, i_a: float, omega_m: float) -> ControllerOutputs:
@@ -262,13 +303,13 @@ class SensorlessController:
             u = handler(s) if handler is not None else 0.0
         except FaultDetected as err:
             self.fault(err.check, err.detail)
-            u = 0.0
+            u = self._step_fault(s)
         except (FlexDriveError, np.linalg.LinAlgError, ValueError) as err:
             # an identification outside physical sense, or a model no law can be
             # designed for (the Riccati equations have no solution)
             self.fault("identification" if self.phase in (P_EXP1, P_EXP2) else "control design",
                        str(err))
-            u = 0.0
+            u = self._step_fault(s)
         if self.phase in (P_IDENTIFIED, P_FAULT):
             out.theta_hat = [s.theta_m] * self.cfg.n
         out.i_ref = float(u)
@@ -356,6 +397,7 @@ class SensorlessController:
             "law": self.law.get_state() if self.law else None,
             "monitor": self.monitor.get_state() if self.monitor else None,
             "ext_mean": self.ext_mean.get_state() if self.ext_mean else None,
+            "reaction": self.reaction.get_state() if self.reaction else None,
         }
 
     def set_state(self, st: dict[str, Any]) -> None:
@@ -392,4 +434,6 @@ class SensorlessController:
         if st.get("ext_mean") is not None:
             self.ext_mean = PeriodMean(len(st["ext_mean"]["buf"]))
             self.ext_mean.set_state(st["ext_mean"])
+        self.reaction = (FaultHold.from_state(cfg.drive, st["reaction"])
+                         if st.get("reaction") is not None else None)
         self.messages = []

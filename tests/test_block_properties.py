@@ -485,10 +485,10 @@ def test_damped_pid_feedforward_within_its_share(par: dict[str, Any], rigid: flo
 @given(data=st.data())
 def test_controller_mode2_bounded_and_restores(law: int, observer: int, data) -> None:
     """The supervisor in mode 2 (start values drawn): every output finite, the command
-    within +-i_max, a fault final with the command 0; restore into a fresh controller
+    within +-i_max, a fault final with the command 0 (``fault_reaction`` 0); restore into a fresh controller
     (as an FMU instance)."""
     par = data.draw(control_params(law))
-    par.update(mode=2, observer=observer, k_hat_start=data.draw(st.floats(0.08, 0.3)),
+    par.update(mode=2, observer=observer, fault_reaction=0, k_hat_start=data.draw(st.floats(0.08, 0.3)),
                B_hat_start=data.draw(st.sampled_from([0.0, 8.82e-6, 3e-5])),
                tau_coulomb_start=data.draw(st.sampled_from([0.0, 2e-4])),
                b_visc_start=data.draw(st.sampled_from([0.0, 1e-6])))

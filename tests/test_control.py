@@ -376,7 +376,8 @@ def test_gains_in_use_are_reported_and_unstable_gains_refused() -> None:
     assert (out.kp_used, out.ki_used, out.kd_used) == tuple(BASE_GAINS[g] for g in ("kp", "ki", "kd"))
     own = SensorlessController(config(mode=2)).step(0.0, 0.0)
     assert own.kp_used > 0 and own.ki_used > 0 and own.kd_used > 0
-    bad = SensorlessController(config(mode=2, **{**BASE_GAINS, "kd": 4 * BASE_GAINS["kd"]}))
+    bad = SensorlessController(config(mode=2, fault_reaction=0,
+                                      **{**BASE_GAINS, "kd": 4 * BASE_GAINS["kd"]}))
     out = bad.step(0.0, 0.0)
     assert out.fault and out.phase == 9 and out.i_ref == 0.0
     assert any("control design" in m and "unstable" in m for m in bad.messages), bad.messages

@@ -3,7 +3,8 @@ judged on what the controller commands and on the plant's TRUE angles.
 
 A mismatched plant is either controlled (the controlled load within 1 deg of its
 set-point and every load still) or stopped by the fail-safe: ``fault`` true, phase 9,
-``i_ref`` 0 from then on, the check named in the log; never is the command at the
+``i_ref`` 0 from then on (``fault_reaction`` 0 here; the hold is in
+tests/test_fault_reaction.py), the check named in the log; never is the command at the
 current limit for more than 1 s in a row.  The nominal rig never faults.
 """
 from __future__ import annotations
@@ -78,7 +79,7 @@ def test_mismatched_plant_controlled_or_stopped(name: str) -> None:
     """Controlled (within 1 deg, still) or stopped, never 1 s at the limit; 20 s: with
     the told k 63 % above the plant's (k 0.1) the loop diverges slowly (the loads
     swing 0.7 deg at 6 s, 8 deg at 14 s) and the fail-safe stops it at 17 s."""
-    u, th, log, ctrl = run(MISMATCHED[name], T=20.0)
+    u, th, log, ctrl = run(MISMATCHED[name], T=20.0, fault_reaction=0)
     assert longest_at_limit(u) <= 1.0
     if ctrl.out.fault:
         assert ctrl.out.phase == P_FAULT
@@ -104,7 +105,8 @@ def test_slow_current_loop_controlled_or_stopped(bandwidth: float) -> None:
     7 % low, and the fail-safe refuses the identification: the motor is released at the
     end of experiment 2, never held at the current limit."""
     # mode 0: both experiments, then control of load 3 at 90 deg
-    u, th, log, ctrl = closed_loop({"mode": 0, "controlled_mass": 3, "theta_ref": math.pi / 2},
+    u, th, log, ctrl = closed_loop({"mode": 0, "controlled_mass": 3, "theta_ref": math.pi / 2,
+                                    "fault_reaction": 0},
                                    {"current_bandwidth": bandwidth}, 44.0)
     assert longest_at_limit(u) <= 1.0
     if bandwidth == 250.0:

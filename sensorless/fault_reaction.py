@@ -1,0 +1,107 @@
+"""What the controller does once it has stopped itself (phase 9): a controlled stop
+(issue #25).
+
+``fault_reaction`` 1 (:data:`REACTION_HOLD`, the default): :class:`FaultHold` holds the
+motor at its count angle at the fault with the collocated
+:class:`~sensorless.excitation.MotorLoop` the experiments use (motor angle and
+velocity: passive, hence stable for any chain, its gains the drive's scales'), the
+static torque the controller knew at the fault fed forward and the loop's integral
+absorbing the rest.  The chain's motion decays through the loop's damping.  The
+command ramps from its last value into the hold, and the hold releases (command 0)
+after ``fault_hold_time`` s (0: never) or when it cannot hold (the command at one
+current limit for ``t_limit`` s in a row: a torque beyond the drive).
+``fault_reaction`` 0 (:data:`REACTION_RELEASE`): command 0 at once.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from sensorless.config import DriveData
+from sensorless.excitation import MotorLoop, ramp
+from sensorless.scales import DriveScales
+
+REACTION_RELEASE, REACTION_HOLD = 0, 1
+
+
+class FaultHold:
+    """The hold (module docstring).
+
+    Args:
+        drive: what the controller is told of the drive (``i_max``, inertias, step).
+        k_t: the torque constant in use (N m/A: identified, or the nominal one).
+        t0: time of the fault (s); theta0: the count angle then (rad), held.
+        u0: the command over the step before the fault (A), the ramp's start.
+        tau_static: the static torque on the chain the controller knew at the fault
+            (N m, +theta, like ``tau_ext``): fed forward as ``-tau_static``.
+        ramp_time: the ramp from ``u0`` into the hold (s): one period of the identified
+            first mode (a raised cosine over it puts little energy into that mode), or
+            the drive's time scale where no chain is identified yet.
+        hold_time: release this long after the fault (s); 0: hold for ever.
+        t_limit: release once the command sits at one limit this long (s): the
+            monitor's own bound, so the motor is never at its limit for more than
+            twice it (1 s on any drive) across the fault.
+    """
+
+    def __init__(self, drive: DriveData, k_t: float, t0: float, theta0: float, u0: float,
+                 tau_static: float, ramp_time: float, hold_time: float,
+                 t_limit: float) -> None:
+        self.drive, self.k_t = drive, float(k_t)
+        self.t0, self.theta0, self.u0 = float(t0), float(theta0), float(u0)
+        self.tau_static = float(tau_static)
+        self.ramp_time, self.hold_time, self.t_limit = float(ramp_time), float(hold_time), float(t_limit)
+        self.h, self.i_max = drive.sample_time, drive.i_max
+        self.loop = MotorLoop(drive.J_m_nom + math.fsum(drive.J), self.k_t, self.h, self.i_max,
+                              DriveScales.of(drive))
+        self.released = False
+        self.run = 0  # samples in a row at one limit
+        self.sign = 0.0
+        self.u = self.u0
+        self._at_limit = self.i_max * (1.0 - 1e-9)
+
+    @property
+    def torque(self) -> float:
+        """The motor torque the hold commands now (N m)."""
+        return self.k_t * self.u
+
+    def step(self, t: float, theta_m: float, omega_m: float) -> tuple[float, str | None]:
+        """One sample: the command (A) and, when the hold releases now, what to log."""
+        if self.released:
+            return 0.0, None
+        u_hold = self.loop.step(theta_m, omega_m, (self.theta0, 0.0, 0.0), -self.tau_static)
+        r = ramp(t - self.t0 + self.h, self.ramp_time)[0]
+        u = (1.0 - r) * self.u0 + r * u_hold
+        s = (1.0 if u > 0.0 else -1.0) if abs(u) >= self._at_limit else 0.0
+        self.run = self.run + 1 if s != 0.0 and s == self.sign else (1 if s != 0.0 else 0)
+        self.sign = s
+        why = None
+        if self.run * self.h >= self.t_limit:
+            why = (f"the command sat at {s * self.i_max:+g} A for {self.run * self.h:.3f} s: the "
+                   "motor cannot be held (a torque beyond the drive)")
+        elif self.hold_time > 0.0 and t - self.t0 >= self.hold_time:
+            why = f"fault_hold_time = {self.hold_time:g} s has passed"
+        if why is None:
+            self.u = u
+            return u, None
+        self.released = True
+        msg = (f"fault hold released at t = {t:.3f} s: {why}; the motor released "
+               f"{self.torque:+.4g} N m (i_ref {self.u:+.4g} A -> 0)")
+        self.u = 0.0
+        return 0.0, msg
+
+    def get_state(self) -> dict[str, Any]:
+        return {"k_t": self.k_t, "t0": self.t0, "theta0": self.theta0, "u0": self.u0,
+                "tau_static": self.tau_static, "ramp_time": self.ramp_time,
+                "hold_time": self.hold_time, "t_limit": self.t_limit,
+                "loop": self.loop.get_state(), "released": self.released, "run": self.run,
+                "sign": self.sign, "u": self.u}
+
+    @classmethod
+    def from_state(cls, drive: DriveData, st: dict[str, Any]) -> "FaultHold":
+        """The hold :meth:`get_state` saved, continued bit for bit."""
+        hold = cls(drive, *(float(st[k]) for k in ("k_t", "t0", "theta0", "u0", "tau_static",
+                                                    "ramp_time", "hold_time", "t_limit")))
+        hold.loop.set_state(st["loop"])
+        hold.released, hold.run = bool(st["released"]), int(st["run"])
+        hold.sign, hold.u = float(st["sign"]), float(st["u"])
+        return hold
