@@ -33,7 +33,7 @@ SOURCE = Path(__file__).with_name("fastpath.c")
 MODULE = "_fastpath"
 #: gcc's options: IEEE arithmetic as written (see the module docstring), no debug
 #: information, stripped, so that the bytes depend on the source, the compiler and the
-#: Python headers only.
+#: Python headers only (their folder mapped away: :func:`compile_module`).
 CFLAGS = ("-std=gnu11", "-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math",
           "-fvisibility=hidden", "-s", "-Wall", "-Wextra", "-Werror",
           "-Wno-missing-field-initializers", "-Wno-cast-function-type",
@@ -59,7 +59,9 @@ def compile_module(out: Path, source: Path = SOURCE) -> None:
     include = sysconfig.get_paths()["include"]
     if not Path(include, "Python.h").exists():
         raise OSError(f"Python.h not found in {include} (install the Python headers)")
-    cmd = [gcc, *CFLAGS, f"-I{include}", f'-DFASTPATH_SOURCE_SHA="{source_sha(source)}"',
+    # the headers' inline asserts name their file: as "python/...", not this machine's path
+    cmd = [gcc, *CFLAGS, f"-I{include}", f"-fmacro-prefix-map={include}=python",
+           f'-DFASTPATH_SOURCE_SHA="{source_sha(source)}"',
            "-o", str(out), source.name]
     env = {**os.environ, "LC_ALL": "C", "SOURCE_DATE_EPOCH": "0"}
     proc = subprocess.run(cmd, cwd=source.parent, capture_output=True, text=True, env=env)

@@ -18,8 +18,11 @@ non-reproducible (NOTES.md, "Anchors for the FMI side"):
   interpreter in hosts that are not Python and forwards every FMI function to
   PythonFMU's binary, shipped unchanged beside it (NOTES.md, "Hosts that are not
   Python");
-- ``resources/flexdrive_python.txt``: for the loader, the python that built the FMU and
-  the modules the FMU's Python code imports from outside the FMU;
+- ``resources/flexdrive_python.txt``: for the loader, the modules the FMU's Python code
+  imports from outside the FMU and the oldest Python it runs on; it names no interpreter
+  (the loader takes ``$FLEXDRIVE_PYTHON``, else ``python3`` on ``PATH``), so the bytes do
+  not depend on the machine, unless a build is asked to record its own python
+  (``record_python``: a user's build for this machine, never the committed ``dist/``);
 - ``documentation/index.html``, generated from the final model description
   (:mod:`harness.fmu_docs`).
 """
@@ -258,30 +261,38 @@ def imported_modules(stage: Path) -> list[str]:
 
 
 def python_file(modules: Iterable[str], python: str | None = None) -> bytes:
-    """``resources/flexdrive_python.txt``: the interpreter that built the FMU (the
-    loader's second choice, after ``$FLEXDRIVE_PYTHON``), the oldest Python the code
-    runs on, and the modules to check."""
+    """``resources/flexdrive_python.txt``: the oldest Python the code runs on, the
+    modules to check and, only if ``python`` is given, that interpreter (the loader's
+    choice after ``$FLEXDRIVE_PYTHON`` and before ``python3`` on ``PATH``)."""
+    if python is None:
+        tried = "# Interpreters tried: $FLEXDRIVE_PYTHON if set (only it), else python3 on PATH."
+    else:
+        tried = "# Interpreters tried: $FLEXDRIVE_PYTHON if set (only it), else this python, then python3 on PATH."
     lines = ["# Read by the FMU's Linux binary (loader/fmu_loader.c) when the host is not Python.",
-             "# Interpreters tried: $FLEXDRIVE_PYTHON if set (only it), else this python, then python3 on PATH.",
-             f"python {python or sys.executable}",
+             tried, *([f"python {python}"] if python is not None else []),
              "min_python {}.{}".format(*MIN_PYTHON),
              "modules " + " ".join(modules)]
     return ("\n".join(lines) + "\n").encode()
 
 
-def _install_loader(members: dict[str, bytes], spec: FmuSpec, modules: list[str]) -> None:
+def _install_loader(members: dict[str, bytes], spec: FmuSpec, modules: list[str],
+                    python: str | None) -> None:
     """Put the loader in as the FMU's Linux binary, PythonFMU's beside it, and the
-    loader's resources file."""
+    loader's resources file (naming ``python`` if given)."""
     binary = f"binaries/linux64/{spec.name}.so"
     if binary not in members:
         raise BuildError(f"PythonFMU's build of {spec.name} has no {binary}")
     members[f"binaries/linux64/{PYTHONFMU_BINARY}"] = members[binary]
     members[binary] = compile_loader()
-    members[f"resources/{PYTHON_FILE}"] = python_file(modules)
+    members[f"resources/{PYTHON_FILE}"] = python_file(modules, python)
 
 
-def fmu_members(spec: FmuSpec) -> dict[str, bytes]:
-    """Build ``spec`` in a temporary folder and return the FMU's members by name."""
+def fmu_members(spec: FmuSpec, record_python: bool = False) -> dict[str, bytes]:
+    """Build ``spec`` in a temporary folder and return the FMU's members by name.
+
+    ``record_python``: name this interpreter (``sys.executable``) in the loader's
+    resources file, for hosts on this machine that are not Python; the FMU's bytes then
+    depend on the machine (never for the committed ``dist/``)."""
     with tempfile.TemporaryDirectory(prefix="flexdrive_build_") as tmp:
         tmp_path = Path(tmp)
         stage = tmp_path / "stage"
@@ -312,7 +323,7 @@ def fmu_members(spec: FmuSpec) -> dict[str, bytes]:
                              f"{pythonfmu.__file__}, not from its installed package")
         units = _facade_units(script, spec.name, spec.newargs)
         modules = imported_modules(stage)
-        _install_loader(members, spec, modules)
+        _install_loader(members, spec, modules, sys.executable if record_python else None)
     # The documentation is generated from the rewritten description; the GUID (which
     # it does not show) is then derived from every member, the documentation included.
     xml = members.pop("modelDescription.xml")
@@ -338,21 +349,45 @@ def write_fmu(members: dict[str, bytes], path: Path) -> None:
     tmp.replace(path)
 
 
-def build(specs: Iterable[FmuSpec] | None = None, dest: Path = DIST) -> list[Path]:
+def closed_loop_name(plant: FmuSpec, controller: FmuSpec) -> str | None:
+    """The closed-loop FMU's file name for a plant and a controller built for the same
+    loads (``ClosedLoop.fmu``, ``ClosedLoop_n_loads5.fmu``), else None."""
+    if plant.name != "FlexibleDrive" or controller.name != "SensorlessPID":
+        return None
+    if plant.newargs != controller.newargs:
+        return None
+    return "ClosedLoop" + Path(plant.filename()).name.removeprefix("FlexibleDrive")
+
+
+def build(specs: Iterable[FmuSpec] | None = None, dest: Path = DIST,
+          record_python: bool = False) -> list[Path]:
     """Build every FMU in ``specs`` (default: the committed ones) into ``dest``.
 
-    When both default FMUs are built, also writes ``ClosedLoop.ssp`` from them.
+    When a plant and a controller for the same loads are built, also writes the
+    closed loop as one FMU (``ClosedLoop.fmu``, :mod:`harness.closed_loop_fmu`) and, for
+    the default ones, ``ClosedLoop.ssp``. ``record_python``: see :func:`fmu_members`.
     """
+    from harness.closed_loop_fmu import closed_loop_members
+
     paths = []
     chosen = default_specs() if specs is None else list(specs)
+    built: dict[str, tuple[FmuSpec, Path]] = {}
     for spec in chosen:
         path = Path(dest) / spec.filename()
         log.info("building %s", path)
-        write_fmu(fmu_members(spec), path)
+        write_fmu(fmu_members(spec, record_python), path)
         paths.append(path)
-    plant, ctrl = Path(dest) / "FlexibleDrive.fmu", Path(dest) / "SensorlessPID.fmu"
-    if plant in paths and ctrl in paths:
-        ssp = Path(dest) / "ClosedLoop.ssp"
-        write_fmu(ssp_members(plant, ctrl), ssp)
-        paths.append(ssp)
+        built[spec.name] = (spec, path)
+    if "FlexibleDrive" in built and "SensorlessPID" in built:
+        (p_spec, plant), (c_spec, ctrl) = built["FlexibleDrive"], built["SensorlessPID"]
+        name = closed_loop_name(p_spec, c_spec)
+        if name is not None:
+            if not p_spec.newargs:
+                ssp = Path(dest) / "ClosedLoop.ssp"
+                write_fmu(ssp_members(plant, ctrl), ssp)
+                paths.append(ssp)
+            path = Path(dest) / name
+            log.info("building %s", path)
+            write_fmu(closed_loop_members(plant, ctrl), path)
+            paths.append(path)
     return paths

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -22,13 +23,20 @@ def _build_args(p: argparse.ArgumentParser) -> None:
                    help="build the plant for N load inertias (file FlexibleDrive_n_loadsN.fmu)")
     p.add_argument("--controller-n", type=int, default=None, metavar="N",
                    help="build the controller for N load inertias")
+    p.add_argument("--record-python", action="store_true",
+                   help="name this python in the FMUs, for hosts on this machine that are not "
+                        "Python (tried after $FLEXDRIVE_PYTHON, before python3 on PATH); the "
+                        "bytes then depend on the machine: not for the committed dist/")
 
 
 @subcommand("build", help="build every FMU into dist/ (reproducible bytes)",
-            description="Build dist/FlexibleDrive.fmu and dist/SensorlessPID.fmu (n = 3). "
+            description="Build dist/FlexibleDrive.fmu and dist/SensorlessPID.fmu (n = 3), "
+                        "their coupling as dist/ClosedLoop.ssp and as one FMU, "
+                        "dist/ClosedLoop.fmu (fmu-manipulation-toolbox's container). "
                         "With --plant-n/--controller-n, build only those FMUs for another "
-                        "number of load inertias. Output: the .fmu files.",
-            example="flexdrive build\n  flexdrive build --plant-n 5 --dest /tmp/fmus",
+                        "number of load inertias (both with the same N: also "
+                        "ClosedLoop_n_loadsN.fmu). Output: the files.",
+            example="flexdrive build\n  flexdrive build --plant-n 5 --controller-n 5 --dest /tmp/fmus",
             configure=_build_args)
 def cmd_build(args: argparse.Namespace) -> int:
     from harness import build as b
@@ -41,7 +49,7 @@ def cmd_build(args: argparse.Namespace) -> int:
             specs.append(b.plant_spec(args.plant_n))
         if args.controller_n is not None:
             specs.append(b.controller_spec(args.controller_n))
-    for path in b.build(specs, Path(args.dest)):
+    for path in b.build(specs, Path(args.dest), record_python=args.record_python):
         say(f"built {path}")
     return 0
 
@@ -288,23 +296,31 @@ def _demo_args(p: argparse.ArgumentParser) -> None:
 
 
 @subcommand("demo", help="the main job: build the FMUs, run the closed loop, print the report",
-            description="Build dist/ (the FMUs and the SSP file), run the default closed-loop "
-                        "scenario (mode 0 on the paper's rig with realistic sensors: both "
-                        "off-line experiments, identification, then a sensorless 90 deg "
-                        "set-point of load 3) and print its report; DIR gets the trace, the "
-                        "plot and report.md. With --plant and --controller it builds "
-                        "nothing and runs those. Exit 1 if a target fails, 3 if the "
-                        "controller faults.",
+            description="Build the FMUs from the sources into DIR/fmus/ (as `flexdrive "
+                        "build` builds dist/, which it leaves as it is), run the default "
+                        "closed-loop scenario on them (mode 0 on the paper's rig with "
+                        "realistic sensors: both off-line experiments, identification, then "
+                        "a sensorless 90 deg set-point of load 3) and print its report; DIR "
+                        "gets the trace, the plot and report.md. With --plant and "
+                        "--controller it builds nothing and runs those. Exit 1 if a target "
+                        "fails, 3 if the controller faults.",
             example="flexdrive demo\n  flexdrive demo --scenario fig8_setpoint_load1",
             configure=_demo_args)
 def cmd_demo(args: argparse.Namespace) -> int:
     from harness import build as b
     from harness.workflows import report
 
+    fmus = _fmus(args)
     if not (args.plant and args.controller):
-        for path in b.build():
+        # a user's build belongs in the output folder: dist/ is committed
+        paths = b.build(b.default_specs(), Path(args.out) / "fmus")
+        for path in paths:
             say(f"built {path}")
-    return _print_report(report([args.scenario], Path(args.out), _fmus(args),
+        by_name = {p.name: p for p in paths}
+        fmus = dataclasses.replace(
+            fmus, plant=args.plant or str(by_name[b.plant_spec().filename()]),
+            controller=args.controller or str(by_name[b.controller_spec().filename()]))
+    return _print_report(report([args.scenario], Path(args.out), fmus,
                                 plots=not args.no_plots, sets=args.sets))
 
 

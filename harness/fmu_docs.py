@@ -197,13 +197,36 @@ def _step_text(root: ET.Element, vs: list[Variable]) -> str:
     return f"<p>{text} Its measurements are taken at the end of each step.</p>"
 
 
-def _hosts_html(model: str, modules: list[str], min_python: str) -> str:
+def _closed_loop_step_text(root: ET.Element) -> str:
+    exp = root.find("DefaultExperiment")
+    step = html.escape(exp.get("stepSize", "")) if exp is not None else ""
+    return (f"<p>Any communication step that is a whole multiple of {step} s: inside, the "
+            f"container steps both FMUs on {step} s (the controller's sample time), as many "
+            f"steps as the host's step holds. Outputs are the FMUs' at the end of the step.</p>")
+
+
+def _hosts_html(model: str, modules: list[str], min_python: str, closed_loop: bool = False) -> str:
     mods = ", ".join(f"<code>{html.escape(m)}</code>" for m in modules) or "nothing beyond the standard library"
+    inside = ("" if not closed_loop else
+              "<p>This FMU is an FMU container (fmu-manipulation-toolbox): its own binary, C++, "
+              "embeds the project's FlexibleDrive and SensorlessPID FMUs (<code>resources/00</code>, "
+              "<code>resources/01</code>) and steps them; what follows holds for each of them.</p>\n")
     tools = f"""
 <h3>fmpy (Python)</h3>
 <pre>fmpy simulate {model}.fmu --stop-time 2 --output-interval 1e-3</pre>
 <pre>from fmpy import simulate_fmu
-result = simulate_fmu("{model}.fmu", stop_time=2.0, output_interval=1e-3)</pre>
+result = simulate_fmu("{model}.fmu", stop_time=2.0, output_interval=1e-3)</pre>"""
+    if not closed_loop:
+        tools += _ssp_html()
+    tools += _modelica_html(model)
+    return f"""
+<h2>What a host needs</h2>
+{inside}{_needs_html(mods, min_python)}
+{tools}"""
+
+
+def _ssp_html() -> str:
+    return """
 <h3>libcosim (libcosimpy) and ecos: the closed loop</h3>
 <p><code>ClosedLoop.ssp</code> (beside this FMU in the project's <code>dist/</code>) couples
 the two FMUs at 1 ms: FlexibleDrive's <code>i_a</code> and <code>omega_m</code> to
@@ -217,7 +240,11 @@ ex.step(3000)</pre>
 <p>(<code>pip install ecospy tbb</code>; <code>ecos</code> is the wheel's
 <code>ecospy/binaries/ecos</code>, which needs its run bit set; ecos itself needs the
 <code>tbb</code> wheel's <code>libtbb.so.12</code> on <code>LD_LIBRARY_PATH</code>, the FMU
-does not.)</p>
+does not.)</p>"""
+
+
+def _modelica_html(model: str) -> str:
+    return f"""
 <h3>A Modelica tool (OpenModelica, Dymola)</h3>
 <p>Import the FMU as an FMI 2.0 co-simulation FMU (OpenModelica: File &gt; Import &gt; FMU,
 or <code>importFMU("{model}.fmu")</code>; Dymola: File &gt; Import &gt; FMU), connect its
@@ -225,9 +252,10 @@ inputs and outputs as in the variables table, and set the import's communication
 size as under "Communication step" above. The tool's process has no Python: the FMU starts one itself, as
 described above, so the machine needs that Python. (Not run in the project's tests: no
 Modelica tool is available there; a C host that loads the FMU the same way is.)</p>"""
-    return f"""
-<h2>What a host needs</h2>
-<p>The FMU's model is Python code (built with PythonFMU 0.7). It runs in a Python
+
+
+def _needs_html(mods: str, min_python: str) -> str:
+    return f"""<p>The FMU's model is Python code (built with PythonFMU 0.7). It runs in a Python
 {html.escape(min_python)} or newer interpreter with {mods} importable; on Linux that
 Python must have a shared libpython (built with <code>--enable-shared</code>: Debian's
 and Ubuntu's <code>python3</code> are). In a Python host (fmpy, libcosimpy) it runs in the
@@ -235,20 +263,24 @@ host's own interpreter. In any other host (a C program, FMI Library, ecos, a Mod
 tool) the FMU's Linux binary finds one, in this order:</p>
 <ol><li><code>${PYTHON_VARIABLE}</code>, if set: that python only, e.g.
 <code>export {PYTHON_VARIABLE}=/path/to/venv/bin/python</code>;</li>
-<li>the python that built the FMU (named in <code>resources/flexdrive_python.txt</code>);</li>
+<li>the python named in <code>resources/flexdrive_python.txt</code>, if the build
+recorded one (<code>flexdrive build --record-python</code>; the project's <code>dist/</code>
+names none);</li>
 <li><code>python3</code> on <code>PATH</code>.</li></ol>
 <p>It asks each candidate (once, in a child process) for its version, libpython and the
 modules above, takes the first that has them, and starts it with that python's own
 prefix and site-packages (a venv works). No <code>LD_PRELOAD</code> and no
 <code>PYTHONPATH</code> are needed. When none fits, <code>fmi2Instantiate</code> returns
 NULL and logs (to the host's logger and to stderr) what each candidate lacked and which
-variable to set. The Windows binary is PythonFMU's own: it runs only in a Python host.</p>
-{tools}"""
+variable to set. The Windows binary is PythonFMU's own: it runs only in a Python host.</p>"""
 
 
-def index_html(description: bytes, readme: str, modules: list[str], min_python: str) -> bytes:
+def index_html(description: bytes, readme: str, modules: list[str], min_python: str,
+               closed_loop: bool = False) -> bytes:
     """The FMU's ``documentation/index.html`` from its model description, its readme
-    (Markdown) and the loader's needs (``modules`` to import, ``min_python``)."""
+    (Markdown) and the loader's needs (``modules`` to import, ``min_python``);
+    ``closed_loop``: the page of the container that embeds both FMUs
+    (:mod:`harness.closed_loop_fmu`)."""
     root = ET.fromstring(description)
     vs = variables(description)
     model = root.get("modelName", "")
@@ -262,8 +294,8 @@ def index_html(description: bytes, readme: str, modules: list[str], min_python: 
         f"{html.escape(root.get('generationTool', ''))}; variables and units as in "
         f"<code>modelDescription.xml</code>.</p>",
         "<h2>Communication step</h2>",
-        _step_text(root, vs),
-        _hosts_html(model, modules, min_python),
+        _closed_loop_step_text(root) if closed_loop else _step_text(root, vs),
+        _hosts_html(model, modules, min_python, closed_loop),
         "<h2>Variables</h2>",
         _variables_table(vs),
         "<h2>The model (its readme)</h2>",

@@ -11,8 +11,9 @@
  *      else a loaded libpython3*.so, made global); in a Python host (fmpy, libcosimpy) it
  *      is there and initialised: go to 5;
  *   2. picks an interpreter: $FLEXDRIVE_PYTHON if set (and then only that one), else the
- *      python named in resources/flexdrive_python.txt (the one that built the FMU),
- *      then `python3` on PATH;
+ *      python named in resources/flexdrive_python.txt if the build recorded the one that
+ *      built the FMU (a user's build; the committed dist/ names none), then `python3` on
+ *      PATH;
  *   3. asks it once, in a child process, for its version, sys.executable and shared
  *      libpython, and whether it imports the modules the FMU's Python code needs
  *      (listed in the same resources file: numpy, scipy...); the first that passes wins;

@@ -3,8 +3,9 @@
  * loads an FMU: dlopen(binaries/linux64/<id>.so, RTLD_NOW | RTLD_LOCAL), no Python in
  * the process.  tests/test_hosts.py compiles it with gcc and runs the closed loop.
  *
- * usage: closed_loop_host STEPS H A_DIR A_ID A_GUID B_DIR B_ID B_GUID [ITEM ...]
- *   A_DIR, B_DIR: extracted FMUs; A_ID, B_ID: model identifiers; *_GUID: their guids.
+ * usage: closed_loop_host STEPS H A_DIR A_ID A_GUID {B_DIR B_ID B_GUID | -} [ITEM ...]
+ *   A_DIR, B_DIR: extracted FMUs; A_ID, B_ID: model identifiers; *_GUID: their guids;
+ *   "-" instead of B's three: one FMU only (dist/ClosedLoop.fmu, the loop inside).
  *   ITEM: set:{a|b}:{r|i}:VR:VALUE   start value, before initialisation
  *         link:{a|b}:VR:{a|b}:VR     each step, output -> input (Jacobi: all outputs
  *                                    are read at t_k before any input is set)
@@ -121,8 +122,9 @@ typedef struct { int from; fmi2ValueReference out; int to; fmi2ValueReference in
 
 int main(int argc, char **argv)
 {
-    if (argc < 9) {
-        fprintf(stderr, "usage: %s STEPS H A_DIR A_ID A_GUID B_DIR B_ID B_GUID [ITEM ...]\n", argv[0]);
+    int n_fmus = (argc > 6 && strcmp(argv[6], "-") == 0) ? 1 : 2, first_item = n_fmus == 1 ? 7 : 9;
+    if (argc < first_item) {
+        fprintf(stderr, "usage: %s STEPS H A_DIR A_ID A_GUID {B_DIR B_ID B_GUID | -} [ITEM ...]\n", argv[0]);
         return 2;
     }
     long steps = strtol(argv[1], NULL, 10);
@@ -133,7 +135,7 @@ int main(int argc, char **argv)
     Link links[MAX_ITEMS];
     int n_sets = 0, n_outs = 0, n_links = 0, log_on = 0, python_start = 0;
     const char *python_lib = NULL;
-    for (int i = 9; i < argc; ++i) {
+    for (int i = first_item; i < argc; ++i) {
         char a = 0, b = 0, t = 0;
         unsigned vr = 0, vr2 = 0;
         double v = 0;
@@ -154,6 +156,14 @@ int main(int argc, char **argv)
             return 2;
         }
     }
+    int names_b = 0;
+    for (int i = 0; i < n_sets; ++i) names_b |= sets[i].fmu;
+    for (int i = 0; i < n_outs; ++i) names_b |= outs[i].fmu;
+    for (int i = 0; i < n_links; ++i) names_b |= links[i].from | links[i].to;
+    if (n_fmus == 1 && names_b) {
+        fprintf(stderr, "an item names FMU b, but there is one FMU\n");
+        return 2;
+    }
     if (python_lib) {
         void *py = dlopen(python_lib, RTLD_NOW | RTLD_LOCAL);
         if (!py) {
@@ -167,8 +177,8 @@ int main(int argc, char **argv)
             save_thread();
         }
     }
-    for (int k = 0; k < 2; ++k) load(&fmu[k], dirs[k], ids[k]);
-    for (int k = 0; k < 2; ++k) {
+    for (int k = 0; k < n_fmus; ++k) load(&fmu[k], dirs[k], ids[k]);
+    for (int k = 0; k < n_fmus; ++k) {
         instantiate(&fmu[k], dirs[k], ids[k], guids[k], log_on);
         check(fmu[k].setup(fmu[k].c, fmi2False, 0.0, 0.0, fmi2False, 0.0), "fmi2SetupExperiment", 0.0);
     }
@@ -181,7 +191,7 @@ int main(int argc, char **argv)
             check(f->set_real(f->c, &sets[i].vr, 1, &sets[i].value), "fmi2SetReal", 0.0);
         }
     }
-    for (int k = 0; k < 2; ++k) {
+    for (int k = 0; k < n_fmus; ++k) {
         check(fmu[k].enter_init(fmu[k].c), "fmi2EnterInitializationMode", 0.0);
         check(fmu[k].exit_init(fmu[k].c), "fmi2ExitInitializationMode", 0.0);
     }
@@ -211,9 +221,9 @@ int main(int argc, char **argv)
             Fmu *f = &fmu[links[i].to];
             check(f->set_real(f->c, &links[i].in, 1, &values[i]), "fmi2SetReal", t);
         }
-        for (int k = 0; k < 2; ++k) check(fmu[k].do_step(fmu[k].c, t, h, fmi2True), "fmi2DoStep", t);
+        for (int k = 0; k < n_fmus; ++k) check(fmu[k].do_step(fmu[k].c, t, h, fmi2True), "fmi2DoStep", t);
     }
-    for (int k = 0; k < 2; ++k) {
+    for (int k = 0; k < n_fmus; ++k) {
         check(fmu[k].terminate(fmu[k].c), "fmi2Terminate", steps * h);
         fmu[k].free_instance(fmu[k].c);
     }

@@ -4,8 +4,8 @@
   dlopens each FMU's binary RTLD_LOCAL, as FMI Library and the Modelica tools do, runs
   the closed loop in a clean environment (no LD_PRELOAD, no PYTHONPATH) and equals the
   same loop in fmpy bit for bit;
-- the loader's choice of interpreter ($FLEXDRIVE_PYTHON, the build's python, python3 on
-  PATH; a venv's site-packages) and its loud failures (no interpreter, no numpy): a
+- the loader's choice of interpreter ($FLEXDRIVE_PYTHON, the python a user's build
+  recorded, python3 on PATH; the committed dist/ records none; a venv's site-packages) and its loud failures (no interpreter, no numpy): a
   message through the FMI logger and on stderr, fmi2Instantiate NULL, no crash;
 - ecos (a C++ engine, PyPI ecospy) on dist/ClosedLoop.ssp against the harness;
 - fmpy's command line with its defaults, and the README's host commands verbatim;
@@ -259,9 +259,9 @@ def test_c_host_runs_the_closed_loop_like_fmpy_bit_for_bit(
     rows = parse_rows(proc.stdout)
     assert rows.shape == fmpy_reference.shape == (STEPS + 1, 1 + len(OUTS))
     np.testing.assert_array_equal(rows, fmpy_reference)
-    # the plant's loader started Python (the build's python), the controller's found it
-    assert re.search(r"\[FlexibleDrive 0 logAll\] Python: \S+ \(from resources/flexdrive_python.txt",
-                     proc.stderr), proc.stderr[-2000:]
+    # the plant's loader started Python (python3 on PATH: dist/ names none), the
+    # controller's found it
+    assert re.search(r"\[FlexibleDrive 0 logAll\] Python: \S+ \(from PATH", proc.stderr), proc.stderr[-2000:]
     assert "[SensorlessPID 0 logAll] Python: the host's own Python interpreter" in proc.stderr
     # not a trivial run: control throughout, the loads moved towards the set-point
     assert np.all(rows[:, 6] == 4)
@@ -269,11 +269,12 @@ def test_c_host_runs_the_closed_loop_like_fmpy_bit_for_bit(
 
 
 def test_c_host_takes_python3_from_path(host: Path, work: Path, fmpy_reference: np.ndarray) -> None:
-    """Without the build's python (a file naming none), ``python3`` on PATH: here a
-    script that execs this test's python, in a folder of its own."""
+    """dist/'s FMUs name no python: ``python3`` on PATH, here a script that execs this
+    test's python, in a folder of its own."""
     dirs = {n: extract(DIST / f"{n}.fmu", work / "path_python" / n) for n in NAMES}
     for d in dirs.values():
-        set_build_python(d, None)
+        text = (d / "resources" / "flexdrive_python.txt").read_text()
+        assert not re.search(r"^python ", text, flags=re.M), text
     bin_dir = python3_wrapper(work / "path_python" / "bin")
     proc = run_host(host, host_args(dirs, REALISTIC, CONTROLLER, steps=300),
                     clean_env([str(bin_dir), "/usr/bin", "/bin"]), log=True)
@@ -331,7 +332,30 @@ def test_a_loaded_libpython_not_started_is_the_one_started(host: Path, fmus: dic
     proc = run_host(host, [*host_args(fmus, REALISTIC, CONTROLLER, steps=100), f"python:{own_libpython()}"],
                     clean_env([python_dir(), "/usr/bin", "/bin"]), log=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "[FlexibleDrive 0 logAll] Python: " in proc.stderr and "(from resources/" in proc.stderr
+    assert "[FlexibleDrive 0 logAll] Python: " in proc.stderr and "(from PATH" in proc.stderr
+    np.testing.assert_array_equal(parse_rows(proc.stdout), fmpy_reference[:101])
+
+
+def test_c_host_takes_the_python_a_build_recorded(host: Path, work: Path,
+                                                  fmpy_reference: np.ndarray) -> None:
+    """A user's build that recorded its python (``flexdrive build --record-python``, as
+    :func:`harness.build.python_file` writes the line): that python comes before
+    ``python3`` on PATH, here a folder whose python3 cannot be run."""
+    from harness.build import python_file
+
+    dirs = {n: extract(DIST / f"{n}.fmu", work / "recorded_python" / n) for n in NAMES}
+    for d in dirs.values():
+        f = d / "resources" / "flexdrive_python.txt"
+        modules = next(ln for ln in f.read_text().splitlines() if ln.startswith("modules ")).split()[1:]
+        f.write_bytes(python_file(modules, sys.executable))
+    bad = work / "recorded_python" / "bin"
+    bad.mkdir()
+    (bad / "python3").write_text("#!/bin/sh\nexit 1\n")
+    (bad / "python3").chmod(0o755)
+    proc = run_host(host, host_args(dirs, REALISTIC, CONTROLLER, steps=100),
+                    clean_env([str(bad), "/usr/bin", "/bin"]), log=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert f"Python: {sys.executable} (from resources/flexdrive_python.txt" in proc.stderr, proc.stderr[-2000:]
     np.testing.assert_array_equal(parse_rows(proc.stdout), fmpy_reference[:101])
 
 
@@ -421,7 +445,7 @@ def test_missing_numpy_is_reported_not_a_crash(host: Path, work: Path, fmus: dic
 
 
 def test_no_interpreter_is_reported_not_a_crash(host: Path, work: Path) -> None:
-    """The build's python gone, no python3 on PATH (an empty folder), no variable."""
+    """The python a build recorded gone, no python3 on PATH (an empty folder), no variable."""
     dirs = {n: extract(DIST / f"{n}.fmu", work / "no_python" / n) for n in NAMES}
     for d in dirs.values():
         set_build_python(d, "/nonexistent/bin/python3")
@@ -730,7 +754,8 @@ def _child(job: dict) -> list[list[float]]:
     return np.column_stack([np.asarray(arrays[s], dtype=float) for s in job["signals"]]).tolist()
 
 
-if __name__ == "__main__":  # the child of in_child
+if __name__ == "__main__":  # the child of in_child (run as a script: the tree's packages first)
+    sys.path.insert(0, str(ROOT))
     _job = json.loads(sys.argv[1])
     Path(_job["out"]).write_text(json.dumps(_child(_job)))
 
