@@ -141,7 +141,7 @@ class MotorLoop:
         self.J_ff, self.k_t, self.h, self.i_max = J_ff, k_t, h, i_max
         wn = MOTOR_LOOP_WN * scales.factor(time=-1)
         self.kp = J_ff * wn * wn
-        self.kd = (MOTOR_LOOP_KD * scales.factor(torque=1, time=1) if chain_kd is None
+        self.kd = (MOTOR_LOOP_KD * scales.factor(inertia=1, time=-1) if chain_kd is None
                    else chain_kd)
         self.ki = self.kp * (MOTOR_LOOP_KI_PER_KP * scales.factor(time=-1))
         self.vel = FirstOrderLag(MOTOR_LOOP_GVEL_H / h, h)

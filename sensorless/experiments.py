@@ -192,7 +192,7 @@ class ActuatorExperiment(_Experiment):
             raise ParameterError("t_window", t_window, "must not exceed t_plateau")
         # the rig's speeds and times carried to this drive (sensorless.scales): the same
         # share of the peak torque on the ramps, the same travel
-        scales = DriveScales.of(drive)
+        scales = DriveScales.for_experiments(drive)
         ft = scales.factor(time=1)
         v1, v2 = float(speeds[0]) * scales.factor(time=-1), float(speeds[1]) * scales.factor(time=-1)
         t_ramp, t_plateau, t_window = t_ramp * ft, t_plateau * ft, t_window * ft
@@ -274,7 +274,7 @@ class ChainExperiment(_Experiment):
         self.multisine = ident.excitation == 1
         h = self.h
         if f_init is None:  # the first band of f_init -1: the rig's, in this drive's time
-            f_init = (F_INIT_RIG * DriveScales.of(drive).factor(time=-1) if ident.auto_band
+            f_init = (F_INIT_RIG * DriveScales.for_experiments(drive).factor(time=-1) if ident.auto_band
                       else ident.f_init)
         require_positive("f_init", f_init)
         self.f_init = float(f_init)
@@ -283,7 +283,7 @@ class ChainExperiment(_Experiment):
         # periods of f_init, amplitudes for the same share of the peak torque (the
         # rigid-body torque of a line is J_total a w^2, a share of torque = inertia/time^2)
         per = F_INIT_RIG / self.f_init
-        ft = DriveScales.of(drive).factor(time=1)
+        ft = DriveScales.for_experiments(drive).factor(time=1)
         # settling: the slower of the band's and the motor loop's time (the loop's
         # transients leak into the lines; its gains are in the drive's time)
         slow = max(per, ft)
@@ -295,7 +295,7 @@ class ChainExperiment(_Experiment):
         self.N0, self.lines_w = self.sine.N0, self.sine.w
         # whole periods analysed per direction: as many as take the rig's one period in
         # this drive's time (a band above the rig's gets more periods: the same data)
-        rig_period = 2.0 * math.pi / F_INIT_RIG * DriveScales.of(drive).factor(time=1)
+        rig_period = 2.0 * math.pi / F_INIT_RIG * DriveScales.for_experiments(drive).factor(time=1)
         self.periods = max(1, int(round(rig_period / (self.N0 * h))))
         n_win = self.periods * self.N0
         v_d = drift * self.sine.peak_speed
@@ -314,7 +314,7 @@ class ChainExperiment(_Experiment):
         chain_kd = (None if k_est is None
                     else MOTOR_LOOP_KD_PER_SQRT_KJ * math.sqrt(k_est * drive.J[0]))
         self.loop = MotorLoop(drive.J_m_nom + self.S_total, actuator.k_t, h, drive.i_max,
-                              DriveScales.of(drive), chain_kd)
+                              DriveScales.for_experiments(drive), chain_kd)
         self.theta_m0 = float(theta_m0)
         self.w_hat = 0.0  # rigid-motion velocity (Eq. 10, c1 = c2 = 0), end of step
         self.theta_hat_rigid = 0.0

@@ -237,7 +237,7 @@ INVALID: list[tuple[str, float | int, dict[str, float | int]]] = [
     ("J_m_nom", 0.0, {}), ("J_m_nom", -2.09e-5, {}), ("k_t_nom", 0.0, {}),
     ("k_t_nom", -0.04, {}), ("J[1]", 0.0, {}), ("J[2]", -5e-4, {}), ("J[3]", 0.0, {}),
     ("g_dist", 0.0, {}), ("g_dist", -100.0, {}), ("g_lpf", 0.0, {}), ("g_lpf", -1.0, {}),
-    ("f_init", 0.0, {}), ("f_init", -1.0, {}), ("i_max", 0.0, {}), ("i_max", -2.0, {}),
+    ("f_init", 0.0, {}), ("f_init", -2.0, {}), ("i_max", 0.0, {}), ("i_max", -2.0, {}),
     ("sample_time", 0.0, {}), ("sample_time", -1e-3, {}), ("controlled_mass", 0, {}),
     ("controlled_mass", 4, {}), ("mode", 3, {}), ("mode", -1, {}), ("observer", 2, {}),
     ("excitation", 5, {}), ("kp", -1.0, {}), ("ki", -0.5, {}), ("kd", -1.0, {}),

@@ -165,8 +165,8 @@ def test_a_slower_external_torque_keeps_a_coarse_encoders_loads_still(monkeypatc
         m.setattr(kalman, "auto_w_ext", lambda cpr: kalman.W_EXT)
         p2p_full, _, c_full = supervised_rest(RIG_107, CTRL_107)
     assert c.law is not None and c_full.law is not None, "never reached control"
-    # the walks are the rig's carried to this drive's scales (sensorless.scales)
-    walk = c.scales.factor(torque=1, time=-0.5)
+    # the walks are the rig's carried to this drive's control scales (sensorless.scales)
+    walk = c.control_scales(c.model).factor(torque=1, time=-0.5)
     assert c_full.observers.kalman.tuning.w_ext == kalman.W_EXT * walk
     assert c.observers.kalman.tuning.w_ext == kalman.W_EXT / 2 * walk
     assert not c.out.fault and not c_full.out.fault, (c.messages, c_full.messages)

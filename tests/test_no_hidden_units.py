@@ -47,7 +47,7 @@ KIND = {
     "config.ControlConfig.integral_hold": USER,
     "config.EstimationTestConfig.forcing_amplitude": USER,
     # the rig's calibration
-    "experiments.F_INIT_RIG": RIG, "experiments.W1_RIG": RIG,
+    "experiments.F_INIT_RIG": RIG, "scales.RIG_SAMPLE_TIME": RIG, "experiments.W1_RIG": RIG,
     "fits.B_UNIT_RIG": CARRIED, "fits.PAPER_BAND": PAPER,
     "excitation.MOTOR_LOOP_WN": CARRIED, "excitation.MOTOR_LOOP_KD": CARRIED,
     "excitation.MOTOR_LOOP_KI_PER_KP": CARRIED, "excitation.MOTOR_LOOP_GVEL_H": DIMENSIONLESS,
@@ -100,7 +100,8 @@ RATIOS = {
     "config.DITHER_FROM_REST", "config.DITHER_TRIGGER_COUNTS", "config.FF_SHARE",
     "current.POLE_IDEAL", "current.POLE_MAX", "damped_pid.LqrWeights.r_du",
     "damped_pid.ControlOptions.demand_eps", "dither.DITHER_PER_TOP_MODE",
-    "dither.DITHER_FRICTION_RATIO", "dither.HIGH_FRICTION_COUNTS", "fits._DECADE_20",
+    "dither.DITHER_FRICTION_RATIO", "excitation.MOTOR_LOOP_KD_PER_SQRT_KJ",
+    "experiments.BAND_TOLERANCE_OCTAVES", "dither.HIGH_FRICTION_COUNTS", "fits._DECADE_20",
     "kalman.KalmanTuning.sigma_angle", "monitor.MonitorConfig.duty_limit",
     "monitor.MonitorConfig.margin", "monitor.MonitorConfig.angle_still",
     "monitor.MonitorConfig.still_counts", "monitor.MonitorConfig.innovation_counts",

@@ -225,7 +225,15 @@ def test_tracking_figure_shows_the_error_and_its_limits() -> None:
     assert f"RMS {np.sqrt(np.mean(np.radians(e) ** 2)) * 180 / math.pi:.3g} deg" in b.get_title()
 
 
-def test_identification_figure_shows_each_run_and_the_paper() -> None:
+def test_identification_figure_shows_each_run_and_the_paper(monkeypatch) -> None:
+    """On the paper's rig (a packaged scenario, dist/'s plant: here asserted) the figure
+    carries the paper's Table 2; a synthetic scenario is not the paper's rig and has none."""
+    from harness.scenarios import Scenario
+
+    _, _, fig_own = _draw("identification")
+    assert not [ln for ln in fig_own.axes[0].get_lines()
+                if ln.get_label().startswith("paper Table 2")]
+    monkeypatch.setattr(Scenario, "on_paper_rig", lambda self, point=None: True)
     _, runs, fig = _draw("identification")
     ax_k, ax_b = fig.axes[:2]
     k = [tr["controller.k_hat"][-1] for _, tr in runs]
