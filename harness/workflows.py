@@ -203,12 +203,23 @@ def identify(sets: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice()) 
         f"controller.{n}" for n in IDENTIFIED if f"controller.{n}" not in scn.record)))
     scn = scn.with_overrides(parse_set(sets)).on_fmus(fmus.plant, fmus.controller)
     (run,) = run_points(scn, out_dir, fmus)
+    # a drive unlike the rig may run experiment 2 again on its own band (f_init -1): give
+    # it the time, up to four times the scenario's
+    for _ in range(2):
+        if _STILL_IN_EXPERIMENT_2 not in run.fault:
+            break
+        log.info("identify: experiment 2 runs again on another band; %g s more", scn.duration)
+        scn = replace(scn, duration=2 * scn.duration)
+        (run,) = run_points(scn, out_dir, fmus)
     tr = run.traces
     values = {k.removeprefix("controller."): float(tr[k][-1]) for k in tr
               if k.startswith("controller.")}
     notes = tuple(run.result.extra.get("fmu_notes", ())) if run.result is not None else ()
     return Identification(scn, values, run.path, run.fault, notes)
 
+
+#: how a run that ended inside experiment 2 reads (harness.runner.controller_verdict)
+_STILL_IN_EXPERIMENT_2 = "its last phase was 2 "
 
 #: The controller's outputs ``identify`` prints (mode 1 sets them in experiments 1, 2).
 IDENTIFIED = ("k_hat", "k_hat_ci", "B_hat", "B_hat_ci", "k_t_hat", "tau_coulomb_hat",
