@@ -360,17 +360,25 @@ def closed_loop_name(plant: FmuSpec, controller: FmuSpec) -> str | None:
 
 
 def build(specs: Iterable[FmuSpec] | None = None, dest: Path = DIST,
-          record_python: bool = False) -> list[Path]:
+          record_python: bool = False, ssp_params: Path | None = None) -> list[Path]:
     """Build every FMU in ``specs`` (default: the committed ones) into ``dest``.
 
     When a plant and a controller for the same loads are built, also writes the
     closed loop as one FMU (``ClosedLoop.fmu``, :mod:`harness.closed_loop_fmu`) and, for
     the default ones, ``ClosedLoop.ssp``. ``record_python``: see :func:`fmu_members`.
+    ``ssp_params``: a start-value file (:mod:`harness.start_file`, ``.ssv`` or
+    ``.toml``) the SSP binds to the controller (``resources/SensorlessPID.ssv``).
     """
     from harness.closed_loop_fmu import closed_loop_members
+    from harness.start_file import controller_ssv, read_start_file
 
     paths = []
     chosen = default_specs() if specs is None else list(specs)
+    params = read_start_file(ssp_params) if ssp_params is not None else None
+    defaults = {(s.name, tuple(s.newargs.items())) for s in chosen}
+    if params is not None and not {("FlexibleDrive", ()), ("SensorlessPID", ())} <= defaults:
+        raise BuildError(f"--ssp-params {ssp_params}: ClosedLoop.ssp is built only with "
+                         "the default plant and controller (no --plant-n/--controller-n)")
     built: dict[str, tuple[FmuSpec, Path]] = {}
     for spec in chosen:
         path = Path(dest) / spec.filename()
@@ -384,7 +392,9 @@ def build(specs: Iterable[FmuSpec] | None = None, dest: Path = DIST,
         if name is not None:
             if not p_spec.newargs:
                 ssp = Path(dest) / "ClosedLoop.ssp"
-                write_fmu(ssp_members(plant, ctrl), ssp)
+                ssv = (controller_ssv(params, ctrl, f"--ssp-params {ssp_params}")
+                       if params is not None else None)
+                write_fmu(ssp_members(plant, ctrl, ssv), ssp)
                 paths.append(ssp)
             path = Path(dest) / name
             log.info("building %s", path)

@@ -27,6 +27,12 @@ def _build_args(p: argparse.ArgumentParser) -> None:
                    help="name this python in the FMUs, for hosts on this machine that are not "
                         "Python (tried after $FLEXDRIVE_PYTHON, before python3 on PATH); the "
                         "bytes then depend on the machine: not for the committed dist/")
+    p.add_argument("--ssp-params", metavar="FILE", default=None,
+                   help="bind the controller start values of FILE (.ssv or .toml, as "
+                        "`flexdrive identify --write` writes them) to SensorlessPID in "
+                        "ClosedLoop.ssp (resources/SensorlessPID.ssv): an SSP importer that "
+                        "applies parameter bindings (libcosim) runs mode 2 with them; "
+                        "fmpy's simulate_ssp ignores bindings")
 
 
 @subcommand("build", help="build every FMU into dist/ (reproducible bytes)",
@@ -49,7 +55,9 @@ def cmd_build(args: argparse.Namespace) -> int:
             specs.append(b.plant_spec(args.plant_n))
         if args.controller_n is not None:
             specs.append(b.controller_spec(args.controller_n))
-    for path in b.build(specs, Path(args.dest), record_python=args.record_python):
+    params = Path(args.ssp_params) if args.ssp_params else None
+    for path in b.build(specs, Path(args.dest), record_python=args.record_python,
+                        ssp_params=params):
         say(f"built {path}")
     return 0
 
@@ -104,12 +112,21 @@ def set_arg(p: argparse.ArgumentParser, what: str = "") -> None:
                         f"duration/step/seed{what}; repeatable")
 
 
+def params_arg(p: argparse.ArgumentParser) -> None:
+    """``--params FILE``: the controller start values ``flexdrive identify --write`` wrote."""
+    p.add_argument("--params", metavar="FILE", default=None,
+                   help="controller start values from FILE (.ssv or .toml, as `flexdrive "
+                        "identify --write` writes them), each as if --set controller.NAME=VALUE; "
+                        "an explicit --set wins")
+
+
 def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", metavar="SCENARIO",
                    help="a scenario name (see `flexdrive list`) or a path to a .toml file")
     p.add_argument("--out", metavar="DIR", default="runs",
                    help="folder for the trace, written as DIR/<scenario>.csv (default runs/)")
     set_arg(p)
+    params_arg(p)
     p.add_argument("--check", action="store_true",
                    help="also compare the trace with the scenario's reference (exit 1 if "
                         "a signal leaves its tube)")
@@ -142,9 +159,10 @@ def _summary(name: str, run: "PointRun") -> str:
             configure=_run_args)
 def cmd_run(args: argparse.Namespace) -> int:
     from harness.scenarios import load_scenario, parse_set
-    from harness.workflows import run_and_check
+    from harness.workflows import run_and_check, with_params
 
-    scn = load_scenario(args.scenario).with_overrides(parse_set(args.sets))
+    sets = with_params(parse_set(args.sets), args.params, args.controller)
+    scn = load_scenario(args.scenario).with_overrides(sets)
     failed = faulted = 0
     for run, res, ref in run_and_check(scn, Path(args.out), _fmus(args), args.check):
         say(_summary(scn.name, run))
@@ -328,6 +346,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def _identify_args(p: argparse.ArgumentParser) -> None:
     set_arg(p, " (plant.k_t=0.0426, controller.J_m_nom=2e-5 ...)")
     p.add_argument("--out", metavar="DIR", default="runs", help="folder for the trace")
+    p.add_argument("--write", metavar="FILE.ssv", default=None,
+                   help="write the mode-2 start values (and mode = 2) to FILE.ssv, an SSP 1.0 "
+                        "parameter set, and FILE.toml beside it, a [controller] table: "
+                        "`flexdrive run SCENARIO --params FILE.ssv` applies them")
     fmu_args(p)
 
 
@@ -337,19 +359,30 @@ def _identify_args(p: argparse.ArgumentParser) -> None:
                         "by --set (default: the paper's rig with realistic sensors), print "
                         "k_hat and B_hat with their 95 % intervals, the torque constant, the "
                         "friction, the paper's own regression, the true values, and the "
-                        "start values for a mode-2 run. Exit 3 if the controller faults "
-                        "(its message on stderr).",
-            example="flexdrive identify\n  flexdrive identify --set plant.k=0.2 --set plant.k_t=0.0426",
+                        "start values for a mode-2 run (with --write, also as files for "
+                        "`run --params`). Exit 3 if the controller faults (its message on "
+                        "stderr; nothing written).",
+            example="flexdrive identify\n  flexdrive identify --set plant.k=0.2 --set plant.k_t=0.0426"
+                    "\n  flexdrive identify --set plant.k=0.2 --write runs/drive.ssv",
             configure=_identify_args)
 def cmd_identify(args: argparse.Namespace) -> int:
     from harness.workflows import identify
 
+    if args.write and Path(args.write).suffix != ".ssv":
+        raise FlexDriveError(f"--write {args.write}: give a file name ending in .ssv (the "
+                             ".toml fragment is written beside it)")
     found = identify(args.sets, Path(args.out), _fmus(args))
     if found.fault:
         err_line("identify", f"{found.fault}; trace: {found.trace}")
         return EXIT_FAULT
     for line in found.lines():
         say(line)
+    if args.write:
+        (ssv, toml), missing = found.write(Path(args.write))
+        if missing:
+            say(f"note: the controller FMU has no parameter {', '.join(missing)}: written "
+                "anyway (a controller that has it takes it)")
+        say(f"wrote {ssv} and {toml}: flexdrive run SCENARIO --params {ssv}")
     return 0
 
 

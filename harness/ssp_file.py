@@ -21,12 +21,19 @@ COUPLING = (("FlexibleDrive", "i_a", "SensorlessPID", "i_a"),
             ("SensorlessPID", "i_ref", "FlexibleDrive", "i_ref"))
 
 
-def ssd_text(fmus: dict[str, bytes], step_size: float = 1e-3, stop_time: float = 60.0) -> bytes:
+#: Where ``ClosedLoop.ssp`` keeps a parameter set bound to a component (``<name>.ssv``).
+PARAMETER_DIR = "resources"
+
+
+def ssd_text(fmus: dict[str, bytes], step_size: float = 1e-3, stop_time: float = 60.0,
+             bindings: dict[str, str] | None = None) -> bytes:
     """``SystemStructure.ssd`` of the closed loop for FMUs given as ``{name: bytes}``.
 
     Connectors are the FMUs' inputs, outputs and parameters with their units; the
     step size is stated twice, as an OSP ``FixedStepAlgorithm`` annotation (libcosim
     crashes without one, NOTES.md) and in the components' FMU DefaultExperiment.
+    ``bindings`` (``{component: source}``): a ParameterBinding of that component to the
+    ``.ssv`` file ``source`` in the SSP (names in it are the component's own).
     """
     ET.register_namespace("ssd", _SSD)
     ET.register_namespace("ssc", _SSC)
@@ -53,6 +60,10 @@ def ssd_text(fmus: dict[str, bytes], step_size: float = 1e-3, stop_time: float =
             attrib = {"unit": typ.get("unit")} if typ.get("unit") else {}
             units.update(attrib.values())
             ET.SubElement(conn, q(_SSC, typ.tag), attrib)
+        if name in (bindings or {}):
+            ET.SubElement(ET.SubElement(comp, q(_SSD, "ParameterBindings")),
+                          q(_SSD, "ParameterBinding"),
+                          {"type": "application/x-ssp-parameter-set", "source": bindings[name]})
     connections = ET.SubElement(system, q(_SSD, "Connections"))
     for a, va, b, vb in COUPLING:
         ET.SubElement(connections, q(_SSD, "Connection"), {
@@ -77,10 +88,18 @@ def _member(fmu: bytes, name: str) -> bytes:
         return zf.read(name)
 
 
-def ssp_members(plant_fmu: Path, controller_fmu: Path) -> dict[str, bytes]:
-    """The members of ``ClosedLoop.ssp`` made from two built FMUs."""
+def ssp_members(plant_fmu: Path, controller_fmu: Path,
+                controller_params: bytes | None = None) -> dict[str, bytes]:
+    """The members of ``ClosedLoop.ssp`` made from two built FMUs; with
+    ``controller_params`` (an SSP 1.0 ``.ssv`` file's bytes) also
+    ``resources/SensorlessPID.ssv``, bound to the controller by the SSD."""
     fmus = {"FlexibleDrive": Path(plant_fmu).read_bytes(),
             "SensorlessPID": Path(controller_fmu).read_bytes()}
     members = {f"resources/{name}.fmu": data for name, data in fmus.items()}
-    members["SystemStructure.ssd"] = ssd_text(fmus)
+    bindings = {}
+    if controller_params is not None:
+        source = f"{PARAMETER_DIR}/SensorlessPID.ssv"
+        members[source] = controller_params
+        bindings["SensorlessPID"] = source
+    members["SystemStructure.ssd"] = ssd_text(fmus, bindings=bindings)
     return members

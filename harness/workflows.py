@@ -3,6 +3,7 @@ these, prints what they return and turns it into an exit code)."""
 from __future__ import annotations
 
 import logging
+import shlex
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -11,7 +12,7 @@ import numpy as np
 
 from harness.comparison import ComparisonResult, compare_files
 from harness.errors import HarnessError, is_fault
-from harness.naming import figure_path, point_label, report_path, trace_path
+from harness.naming import CONTROLLER_FMU, figure_path, point_label, report_path, trace_path
 from harness.scenarios import DEFAULT_TOLERANCE, Scenario, list_scenarios, load_scenario, parse_set
 
 log = logging.getLogger(__name__)
@@ -185,14 +186,49 @@ class Identification:
             f"{true('current_bandwidth'):.4g}); sensor noise {1e3 * v['current_noise_hat']:.3g} mA "
             f"(plant: {1e3 * true('current_noise'):.3g})",
             f"paper's Eq. 15, gamma-corrected: k = {v['k_hat_paper']:.6g} N.m/rad",
+            f"tau_load = {v['tau_load_hat']:.3g} N.m  (static load-side torque)",
             f"trace: {self.trace}",
-            "mode 2 with these: --set controller.mode=2 "
-            f"--set controller.k_hat_start={v['k_hat']!r} "
-            f"--set controller.B_hat_start={max(v['B_hat'], 0.0)!r} "
-            f"--set controller.k_t_nom={v['k_t_hat']!r} "
-            f"--set controller.tau_coulomb_start={max(v['tau_coulomb_hat'], 0.0)!r} "
-            f"--set controller.b_visc_start={max(v['b_visc_hat'], 0.0)!r} "
-            f"--set controller.current_bandwidth_start={v['current_bandwidth_hat']!r}"]
+            "mode 2 with these: " + " ".join("--set " + shlex.quote(f"controller.{k}={x!r}")
+                                             for k, x in self.start_values().items())]
+
+    def start_values(self) -> dict[str, float | int]:
+        """The controller's mode-2 start values: the controller values this run was
+        given (the data sheet: ``J_m_nom``, ``J[i]``, ``i_max`` ...), then what it
+        identified (:func:`harness.start_file.mode2_start_values`)."""
+        from harness.start_file import mode2_start_values
+
+        given = {k: v for k, v in self.scenario.controller.items() if k != "mode"}
+        return {**given, **mode2_start_values(self.values)}
+
+    def write(self, ssv_path: Path) -> tuple[tuple[Path, Path], list[str]]:
+        """Write :meth:`start_values` as ``ssv_path`` (SSP 1.0) and the ``.toml``
+        fragment beside it; also the names the controller FMU run lacks (written
+        anyway: a newer controller takes them)."""
+        from harness.fmu_files import model_description
+        from harness.start_file import units_of, write_start_files
+
+        values = self.start_values()
+        md = model_description(self.scenario.controller_fmu or CONTROLLER_FMU)
+        have = {v.name for v in md.modelVariables if v.causality == "parameter"}
+        missing = [n for n in values if n not in have]
+        for name in missing:
+            log.warning("%s has no parameter %s: written anyway", md.modelName, name)
+        desc = (f"mode-2 start values identified by flexdrive identify (mode 1) from "
+                f"{self.trace.name}; flexdrive run SCENARIO --params {ssv_path.name}")
+        return write_start_files(ssv_path, values, units_of(md), desc), missing
+
+
+def with_params(sets: Mapping[str, Any], params: str | Path | None,
+                controller: str | Path | None = None) -> dict[str, Any]:
+    """``--set`` items ``sets`` after the start values of a ``--params`` file (checked
+    against the ``controller`` FMU, None: dist/'s) as ``controller.NAME``: an
+    explicit ``--set`` wins."""
+    if params is None:
+        return dict(sets)
+    from harness.start_file import load_controller_params
+
+    values = load_controller_params(params, controller or CONTROLLER_FMU)
+    return {**{f"controller.{k}": v for k, v in values.items()}, **sets}
 
 
 def identify(sets: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice()) -> Identification:
@@ -212,7 +248,8 @@ def identify(sets: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice()) 
 
 #: The controller's outputs ``identify`` prints (mode 1 sets them in experiments 1, 2).
 IDENTIFIED = ("k_hat", "k_hat_ci", "B_hat", "B_hat_ci", "k_t_hat", "tau_coulomb_hat",
-              "b_visc_hat", "current_bandwidth_hat", "current_noise_hat", "k_hat_paper")
+              "b_visc_hat", "current_bandwidth_hat", "current_noise_hat", "k_hat_paper",
+              "tau_load_hat")
 
 
 @dataclass

@@ -3,7 +3,7 @@
 - docs/reference.md is what ``python3.11 -m harness.fmu_docs`` makes of dist/'s FMUs now;
 - every relative link resolves to a file inside the repository;
 - README.md stays short and keeps the quick start CI runs;
-- the README's own-drive commands (``flexdrive identify``, ``flexdrive run``) and its C host's
+- the README's own-drive commands (``flexdrive identify --write``, ``flexdrive run --params``) and its C host's
   value references are right;
 - nothing in the repository points to the folder outside it that held the contract and
   the notes (docs/interface.md and docs/design.md hold them now), but for the files listed
@@ -153,25 +153,32 @@ def _flexdrive(args: list[str]) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=600)
 
 
-def test_readme_identify_command_runs(tmp_path: Path) -> None:
-    """The README's ``flexdrive identify`` as written (its trace into tmp_path)."""
-    args = _own_drive_commands()["identify"]
-    proc = _flexdrive([*args, "--out", str(tmp_path), "--no-progress"])
+def _in_tmp(args: list[str], option: str, tmp_path: Path) -> list[str]:
+    """``args`` with the file after ``option`` moved into ``tmp_path`` (same name)."""
+    i = args.index(option) + 1
+    return [*args[:i], str(tmp_path / Path(args[i]).name), *args[i + 1:]]
+
+
+def test_readme_identify_then_run_commands_run(tmp_path: Path) -> None:
+    """The README's one-step commissioning as written (its files into tmp_path):
+    ``identify --write`` prints the identification and writes the start values, the
+    mode-2 ``run --params`` reads them and load 3 reaches 90 deg."""
+    cmds = _own_drive_commands()
+    identify = _in_tmp(cmds["identify"], "--write", tmp_path)
+    proc = _flexdrive([*identify, "--out", str(tmp_path), "--no-progress"])
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "k_hat  = " in proc.stdout and "current loop = " in proc.stdout
     assert "--set controller.mode=2" in proc.stdout
-
-
-def test_readme_run_command_runs(tmp_path: Path) -> None:
-    """The README's mode-2 ``flexdrive run`` as written: load 3 reaches 90 deg."""
-    args = _own_drive_commands()["run"]
-    proc = _flexdrive([*args, "--out", str(tmp_path), "--no-progress"])
+    run = _in_tmp(cmds["run"], "--params", tmp_path)
+    assert Path(run[run.index("--params") + 1]).is_file()  # what identify wrote
+    proc = _flexdrive([*run, "--out", str(tmp_path), "--no-progress"])
     assert proc.returncode == 0, proc.stderr[-3000:]
-    trace = tmp_path / f"{args[1]}.csv"
+    trace = tmp_path / f"{run[1]}.csv"
     lines = [ln for ln in trace.read_text().splitlines() if ln and not ln.startswith("#")]
     head = [h.strip('"') for h in lines[0].split(",")]
     last = dict(zip(head, (float(x) for x in lines[-1].split(","))))
     assert abs(last["plant.theta[3]"] - 1.5707963267948966) < 0.05 * 3.14159 / 180
+    assert last["controller.phase"] == 4
 
 
 def test_readme_c_host_value_references() -> None:
