@@ -47,10 +47,18 @@ def run(plant: dict, T: float = 15.0, **par) -> tuple[np.ndarray, np.ndarray, li
 def closed_loop(parameters: dict, plant: dict, T: float
                 ) -> tuple[np.ndarray, np.ndarray, list[str], SensorlessController]:
     """The controller of these FMU ``parameters`` on the rig changed by ``plant`` for
-    ``T`` s; returns (commands A, true angles rad, log, controller)."""
+    ``T`` s; returns (commands A, true load angles rad, log, controller)."""
+    us, th, _, log, ctrl = closed_loop_phases(parameters, plant, T)
+    return us, th[:, 1:], log, ctrl
+
+
+def closed_loop_phases(parameters: dict, plant: dict, T: float
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str], SensorlessController]:
+    """:func:`closed_loop` with the motor's true angle first in the angles (rad) and the
+    phase of every step."""
     ctrl = SensorlessController(ControllerConfig.from_parameters(parameters))
     p = FlexibleDriveModel(DriveParameters(**{**REAL, **plant}))
-    y, u, us, th, log = p.outputs, 0.0, [], [], []
+    y, u, us, th, ph, log = p.outputs, 0.0, [], [], [], []
     for _ in range(int(round(T / H))):
         o = ctrl.step(y.i_a, y.omega_m)
         log += ctrl.messages
@@ -58,8 +66,9 @@ def closed_loop(parameters: dict, plant: dict, T: float
         y = p.step(u, 0.0, H)
         u = o.i_ref
         us.append(u)
-        th.append(y.theta.copy())
-    return np.array(us), np.array(th), log, ctrl
+        th.append(np.r_[y.theta_m, y.theta])
+        ph.append(o.phase)
+    return np.array(us), np.array(th), np.array(ph), log, ctrl
 
 
 def longest_at_limit(u: np.ndarray, i_max: float = 2.0) -> float:

@@ -19,11 +19,9 @@ import pytest
 from sensorless.config import ControllerConfig
 from sensorless.supervisor import P_FAULT, SensorlessController
 from plant_models.flexible_drive_model import DEFAULT_J, DriveParameters, FlexibleDriveModel
-from test_failsafe import longest_at_limit
+from test_failsafe import REAL, START, closed_loop_phases, longest_at_limit
 
 H = 1e-3
-REAL = dict(encoder_cpr=8000, current_noise=2e-3, tau_coulomb=2e-4, seed=11)
-START = {"mode": 2, "k_hat_start": 0.1627, "tau_coulomb_start": 1.85e-4}
 HEAVY = dict(J=(DEFAULT_J[0], DEFAULT_J[1], 4 * DEFAULT_J[2]))
 SOFT = dict(k=0.1)
 
@@ -31,19 +29,7 @@ SOFT = dict(k=0.1)
 def loop(plant: dict, T: float, **par):
     """Mode 2 (load 3 to 90 deg) on the rig changed by ``plant`` for ``T`` s: commands
     (A), true angles motor first (rad), phases, log, controller."""
-    ctrl = SensorlessController(ControllerConfig.from_parameters({**START, **par}))
-    p = FlexibleDriveModel(DriveParameters(**{**REAL, **plant}))
-    y, u, us, th, ph, log = p.outputs, 0.0, [], [], [], []
-    for _ in range(int(round(T / H))):
-        o = ctrl.step(y.i_a, y.omega_m)
-        log += ctrl.messages
-        ctrl.messages.clear()
-        y = p.step(u, 0.0, H)
-        u = o.i_ref
-        us.append(u)
-        th.append(np.r_[y.theta_m, y.theta])
-        ph.append(o.phase)
-    return np.array(us), np.array(th), np.array(ph), log, ctrl
+    return closed_loop_phases({**START, **par}, plant, T)
 
 
 @pytest.mark.parametrize("plant, tau", [(HEAVY, 1e-3), (SOFT, -1e-3)])
