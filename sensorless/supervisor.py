@@ -233,17 +233,22 @@ class SensorlessController:
                         if cfg.control.fail_safe else None)
 
     def control_scales(self, model: IdentifiedModel) -> DriveScales:
-        """The scales the observers and the law are carried to the drive by: its torque,
-        and the time of the chain's first mode, on the band's third-octave grid
-        (:func:`~sensorless.experiments.band_for`: the rig's time times 1 rad/s over the
-        band).  The first mode, not the rigid-body time: a softer chain at the same
-        torque is a slower one, and the law's and the observer's rig tuning was made
-        against the rig's modes (on a chain 4x softer the rigid-body time left the
-        loads 0.09-0.24 deg p-p, its first mode's 0.044).  Exactly the drive's own on
-        the rig."""
+        """The scales the observers and the law are carried to the drive by.  Where the
+        rig's band stands for the identified first mode
+        (:func:`~sensorless.experiments.band_stands`: the validated range), the drive's
+        own with the rig's time, exactly the rig's on the rig.  Beyond it, the rig as if
+        scaled in time to this chain: the time of its first mode on the band's
+        third-octave grid (:func:`~sensorless.experiments.band_for`) and the torque that
+        time gives the drive's inertia, ``inertia / time^2`` (the rig's tuning was made
+        against the rig's modes: on a chain 4x softer the rigid-body time left the loads
+        0.09-0.24 deg p-p, the first mode's time with the peak torque 0.038-0.060, with
+        this torque 0.026)."""
         w1 = float(modal_frequencies(model.J_m, model.J, model.k)[0])
-        band = F_INIT_RIG if band_stands(F_INIT_RIG, w1) else band_for(w1)
-        return self.scales.with_time(RIG.time * F_INIT_RIG / band)
+        if band_stands(F_INIT_RIG, w1):
+            return self.scales.with_time(RIG.time)
+        t_c = RIG.time * F_INIT_RIG / band_for(w1)
+        return DriveScales(torque=self.scales.inertia / (t_c * t_c), current=self.scales.current,
+                           inertia=self.scales.inertia, time_override=t_c)
 
     def _make_law(self, start: ControlStart) -> ControlLaw:
         cfg = self.cfg
