@@ -163,6 +163,10 @@ def test_reference_regenerates_identical_bytes(capsys: pytest.CaptureFixture, tm
                                                monkeypatch: pytest.MonkeyPatch) -> None:
     committed = scenarios.load_scenario("plant_multisine").reference_path().read_bytes()
     monkeypatch.setattr(naming, "REFERENCE_DIR", tmp_path)
+    # --all over two scenarios (an open-loop one and a closed-loop one): the path is the
+    # same for every scenario, and tests/test_scenarios.py runs every one of them
+    kept = [s for s in scenarios.list_scenarios() if s.name in ("plant_multisine", "setpoint_load3")]
+    monkeypatch.setattr(scenarios, "list_scenarios", lambda: kept)
     code, out, _ = flexdrive(capsys, "reference", "--all", "--no-progress")
     assert code == 0 and "wrote" in out
     assert (tmp_path / "plant_multisine.csv").read_bytes() == committed

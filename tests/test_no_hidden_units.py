@@ -110,10 +110,11 @@ RATIOS = {
 
 
 def test_every_constant_is_accounted_for() -> None:
-    unlisted = [n for n, v in _found().items()
+    found = _found()
+    unlisted = [n for n, v in found.items()
                 if n not in KIND and n not in RATIOS and not _is_zero_or_flag(n, v)]
     assert not unlisted, f"constants with a unit nobody derived or documented: {unlisted}"
-    stale = [n for n in [*KIND, *RATIOS] if n not in _found()]
+    stale = [n for n in [*KIND, *RATIOS] if n not in found]
     assert not stale, f"listed here but gone from sensorless/: {stale}"
 
 

@@ -7,6 +7,9 @@ signal leaving its tube (harness.comparison), with where and by how much.
 """
 from __future__ import annotations
 
+import fcntl
+import os
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -37,8 +40,7 @@ def _run_all(scn_point):
         return describe(err)
 
 
-@pytest.fixture(scope="session")
-def scenario_runs() -> dict[str, list[tuple[dict, dict]]]:
+def _all_scenario_runs() -> dict[str, list[tuple[dict, dict]]]:
     """Traces of every scenario point, run on Dask worker processes (fresh interpreters:
     PythonFMU FMUs of concurrent co-simulations must not share one)."""
     import dask
@@ -49,6 +51,24 @@ def scenario_runs() -> dict[str, list[tuple[dict, dict]]]:
     for (scn, point), tr in zip(jobs, traces):
         out.setdefault(scn.name, []).append((point, tr))
     return out
+
+
+@pytest.fixture(scope="session")
+def scenario_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, list[tuple[dict, dict]]]:
+    """:func:`_all_scenario_runs`, once per test session: under pytest-xdist the first
+    worker that needs them runs them and the others read its pickle (a lock file orders
+    them)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return _all_scenario_runs()
+    root = tmp_path_factory.getbasetemp().parent
+    data = root / "scenario_runs.pickle"
+    with open(root / "scenario_runs.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if data.is_file():
+            return pickle.loads(data.read_bytes())
+        out = _all_scenario_runs()
+        data.write_bytes(pickle.dumps(out))
+        return out
 
 
 def _runs(scenario_runs, name: str) -> list[tuple[dict, dict]]:
