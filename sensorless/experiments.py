@@ -42,7 +42,7 @@ F_INIT_RIG = 1.0
 #: The rig's first mode (rad/s, its nominal data): against it the rig's band,
 #: ``F_INIT_RIG`` .. 5 ``F_INIT_RIG``, tops out at 0.30 of the first mode, low enough to
 #: stay quasi-rigid and high enough for the ``w^2`` term that separates the torque
-#: scale from the stiffness (NOTES of docs/design.md, "Identification").
+#: scale from the stiffness (docs/design.md, section 2.3).
 W1_RIG = float(modal_frequencies(2.09e-5, NOMINAL_J, 0.1627)[0])
 #: Steps of the band per octave: a third of an octave (ISO 266's series), so a first
 #: mode known within +-12 % puts the band where the rig's stands.
@@ -54,8 +54,8 @@ BAND_RUNS = 4
 def band_for(w1: float) -> float:
     """Experiment 2's fundamental (rad/s) for a chain whose first mode is ``w1`` (rad/s):
     the rig's band moved with the mode, on a third-octave grid through ``F_INIT_RIG``
-    (exactly 1 rad/s for the rig's own).  A ``w1`` not finite and positive (the run did
-    not see the chain: its lines sat far below the modes) moves two octaves up."""
+    (exactly 1 rad/s for the rig's own).  NaN for a ``w1`` not finite and positive (the
+    run did not see the chain: the supervisor then moves two octaves up)."""
     if not (math.isfinite(w1) and w1 > 0.0):
         return math.nan
     steps = round(BAND_STEPS_PER_OCTAVE * math.log2(w1 / W1_RIG))
@@ -175,8 +175,9 @@ class ActuatorExperiment(_Experiment):
         t_rest, t_final: rest before the first ramp and after the last (s) on the rig.
 
     The speeds and times are the rig's (:data:`sensorless.scales.RIG`), carried to the
-    drive by its time scale: speeds 0.29 and 0.86 / time, ramps 5.6 times, so the ramps
-    take the same share of the peak torque on any drive.
+    drive by its experiments' time (:meth:`~sensorless.scales.DriveScales.for_experiments`):
+    speeds 0.29 and 0.86 / time, ramps 5.6 times, so the ramps take at most the rig's
+    share of the peak torque, and the travel is the rig's.
         cycloidal: cycloidal ramps (less ringing) instead of raised-cosine ones.
     """
 
@@ -279,8 +280,7 @@ class ChainExperiment(_Experiment):
         require_positive("f_init", f_init)
         self.f_init = float(f_init)
         self.top_line = ident.top_line(self.f_init)
-        # the rig's values carried to this band and drive (sensorless.scales): times in
-        # periods of f_init, amplitudes for the same share of the peak torque (the
+        # the rig's values carried to this band and drive (sensorless.scales; the
         # rigid-body torque of a line is J_total a w^2, a share of torque = inertia/time^2)
         per = F_INIT_RIG / self.f_init
         ft = DriveScales.for_experiments(drive).factor(time=1)

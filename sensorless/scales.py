@@ -92,5 +92,5 @@ class DriveScales:
 #: The rig's sample time (s), where every default was measured.
 RIG_SAMPLE_TIME = DriveData().sample_time
 #: The paper's rig as the controller is told it by default, where every default was
-#: measured: 0.0812 N m peak torque, 2.27e-3 kg m^2, 0.167 s.
+#: measured: 0.0812 N m peak torque, 2 A, 1.67e-3 kg m^2, 0.143 s.
 RIG = DriveScales.of(DriveData())
