@@ -13,6 +13,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from flexdrive_common import fixed_math
+from flexdrive_common.errors import ParameterError
 from sensorless.measurement import FirstOrderLag
 from sensorless.scales import DriveScales
 
@@ -74,6 +75,10 @@ class VelocityProfile:
         return self.pos0[i] + u * tau + (w - u) * R, u + (w - u) * r, (w - u) * dr
 
 
+#: The fewest samples per period of the multi-sine's top line (a quarter of the sample rate).
+MULTISINE_MIN_STEPS = 4
+
+
 class MultiSine:
     """Motor-angle multi-sine ``sum_l a_l sin(w_l t + phi_l)`` (rad) on whole periods.
 
@@ -85,6 +90,10 @@ class MultiSine:
     def __init__(self, f_init: float, h: float, n_lines: int, amplitude: float,
                  schroeder: bool = True) -> None:
         self.N0 = int(round(2.0 * math.pi / (f_init * h)))  # samples per period
+        if self.N0 < MULTISINE_MIN_STEPS * n_lines:
+            raise ParameterError("f_init", f_init, f"a period of {self.N0} samples at h = {h:g} s: "
+                                 f"the top line, {n_lines} f_init, needs at least "
+                                 f"{MULTISINE_MIN_STEPS} samples per period")
         self.f0 = 2.0 * math.pi / (self.N0 * h)
         ls = np.arange(1, n_lines + 1)
         self.w = ls * self.f0

@@ -161,3 +161,21 @@ def test_identification_outside_physical_sense_is_refused(bad: dict, check: str)
     soft = IdentifiedModel(J_m=2.09e-5, J=DEFAULT_J, k=0.01, B=0.0, k_t=0.0406)
     with pytest.raises(FaultDetected, match="first mode"):  # 5 rad/s > 0.6 x 4.2 rad/s
         check_identification(_chain(k_hat=0.01, k_ci=1e-5), soft, 5.0)
+
+
+def test_a_band_beyond_the_sample_rate_is_refused_or_a_fault(monkeypatch) -> None:
+    """A band whose top line the sample time cannot carry (f_init 700 rad/s at 1 ms: 9
+    samples a period for 5 lines): given, it is refused at initialisation, naming f_init;
+    placed by the chain (f_init -1, a band walking up on a chain too stiff to see, as
+    on the widened random drives), the controller stops with a fault naming it and
+    nothing escapes ``step``."""
+    from flexdrive_common.errors import ParameterError
+    from sensorless import supervisor
+
+    with pytest.raises(ParameterError, match="f_init = 700.*samples per period"):
+        SensorlessController(ControllerConfig.from_parameters({"f_init": 700.0}))
+    monkeypatch.setattr(supervisor, "band_stands", lambda f, w1: False)
+    monkeypatch.setattr(supervisor, "band_for", lambda w1: 700.0)
+    us, th, log, ctrl = closed_loop({}, {}, 36.0)
+    assert ctrl.out.fault and ctrl.phase == P_FAULT
+    assert any("f_init = 700" in m and "samples per period" in m for m in log), log

@@ -101,7 +101,7 @@ RATIOS = {
     "current.POLE_IDEAL", "current.POLE_MAX", "damped_pid.LqrWeights.r_du",
     "damped_pid.ControlOptions.demand_eps", "dither.DITHER_PER_TOP_MODE",
     "dither.DITHER_FRICTION_RATIO", "excitation.MOTOR_LOOP_KD_PER_SQRT_KJ",
-    "experiments.BAND_TOLERANCE_OCTAVES", "dither.HIGH_FRICTION_COUNTS", "fits._DECADE_20",
+    "experiments.BAND_TOLERANCE_OCTAVES", "excitation.MULTISINE_MIN_STEPS", "dither.HIGH_FRICTION_COUNTS", "fits._DECADE_20",
     "kalman.KalmanTuning.sigma_angle", "monitor.MonitorConfig.duty_limit",
     "monitor.MonitorConfig.margin", "monitor.MonitorConfig.angle_still",
     "monitor.MonitorConfig.still_counts", "monitor.MonitorConfig.innovation_counts",
