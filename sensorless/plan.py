@@ -54,14 +54,15 @@ def needs_of(exp: ActuatorExperiment | ChainExperiment, name: str, J_total: floa
     return ExperimentNeeds(name, (lo, hi), J_total * a_max / k_t, exp.duration)
 
 
-def experiment_needs(cfg: ControllerConfig) -> list[ExperimentNeeds]:
-    """Both experiments' needs for the drive ``cfg`` tells (experiment 2 on its first
-    band, with the data sheet's ``k_t`` and no friction)."""
+def experiment_needs(cfg: ControllerConfig, e1: ActuatorExperiment | None = None
+                     ) -> list[ExperimentNeeds]:
+    """Both experiments' needs for the drive ``cfg`` tells: experiment 1 as ``e1`` (the one
+    that will run; None: made here), experiment 2 on its first band, with the data
+    sheet's ``k_t`` and no friction."""
     d = cfg.drive
-    J_total = d.J_m_nom + math.fsum(d.J)
-    e1 = ActuatorExperiment(d)
+    e1 = e1 if e1 is not None else ActuatorExperiment(d)
     e2 = ChainExperiment(d, cfg.identification, ActuatorEstimate.nominal(d))
-    return [needs_of(e1, "experiment 1 (actuator)", J_total, d.k_t_nom),
+    return [needs_of(e1, "experiment 1 (actuator)", e1.J_total, d.k_t_nom),
             chain_needs(cfg, e2)]
 
 

@@ -138,10 +138,10 @@ class SensorlessController:
                 current_bandwidth=s.current_bandwidth_start,
                 tau_load=cfg.control.tau_load_start))
         else:
-            for needs in experiment_needs(cfg):
+            self.exp = ActuatorExperiment(cfg.drive)
+            for needs in experiment_needs(cfg, self.exp):
                 check_travel(cfg, needs)
                 self.notes.append(needs.line(cfg.drive.i_max))
-            self.exp = ActuatorExperiment(cfg.drive)
             self._set_phase(P_EXP1)
 
     @property
