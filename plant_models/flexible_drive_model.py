@@ -32,7 +32,8 @@ from flexdrive_common.errors import (ParameterError, require_finite_input,
 from plant_models.fixed_order_linalg import (AffineMap, compile_affine, lazy_affine, zoh_double,
                                              zoh_fixed)
 
-#: Table 1 of the paper in SI units (NOTES.md: 10 mm lever arm for k and B).
+#: Table 1 of the paper in SI units (k and B at a 10 mm lever arm: docs/design.md,
+#: section 2.1).
 DEFAULT_J = (5.15299e-4, 5.15299e-4, 6.192707e-4)
 #: Per-load parameters (one value per load, FMI names ``name[i]``, 1-based).
 LOAD_PARAMETERS = ("tau_coulomb_load", "b_visc_load", "tau_load")
@@ -414,7 +415,7 @@ class FlexibleDriveModel:
         p = self.p
         if p.encoder_cpr == 0:
             # Ideal encoder: the exact mean velocity over the step, so that summing
-            # omega_m * h reproduces the motor angle (NOTES.md).
+            # omega_m * h reproduces the motor angle (docs/design.md, section 2.4).
             omega_meas = (x[0] - theta_m0) / h
         else:
             omega_meas = self._encoder_velocity(h)

@@ -32,29 +32,20 @@ F_INIT_AUTO = -1.0
 #: (:func:`auto_dither_counts`, :func:`auto_dither_trigger`).
 DITHER_AUTO = -1.0
 
-#: The resolutions (counts/rev, from, below) where the default dither runs from the
-#: moment of rest (:func:`auto_dither_trigger`): the encoders it was measured better at
-#: (2000, 4000), to the geometric means with the neighbours it was measured worse at
-#: (1000, 8000).
+#: The resolutions (counts/rev: from, below) where the default dither runs from the
+#: moment of rest (:func:`auto_dither_trigger`): around 2000 and 4000 counts/rev, bounded
+#: by the geometric means with 1000 and 8000, where the hunting trigger does better
+#: (docs/design.md, section 3.7).
 DITHER_FROM_REST = (1000.0 * math.sqrt(2.0), 4000.0 * math.sqrt(2.0))
 
 
 def auto_dither_counts(encoder_cpr: int) -> float:
-    """The dither's amplitude (counts) for an encoder of ``encoder_cpr`` counts/rev, with
-    the default start (:func:`auto_dither_trigger`): 2 counts below
-    ``DITHER_FROM_REST[0]`` (1415 counts/rev, the hunting trigger's), 1.5 from there to
-    2000, 2 at 4000, 1.5 from 8000 on, linear between.  Measured on the random rigs
-    (``benchmarks/random_rigs.py``, rigs ending still).  At 2000 counts, the dither from
-    rest (seven seeds of 200, 452 rigs): 1, 1.25, 1.5, 1.75 and 2 counts gave 374 (of
-    390, six seeds), 448, 449, 441 and 440, 1.25 with the loads' p-p 90th percentile
-    0.036-0.044 against 0.035-0.038 deg (the hunting trigger with 2 counts: 445; with the
-    trigger, 1.5, 2 and 2.5 counts had given 114, 119 and 113 of seeds 3 and 11's 125:
-    a motor that already hunts needs more).  At 4000 counts, from rest: 1.5 and 2
-    counts 471 of 471 either way, the loads' p-p the same rig for rig, the final
-    errors' 90th percentile per seed 0.008-0.013 deg at 1.5 counts, 0.006-0.010 at 2
-    (with the trigger 1.5-2.5 counts had given 148-151 of 151).  At 8000 counts, with
-    the trigger: 1, 1.25, 1.5, 1.75, 2 and 3 counts gave 111, 122, 124, 118, 119 and 113
-    of seeds 3 and 11's 124 rigs (seed 7: 77 of 77 at 1.5, 75 at 2)."""
+    """The default dither's amplitude (encoder counts) for an encoder of ``encoder_cpr``
+    counts/rev: 2 below ``DITHER_FROM_REST[0]`` (1415 counts/rev; there the dither starts
+    only once the motor hunts, and a hunting motor needs more), 1.5 from there to 2000,
+    2 at 4000, 1.5 from 8000 on, linear between.  A trade: more keeps the motor sliding,
+    less feeds the observer less quantisation noise; the best amplitude per resolution
+    was measured on the random rigs (docs/design.md, section 3.7)."""
     if encoder_cpr < DITHER_FROM_REST[0]:
         return 2.0
     if encoder_cpr <= 2000:
@@ -71,24 +62,13 @@ DITHER_TRIGGER_COUNTS = 1.5
 
 
 def auto_dither_trigger(encoder_cpr: int) -> float:
-    """When the default dither starts for an encoder of ``encoder_cpr`` counts/rev (the
-    ``dither_trigger`` counts; 0 from the moment of rest): from rest within
+    """When the default dither starts for an encoder of ``encoder_cpr`` counts/rev, as a
+    ``dither_trigger`` (counts; 0: from the moment of rest): from rest within
     :data:`DITHER_FROM_REST` (1415-5656 counts/rev), elsewhere once the motor hunts
-    (more than :data:`DITHER_TRIGGER_COUNTS` counts).  Random rigs
-    (``benchmarks/random_rigs.py``, seven seeds of 200, rigs ending still): with the
-    hunting trigger the misses at 2000 and 4000 counts were mostly motors that toggle
-    one count edge once arrived, which no hunting window sees, while the count noise's
-    command shakes the chain 0.05-0.08 deg p-p.  From rest, 4000 counts: 471 of 471
-    against 467 (2 counts), the loads' p-p 22-30 % higher rig for rig (median per seed
-    0.016-0.018 against 0.013-0.015 deg), the final errors' 90th percentile a third to
-    a half (0.006-0.010 against 0.018-0.026 deg); 2000 counts: 449 of 452 against 445
-    (1.5 counts from rest, 2 with the trigger), the p-p 25-53 % higher rig for rig
-    (median 0.025-0.028 against 0.018-0.020 deg), the final errors' 90th percentile
-    about a third (0.009-0.014 against 0.028-0.048 deg).  At 8000 counts the
-    trigger misses none (477 of 477) and a dither from rest costs the rig's load 3
-    0.0021 -> 0.0076 deg p-p.  At 1000 counts (the rig with its sensors, each load in
-    turn, two noise seeds) from rest with 1.5 counts left 1 of 6 runs still with the
-    rig's friction and 3 of 6 with 3x it, against 6 of 6 either way with the trigger."""
+    (more than :data:`DITHER_TRIGGER_COUNTS` counts).  Why: at 2000 and 4000 counts a
+    motor that toggles one count edge, which no hunting window sees, still carries the
+    count noise's command into the chain; at 8000 counts and at 1000 a motor that sits
+    is best left alone (docs/design.md, section 3.7)."""
     if DITHER_FROM_REST[0] <= encoder_cpr < DITHER_FROM_REST[1]:
         return 0.0
     return DITHER_TRIGGER_COUNTS

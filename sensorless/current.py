@@ -1,30 +1,22 @@
 """The current loop as the controller sees it: identified from experiment 1, then run
 beside the Kalman observer so that the measured current drives the chain model without
-its sensor noise (issue "real rigs", item 4).
+its sensor noise.
 
-Why.  The measured current ``i_a`` includes the current loop's lag, which the command
-does not (a command-driven observer let the 300 rad/s loop run away); but fed to the
-observer raw it also brings the current sensor's noise (1-4 mA on the random rigs,
-0.04-0.16 mN m of torque every step), which the observer takes for real torque and the
-law then feeds back.  On 600 random rigs (seeds 3, 11, 7), ending still: 536 with the
-raw ``i_a``, 559 with this model, 563 with the command, 564 on plants without current
-noise.  :class:`CurrentLoopModel` gives the observer the current a first-order loop of
-the identified bandwidth makes of the commands, plus the measured current's slow
-deviation from it (what the model misses: a loop that is not first order), tracked over
-``t_bias``: the lag is modelled, the noise averaged out.
+Why.  The measured current ``i_a`` (A) carries the current loop's lag, which the command
+does not (an observer driven by the command lets a slow loop run away), but also the
+current sensor's noise, which the observer takes for torque and the law feeds back.
+:class:`CurrentLoopModel` gives the observer the current a first-order loop of the
+identified bandwidth makes of the commands, plus the measured current's slow deviation
+from it (what the model misses: a loop that is not first order), tracked over
+``t_bias``: the lag is modelled, the noise averaged out (docs/design.md, section 3.4).
 
 The plant's loop (``plant_models``) is first order, ``di/dt = w_c (i_ref - i)``, with the
 command held over each step, so over one step ``i_end = a i_start + (1 - a) u`` with
-``a = exp(-w_c h)``.
-
-Which current stands for the step.  The observer takes the current at the sample for
-the step just ended, as it took the raw measurement, and the command for the coming
-step, as the command-driven observer did; the exact mean over the step
-(``u + (i_start - u)(1 - a)/(w_c h)``) for both was worse, though it is the physics: on
-400 random rigs (seeds 3, 11) 361-364 still against 372, all of the loss on the rigs with
-a loop of 800 or 3000 rad/s.  The law is designed without the loop's lag, and a model
-that runs a little ahead of the plant's current is what it does best with (a law
-designed for the lag, an LQR on the chain and the loop's state, left 358).
+``a = exp(-w_c h)``.  The observer takes the model's current at the sample for the step
+just ended and the command for the coming step, not the exact mean over the step
+(``u + (i_start - u)(1 - a)/(w_c h)``): the law is designed without the loop's lag, and
+a model a little ahead of the plant's current suits it better (docs/design.md, section
+3.4).
 """
 from __future__ import annotations
 
@@ -37,9 +29,9 @@ from scipy.optimize import minimize_scalar
 from flexdrive_common import fixed_math
 from flexdrive_common.errors import ParameterError, require_non_negative
 
-#: A fitted pole below this is an ideal loop (bandwidth above 4.6 / h: 4600 rad/s at 1 kHz):
-#: with 1-4 mA of sensor noise an ideal loop fits a pole of 0.0015-0.006 (5100-6500 rad/s),
-#: a 3000 rad/s loop (pole 0.05) 2900-3000 rad/s.
+#: A fitted pole per step below this is an ideal loop (bandwidth above 4.6 / h: 4600 rad/s
+#: at 1 kHz): between what sensor noise makes an ideal loop fit and a 3000 rad/s loop's
+#: pole (docs/design.md, section 3.2).
 POLE_IDEAL = 0.01
 #: The slowest loop the fit looks for: a pole of 0.995 per step (5 rad/s at 1 kHz).
 POLE_MAX = 0.995
@@ -91,7 +83,8 @@ def fit_current_loop(i_ref: Sequence[float], i_a: Sequence[float], h: float) -> 
                           method="bounded", options={"xatol": 1e-5})
     a = float(res.x)
     noise = math.sqrt(_residuals(a, u, y) / (n - 2))
-    # fixed_math.log: libm's log may round differently on another CPU (NOTES.md, Determinism)
+    # fixed_math.log: libm's log may round differently on another CPU (docs/design.md,
+    # section 4)
     bandwidth = 0.0 if a < POLE_IDEAL else -fixed_math.log(a) / h
     return CurrentLoopEstimate(bandwidth=bandwidth, noise=noise)
 
@@ -104,8 +97,8 @@ class CurrentLoopModel:
         bandwidth: the loop's bandwidth (rad/s), 0 for an ideal loop.
         h: step (s).
         t_bias: time constant (s) over which the deviation is tracked; 0 tracks none.
-            On 600 random rigs (seeds 3, 11, 7) 0.2 s left 559 still, 0 s 558: the
-            same; 0.2 s keeps what the model misses (a loop that is not first order).
+            Long against the sensor's noise, so it keeps only what the model misses (a
+            loop that is not first order).
     """
 
     def __init__(self, bandwidth: float, h: float, t_bias: float = 0.2) -> None:

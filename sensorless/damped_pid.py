@@ -1,10 +1,11 @@
 """The product's control law (law 0): an estimation-based PID with active damping of every
 mode, model-based feed-forward and friction compensation (Sec. 3.2, Eq. 21-22, Fig. 10).
 
-Why (NOTES.md "Control"): the loads are non-collocated and their modes have
-zeta ~ 5e-4, so a PID on ``theta_hat_i`` alone rings.  The command is a discrete state
-feedback on the observer's predicted state ``z = [x_{k+1}, xi, v_prev]`` (``xi`` the
-integral of the controlled load's error), designed by :func:`design`:
+Why (docs/design.md, sections 2.6 and 3.5): the loads are non-collocated and their
+modes have zeta ~ 5e-4, so a PID on ``theta_hat_i`` alone rings.  The command is a
+discrete state feedback on the observer's predicted state ``z = [x_{k+1}, xi, v_prev]``
+(``xi`` the integral of the controlled load's error), designed by
+:meth:`DampedPid._design`:
 
 * **gains given** (any of ``kp``, ``ki``, ``kd`` non-zero): the PID part is exactly
   ``kp e + ki int e + kd de/dt`` on the controlled load's estimated error (A/rad,
@@ -19,8 +20,7 @@ integral of the controlled load's error), designed by :func:`design`:
   integral and its velocity.
 
 Both weigh the change of the feedback command per step (``r_du``), which rolls the
-compensator off against the count noise (a count step moved the command by 0.26 A
-without it, 15 mA with it).
+compensator off against the count noise.
 
 Reference: :func:`sensorless.laws.make_reference`; the identified chain's inverse
 dynamics (:class:`~sensorless.feedforward.ChainFeedForward`) give every body's
@@ -28,12 +28,10 @@ reference state and the feed-forward torque.  Friction: the identified Coulomb a
 viscous friction is fed forward with the sign of the motor's reference velocity while
 the reference moves (tanh over ``friction_eps``), and once arrived in the direction the
 feedback asks for (``demand_eps``: a stuck motor has no velocity sign, and a quantised
-observer's velocity sign made the loop hunt), and with the dither running in the
+observer's velocity sign makes the loop hunt), and with the dither running in the
 direction of the dither's own motor velocity (``dither_friction``); the observer is
-told the same torque.
-With that, the loop needs no hold at the end (an earlier version froze the command
-inside a dead band of the motor count: the hunting stopped, but whatever vibration the
-loads had then rang on with the motor stuck in its friction).
+told the same torque.  With that, the loop needs no hold of the command at the end
+(one would leave the loads' vibration ringing with the motor stuck in its friction).
 """
 from __future__ import annotations
 
@@ -65,11 +63,9 @@ class LqrWeights:
     """Weights of the LQR (per unit of the current command squared, 1/A^2).
 
     Attributes:
-        w_energy: chain energy (kinetic + spring) per J of every error state.  7e4: of
-            100 random rigs (benchmarks/random_rigs.py, seed 7) 2e4 brought 47 % within
-            the final-error and 0.05 deg p-p targets 10 s into control, 5e4 66 %, 7e4 77 %,
-            1e5 65 %, 2e5 49 % (7e4 on 200 rigs: 78 %, 2e4 52 %): more damps the motion
-            the counts drive faster; too much feeds the count noise through.
+        w_energy: chain energy (kinetic + spring) per J of every error state: more
+            damps the motion the counts drive faster, too much feeds the count noise
+            through (docs/design.md, section 3.5).
         w_pos: controlled load's angle error (1/rad^2), product tuning only.
         w_int: integral of the controlled load's error (1/(rad s)^2), product tuning only.
         r_du: weight of the feedback command's change per step (relative to 1 for the
@@ -92,7 +88,9 @@ class LqrWeights:
 
 @dataclass(frozen=True)
 class ControlOptions:
-    """Design options of :class:`DampedPid` (SI units).
+    """Design options of :class:`DampedPid` (SI units; the values are the rig's,
+    :data:`sensorless.scales.RIG`, and :class:`DampedPid` uses them :meth:`scaled` to its
+    drive).  The evidence for each: docs/design.md, sections 3.6-3.8.
 
     Attributes:
         weights: LQR weights.
@@ -101,41 +99,29 @@ class ControlOptions:
             smoothed (tanh).
         feedforward: False drops the model-based feed-forward torque (for comparison).
         demand_eps: once arrived, the Coulomb friction is compensated in the direction
-            the feedback asks for, ``tau_c tanh(k_t u_fb / (demand_eps tau_c))``; 0: by
-            the sign of the observer's predicted motor velocity.  With the dither
-            running, always by a velocity's sign (the motor slides): ``dither_friction``.
+            the feedback asks for, ``tau_c tanh(k_t u_fb / (demand_eps tau_c))``
+            (dimensionless: the feedback's torque, per Coulomb torque, over which the
+            sign is smoothed); 0: by the sign of the observer's predicted motor
+            velocity.  With the dither running, always by a velocity's sign (the motor
+            slides): ``dither_friction``.
         hunt_after: how long after the reference came to rest (s) the hunting detector
-            (:class:`~sensorless.dither.HuntDetector`) starts to look.
-        hunt_window: its window (s); ``hunt_windows`` of the last ``hunt_recent`` must
-            span more than ``dither_trigger`` counts.  200 random rigs (seed 3): 0.25 s windows 181
-            still, 0.5 s 180 (and the 5x friction rig 0.050 deg p-p, against 0.025).
+            (:class:`~sensorless.dither.HuntDetector`) starts to look: after the
+            arrival's transient.
+        hunt_window: its window (s).
         hunt_windows, hunt_recent: how many windows of the last ``hunt_recent`` must
-            span more.  Two in a row let a motor that settles its last count 1 s after
-            arriving start the dither (the rig, load 3: the loads then 0.016 deg p-p
-            against 0.005 without), and three in a row missed one that slips now and then
-            (``static_load`` +1 mN m: 2 counts in every other window, the loads 0.063 deg
-            p-p; 0.023 with the dither).  Three of the last six catch that one and not
-            the settling one; on 400 random rigs (seeds 3, 11) 371 end still with three
-            of six, 371 with three in a row, 372 with two, 364 with four of eight.
+            span more than ``dither_trigger`` counts: three of six catch a motor that
+            slips now and then, not one that settles its last count after arriving.
         hold_torque, hold_tau, hold_again: the integral hold at rest
             (:class:`~sensorless.integral.IntegralHold`, from ``integral_hold`` after
             arriving) lets go when the observer's total disturbance torque, low-passed
-            over ``hold_tau`` (s), moves by ``hold_torque`` (N m: 0.3 % of the motor's
-            peak torque, above what the estimate's noise moves it by on the random
-            rigs), and holds again ``hold_again`` (s) later.
-        dither_ramp: the dither's ramp-in time (s).
-
-    The values are the rig's (:data:`sensorless.scales.RIG`); :class:`DampedPid` uses
-    them :meth:`scaled` to its drive.
+            over ``hold_tau`` (s), moves by ``hold_torque`` (N m; 0.3 mN m on the rig,
+            above what the estimate's noise moves it by), and holds again
+            ``hold_again`` (s) later.
         dither_friction: with the dither running, the friction (the Coulomb term's sign
             and the viscous term) takes the dither's own motor velocity over the step the
-            command is held
-            (:meth:`~sensorless.dither.RestDither.motor_velocity`); False: of the
-            observer's predicted velocity, which carries the count noise.  On the 680
-            random rigs of seven seeds of 200 that dither, the loads' p-p fell by 20-24 %
-            rig for rig (mean log ratio per seed -0.22 to -0.28) and 677 ended still
-            against 669; with 1 mN m of friction (seed 13's 64 rigs at 8000 counts) 61
-            against 38.
+            command is held (:meth:`~sensorless.dither.RestDither.motor_velocity`), which
+            carries no count noise; False: the observer's predicted velocity, which does.
+        dither_ramp: the dither's ramp-in time (s).
     """
 
     weights: LqrWeights = field(default_factory=LqrWeights)
@@ -280,8 +266,8 @@ class DampedPid:
                                   t_ramp=self.opt.dither_ramp, current_pole=current_pole(cfg, dm))
                        if counts > 0.0 and q > 0.0 and math.isfinite(self.traj.t_end) else None)
         # ... started when the motor hunts at rest (a trigger > 0): a motor that sits in
-        # its count is best left alone (the dither's count toggling costs the nominal rig
-        # 0.01 deg p-p), one that hunts is not; from rest at 1415-5656 counts/rev (trigger 0)
+        # its count is best left alone (the dither's count toggling costs it), one that
+        # hunts is not; from rest at 1415-5656 counts/rev (trigger 0)
         trigger = dither_trigger(cfg)
         self.hunt = (HuntDetector(q, trigger, self.traj.t_end + self.opt.hunt_after,
                                   max(1, int(round(self.opt.hunt_window / cfg.h))),
@@ -394,8 +380,8 @@ class DampedPid:
         # controlled load on its reference with every other body where the identified
         # static torque on the last load puts it (the law cancels the torque at the
         # motor).  The identified value, not the observer's live estimate: that one is
-        # noisy and its noise, through the energy weights, shook the loads (0.11 deg p-p
-        # against 0.034 on the nominal rig).
+        # noisy, and its noise would reach the loads through the energy weights
+        # (docs/design.md, section 3.5).
         if not moving and not self.dithering and self.hunt is not None:
             if self.hunt.step(t, k, s.theta_m):
                 self.dithering = True
@@ -425,10 +411,10 @@ class DampedPid:
             self.tau_fric = self.friction_torque(x_next[m])
         else:
             # A stuck motor has no velocity to take friction's sign from, and a quantised
-            # observer's velocity flips at random: compensating by it made the loop hunt
-            # (the motor 0.25 deg p-p, the loads 0.05-0.08 deg).  The sign of what the
-            # feedback asks for removes the dead zone the loop sees, not the holding
-            # torque (static friction may hold a load torque: it is left out).
+            # observer's velocity flips at random: compensating by it makes the loop hunt
+            # (docs/design.md, section 3.6).  The sign of what the feedback asks for
+            # removes the dead zone the loop sees, not the holding torque (static
+            # friction may hold a load torque: it is left out).
             self.tau_fric = mod.tau_coulomb * fixed_math.tanh(
                 mod.k_t * u_fb / (self.opt.demand_eps * mod.tau_coulomb))
         u = (tau_ff + self.tau_fric - est.d_motor - est.tau_ext) / mod.k_t + u_fb + dither

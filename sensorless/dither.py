@@ -1,50 +1,30 @@
 """Dither at rest: a small periodic motor motion, well above the chain's modes, that
-keeps a hunting motor sliding once the reference has come to rest (issue "real rigs",
-item 3: a drive that holds still when it has arrived).
+keeps the motor sliding once the reference has come to rest.
 
 Why.  Once arrived, a motor with Coulomb friction may stick and slip against the
-command the count noise drives (at 5x the rig's friction a limit cycle of 20 counts a
-second, the loads 0.11-0.12 deg p-p), or walk across its counts.  A sinusoidal motor
-motion of a few counts at a frequency the chain does not follow (the first load moves
-0.2-0.5 % of the motor's amplitude at 50 Hz, the others 1e-4 of it) changes that: the
-motor never sticks, so the Coulomb friction is a known square wave in the direction of
-the dither's own motor velocity (:meth:`RestDither.motor_velocity`: the motor's motion
-is the dither's, and that sign carries no count noise), compensated as while moving,
-and the loop sees no dead zone.
-
-When.  With a fine encoder (8000 counts/rev) or a very coarse one (1000) only once the
-motor hunts (:class:`HuntDetector`; ``dither_trigger``): a motor that sits in its count
-is best left alone.  With one in between (2000, 4000) from the moment of rest
-(:func:`~sensorless.config.auto_dither_trigger`): there a motor that toggles one count
-edge, which no hunting window sees, can still carry the count noise's command into the
-chain.  The dither's own count toggling is not
-free: on the nominal rig an always-on dither doubles the loads' residual (0.012 -> 0.02
-deg p-p), at 1, 1.88 (a zero of ``J0``, where the averaged quantiser does not ripple)
-and 3 counts alike: the moving count feeds the observer quantisation noise.  200 random
-rigs (``benchmarks/random_rigs.py``, seed 3): 152 end still without the dither, 186 with
-it always on, 181 with it started when the motor hunts (README, "Dither at rest").
+command the count noise drives, or walk across its counts.  A sinusoidal motor motion
+of a few counts at a frequency the chain does not follow (above twice its top mode)
+keeps it sliding, so the Coulomb friction is a known square wave in the direction of
+the dither's own motor velocity (:meth:`RestDither.motor_velocity`), compensated as
+while moving, and the loop sees no dead zone.  The dither's own count toggling is not
+free (the moving count feeds the observer quantisation noise), so where a sitting motor
+is best left alone it starts only once the motor hunts (:class:`HuntDetector`,
+``dither_trigger``; :func:`~sensorless.config.auto_dither_trigger`).
 
 The feedback must not fight it: the dither's periodic steady-state response on the
 identified chain (``x_d``, the same discrete model the observer runs, exact at the
 samples for the held input) is subtracted from the observer's prediction before the
 gains, so the law acts on the motion the dither does not explain.  The steady state,
 not a simulation from rest: the rigid mode would integrate the start into a drift, and
-the chain's nearly undamped modes would keep the start's transient for ever, which
-the loop would then reproduce on the loads (200 rigs: 185 against 186).
-
-The response goes through the identified current loop when the observer's model does
-(``model_current`` 1, the default: its model is driven by the loop's response to the
-commands, :class:`~sensorless.current.CurrentLoopModel`), so the response the gains do
-not see is the lagged one the observer tracks.  On the plant with an 800 rad/s loop the
-motor's 50 Hz motion is 1.00 times the response and 8 deg behind it (the current's rise
-within a step, which the observer's held current does not model either); it is 0.93
-times an unlagged response and 21 deg behind it (300 rad/s: 0.69 and 46 deg), a residual
-of a third of the dither that the feedback answered.  It did not decide which random
-rigs end still: 1381 of 1400 (seven seeds) either way.
+the chain's nearly undamped modes would keep the start's transient for ever.  The
+response goes through the identified current loop when the observer's model does
+(``model_current`` 1, :class:`~sensorless.current.CurrentLoopModel`), so the response
+the gains do not see is the lagged one the observer tracks.
 
 The period is a whole number of steps (``round(1 / (f h))``), so the sequence repeats
 exactly; the amplitude ramps in over ``t_ramp`` so the arrival is not kicked (the
-response is scaled with it: the ramp is slow against the period).
+response is scaled with it: the ramp is slow against the period).  Evidence:
+docs/design.md, sections 3.6 and 3.7.
 """
 from __future__ import annotations
 
@@ -64,9 +44,9 @@ from sensorless.measurement import CountSpan
 from sensorless.model import DiscreteModel
 
 
-#: The default dither's frequency per the identified chain's highest mode: above the
-#: twice the dither's response model needs (the chain must not follow it), 50 Hz on the
-#: rig (top mode 14.3 Hz), where the dither was measured.
+#: The default dither's frequency per the identified chain's highest mode: above twice
+#: the top mode, which the dither's response model needs (the chain must not follow it);
+#: 50 Hz on the rig (top mode 14.3 Hz), where the dither was measured.
 DITHER_PER_TOP_MODE = 3.5
 #: The fewest samples per dither period (a quarter of the sample rate at most).
 DITHER_MIN_STEPS = 4
@@ -157,14 +137,10 @@ def _motor_gain(Xr: np.ndarray, Xi: np.ndarray) -> float:
 
 
 #: With ``dither`` -1, a dither whose torque amplitude is below this many times the
-#: identified Coulomb friction is raised to :data:`HIGH_FRICTION_COUNTS`.  At 5x the rig's
-#: friction (1 mN m, 8000 counts) the encoder's 1.5 counts (2.25 mN m) left the motor
-#: sticking at its reversals, the loads 0.11 deg p-p (tests/test_control.py's
-#: heavy-friction case, the friction told 20 % low), where 2 counts hold them within
-#: 0.05 deg; a floor proportional to the friction did worse in mode 0 (there the friction
-#: is identified within 2 %): 4x (2.7 counts) left the loads 0.06-0.14 deg p-p, 3x (2.0
-#: counts) 3 of 6 runs still against 5 of 6 at exactly 2 counts.  The random rigs'
-#: friction (up to 0.6 mN m) keeps the encoder's amplitude.
+#: identified Coulomb friction is raised to :data:`HIGH_FRICTION_COUNTS`: against a high
+#: friction the encoder's amplitude leaves the motor sticking at its reversals.  Fixed
+#: counts, not a floor proportional to the friction, which did worse (docs/design.md,
+#: section 3.7).
 DITHER_FRICTION_RATIO = 3.0
 #: The amplitude (counts) of a dither against a high friction (above).
 HIGH_FRICTION_COUNTS = 2.0
@@ -248,11 +224,9 @@ class RestDither:
         """The dither response's motor velocity (rad/s) over ``[t_{k+1}, t_{k+2}]``, the
         step the command of sample ``k`` (time ``t``, s) is held over (the mean of its
         ends): the sign the Coulomb friction takes while the dither runs.  The motor's
-        own motion is the dither's, the loop's is slow and small against it (a few
-        counts at 50 Hz: 0.4-2 rad/s), and this sign has no count noise: on 5x the
-        rig's friction it is the plant's true velocity's in 96 % of the steps, the
-        observer's predicted velocity's in 69 % (tests/test_dither.py).  It grows with
-        the ramp as the dither does, so the compensation does too."""
+        motion is the dither's (the loop's is slow and small against it), and this sign
+        carries no count noise, unlike the observer's (docs/design.md, section 3.6).  It
+        grows with the ramp as the dither does, so the compensation does too."""
         scale = self.amplitude * min(max(self._ramp(t), 0.0), 1.0)
         return scale * self.velocity[(k + 1) % self.period]
 
@@ -272,11 +246,8 @@ class RestDither:
 class HuntDetector:
     """Tells a motor that hunts at rest from one that sits: the count's span within
     fixed windows of ``n_window`` samples, from ``t_from`` (s) on.  A motor that sits
-    toggles one count edge (a span of 1 count per window on the rig, 2000 to 8000
-    counts, with or without friction); one in a friction limit cycle spans 20 counts
-    and more per second (5x the rig's friction at 8000 counts), one that walks (the
-    random rigs' misses) 2-3, and one that slips now and then (the rig under a static
-    load torque) 2 in every other window.
+    toggles one count edge (a span of 1 count per window); one that hunts, walks or
+    slips now and then spans more, in some windows (docs/design.md, section 3.7).
 
     Args:
         q: one count (rad).
@@ -335,8 +306,8 @@ class PeriodMean:
     """The mean of the last ``n`` samples (the dither's period): what a reading of a
     torque estimate is while the dither runs.  The dither's friction square wave,
     compensated by a smoothed sign, leaves a ripple at its frequency on the observer's
-    disturbance states (``tau_ext_hat`` +-0.38 mN m on a 2 mN m step, 50 Hz, with the
-    sign of the observer's predicted velocity), which a mean over whole periods removes.
+    disturbance states, which a mean over whole periods removes (docs/design.md,
+    section 3.4).
 
     A running sum, recomputed correctly rounded (``math.fsum``) once per period so its
     rounding cannot drift.

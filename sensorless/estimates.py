@@ -75,12 +75,13 @@ class ChainEstimate:
 
     Attributes:
         k_hat, k_ci: stiffness (N m/rad) from the driving-point impedance fit.
-        B_hat, B_ci: damping (N m s/rad) from the same fit (poorly determined: NOTES.md).
+        B_hat, B_ci: damping (N m s/rad) from the same fit (poorly determined:
+            docs/design.md, section 2.5).
         torque_scale, torque_scale_ci: true torque per torque computed with experiment
             1's ``k_t`` (1 = experiment 1 was right).
         k_t_hat: the torque constant the controller should use (N m/A).
         k_hat_paper, k_ci_paper, B_hat_paper, B_ci_paper: the paper's Eq. (15) with the
-            ``gamma`` correction (NOTES.md), on the band below 4 rad/s.
+            ``gamma`` correction (docs/design.md, section 2.2), on the band below 4 rad/s.
         k_hat_paper_raw: the paper's Eq. (15) as printed (no correction; ~k/gamma).
         gamma: ``sum_j S_j^2 / S_1^2`` of the known inertias.
         lines: excitation lines (rad/s).
@@ -122,7 +123,7 @@ def identify(actuator: ActuatorEstimate, chain: ChainEstimate, drive: DriveData,
     from experiment 1 (currents times that ``k_t``), as is the current loop.  ``B``: the
     lower end of its 95 % interval (at least 0): an observer and a law that count on
     damping the chain lacks let the modes grow, while under-estimating it costs little
-    (NOTES.md)."""
+    (docs/design.md, section 2.5)."""
     if k_source == K_PAPER_CORRECTED:
         k, B, B_ci, k_t = chain.k_hat_paper, chain.B_hat_paper, chain.B_ci_paper, actuator.k_t
     elif k_source == K_PAPER_PRINTED:

@@ -173,12 +173,12 @@ class ActuatorExperiment(_Experiment):
         t_ramp, t_plateau, t_window: ramp and plateau durations and the averaging window
             at the end of each plateau (s) on the rig.
         t_rest, t_final: rest before the first ramp and after the last (s) on the rig.
+        cycloidal: cycloidal ramps (less ringing) instead of raised-cosine ones.
 
     The speeds and times are the rig's (:data:`sensorless.scales.RIG`), carried to the
     drive by its experiments' time (:meth:`~sensorless.scales.DriveScales.for_experiments`):
-    speeds 0.29 and 0.86 / time, ramps 5.6 times, so the ramps take at most the rig's
+    speeds 0.29 and 0.86 / time, ramps 5.6 x time, so the ramps take at most the rig's
     share of the peak torque, and the travel is the rig's.
-        cycloidal: cycloidal ramps (less ringing) instead of raised-cosine ones.
     """
 
     def __init__(self, drive: DriveData, speeds: tuple[float, float] = (2.0, 6.0),
@@ -246,6 +246,7 @@ class ChainExperiment(_Experiment):
             closed loop's transients leak into the lines: 3 s keeps k's interval below
             0.5 % also on a heavier chain).
         t_final: rest at the end (s).
+        theta_m0: the count angle at the start (rad); the reference is absolute.
 
     The amplitudes and times are the rig's with ``f_init`` = 1 rad/s
     (:data:`sensorless.scales.RIG`): times scale with the slower of the excitation's
@@ -253,7 +254,6 @@ class ChainExperiment(_Experiment):
     amplitude with ``1 / (time f_init)^2`` above the rig's band (the same share of the
     peak torque) and not beyond the rig's 0.3 rad below it; the paper's single sine keeps
     its angle.
-        theta_m0: the count angle at the start (rad); the reference is absolute.
     """
 
     def __init__(self, drive: DriveData, ident: IdentificationConfig, actuator: ActuatorEstimate,

@@ -1,5 +1,5 @@
 """What the controller does once it has stopped itself (phase 9): a controlled stop
-(issue #25).
+(docs/design.md, section 3.9).
 
 ``fault_reaction`` 1 (:data:`REACTION_HOLD`, the default): :class:`FaultHold` holds the
 motor at its count angle at the fault with the collocated

@@ -3,8 +3,8 @@
 
 * :func:`fit_actuator`: experiment 1's momentum balances -> ``k_t``, friction.
 * :func:`fit_impedance`: experiment 2's spectra at the lines against the exact
-  driving-point impedance ``Z(jw; k, B)`` with a free torque scale (NOTES.md: the
-  ``w^2`` dependence separates the torque scale from the stiffness).
+  driving-point impedance ``Z(jw; k, B)`` with a free torque scale (the ``w^2``
+  dependence separates the torque scale from the stiffness: docs/design.md, section 2.3).
 * :func:`fit_paper_regression`: the paper's Eq. (10)-(15), with ``c1, c2`` in the
   same least squares, on the band below 4 rad/s the paper assumes (Fig. 5).
 * :func:`fit_chain`: both, with the forward/backward replicate spread in the intervals.
@@ -50,8 +50,8 @@ _DECADE_20 = 1.1220184543019633
 
 
 def stiffness_gamma(J: Sequence[float]) -> float:
-    """``gamma = sum_j S_j^2 / S_1^2``, ``S_j = sum_{i>=j} J_i`` (NOTES.md: the paper's
-    Eq. (15) returns ``k / gamma`` for ``n > 1`` loads)."""
+    """``gamma = sum_j S_j^2 / S_1^2``, ``S_j = sum_{i>=j} J_i`` (dimensionless): the paper's
+    Eq. (15) returns ``k / gamma`` for ``n > 1`` loads (docs/design.md, section 2.2)."""
     S = np.cumsum(np.asarray(J, dtype=float)[::-1])[::-1]
     return float(np.sum(S ** 2) / S[0] ** 2)
 
@@ -257,7 +257,7 @@ def fit_paper_regression(rec: Records, windows: Sequence[Window], J: Sequence[fl
     same least squares, and a ``t^2`` term per window (a residual friction error ``d`` is
     a constant torque while the drift keeps the motor from reversing; Eq. 10's double
     integral turns it into ``d t^2 / (2 sum J)``).  ``theta_m``, ``omega_m`` pass through
-    the DOB's low-pass to line up with ``tau_ref_hat`` (NOTES.md).  ``band`` (rad/s):
+    the DOB's low-pass to line up with ``tau_ref_hat`` (docs/design.md, section 3.1).  ``band`` (rad/s):
     every signal is low-passed there first (zero-phase Butterworth, order 4), the band
     the paper assumes rigid (Fig. 5); None: the whole record.  Returns ``([k, B],
     half-widths)``, ``k`` as printed (``~k/gamma``)."""

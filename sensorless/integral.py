@@ -1,28 +1,21 @@
 """Integral hold at rest: the law's integrator keeps its value once the drive has
-arrived, and integrates again when the torque it holds changes (issue "real rigs",
-item 3: a drive that holds still when it has arrived).
+arrived, and integrates again when the torque it holds changes.
 
 Why.  At rest, the integral of the controlled load's estimated error and the motor's
 Coulomb friction make a stick-slip limit cycle: the estimate's slow error builds the
-integral until the motor breaks away, it overshoots and sticks again.  The motor's
-slow motion carries the whole chain with it (on the random rigs' misses at 2000 counts
-the loads wandered 0.1 deg p-p at 0.5 Hz, all together).  The integral is not needed to
-hold a constant torque: the observer's disturbance states carry it and the law cancels
-them.  Of 600 random rigs (``benchmarks/random_rigs.py``, seeds 3, 11, 7) 552 ended still
-with the integrator always on, 582 with it held from 2 s after arriving (a prototype on
-seed 3: 194 of 200 held from 1 s, 196 from 2 s; 190-193 from 3 or 4 s).
+integral until the motor breaks away, it overshoots and sticks again, and the whole
+chain moves with it.  A constant torque does not need the integral: the observer's
+disturbance states carry it and the law cancels them.
 
 What the integral does do at rest is correct the chain's deflection when the load
-torque changes: the law's reference deflection is the identified static torque's (not
-the observer's noisy live estimate, see :mod:`sensorless.damped_pid`), so after a
-2.5 mN m load step a held integrator leaves load 3 3.2 deg off (the whole new
-deflection).  So the hold lets go when the total disturbance torque the observer holds
-(motor side plus load side, low-passed over ``tau``) moves by more than ``torque`` from
-its value when the hold began, integrates for ``t_again`` and holds again.  The law
-then also restarts its hunting detector from when the hold begins again
-(:meth:`sensorless.dither.HuntDetector.restart`): the step's answer spans counts without
-the motor hunting, and a dither started by it (it runs on once started) left the loads
-0.014-0.02 deg p-p after a 2.5 mN m step instead of 0.004-0.005 deg.
+torque changes (the law's reference deflection is the identified static torque's, not
+the observer's noisy live estimate, :mod:`sensorless.damped_pid`).  So the hold lets go
+when the total disturbance torque the observer holds (motor side plus load side,
+low-passed over ``tau``) moves by more than ``torque`` from its value when the hold
+began, integrates for ``t_again`` and holds again.  The law then restarts its hunting
+detector from when the hold begins again (:meth:`sensorless.dither.HuntDetector.restart`):
+the step's answer spans counts without the motor hunting.  Evidence: docs/design.md,
+section 3.8.
 """
 from __future__ import annotations
 
@@ -36,8 +29,8 @@ class IntegralHold:
         t_from: when the hold first begins (s): some time after the reference came to
             rest, once the arrival's transient is over.
         torque: change of the held disturbance torque (N m) that lets the hold go.
-        tau: time constant (s) of the low-pass over that torque (the dither's 50 Hz
-            ripple on it, +-0.38 mN m, is attenuated 60x at 0.2 s).
+        tau: time constant (s) of the low-pass over that torque: long against the
+            dither's period, whose ripple it carries (0.2 s attenuates 50 Hz 60x).
         t_again: how long (s) the integrator runs after a change before it holds again.
         h: sample time (s).
     """

@@ -1,22 +1,21 @@
-"""Steady-state Kalman observer of the whole chain from the motor angle (NOTES.md
-"Flexible motion": a state observer on the identified model instead of the paper's
-explicit differentiation, Sec. 3.1).
+"""Steady-state Kalman observer of the whole chain from the motor angle: a state
+observer on the identified model instead of the paper's explicit differentiation
+(Sec. 3.1; docs/design.md, section 3.4).
 
 Model: :class:`~sensorless.model.DiscreteModel`, the identified chain (Eq. 1) with two
 slowly leaking disturbance torques, ``d_m`` on the motor (friction left after the
 identified model, torque-constant and inertia errors times the motion) and ``tau_ext``
-on the last load (an INTERFACE output).  Input: the current the plant applies over the
-coming step times ``k_t``, plus a known motor-side torque (the modelled friction).  That
-current is the controller's own previous command (the coupling's one-step delay), or,
-with ``use_measured_current``, what the identified current loop makes of the commands
-with the measured current's slow deviation from it
+on the last load (the ``tau_ext_hat`` output, docs/interface.md).  Input: the current
+the plant applies over the coming step times ``k_t``, plus a known motor-side torque
+(the modelled friction).  That current is the controller's own previous command (the
+coupling's one-step delay), or, with ``use_measured_current``, what the identified
+current loop makes of the commands with the measured current's slow deviation from it
 (:class:`~sensorless.current.CurrentLoopModel`: the loop's lag and the limit, without
-the current sensor's noise).  Measurement: the
-count angle, ``floor(theta_m / q) q``: the observer adds ``q/2`` and models the rest as
-white noise of variance ``q^2/12`` (uniform quantisation).  Gains from the filter
-Riccati equation solved by :func:`flexdrive_common.fixed_linalg.dare`, and every
-product per step a fixed-order sum (:func:`~flexdrive_common.fixed_linalg.matvec`):
-the same bits on every CPU.
+the current sensor's noise).  Measurement: the count angle, ``floor(theta_m / q) q``:
+the observer adds ``q/2`` and models the rest as white noise of variance ``q^2/12``
+(uniform quantisation).  Gains from the filter Riccati equation solved by
+:func:`flexdrive_common.fixed_linalg.dare`, and every product per step a fixed-order
+sum (:func:`~flexdrive_common.fixed_linalg.matvec`): the same bits on every CPU.
 """
 from __future__ import annotations
 
@@ -47,15 +46,10 @@ def auto_w_ext(encoder_cpr: int) -> float:
     :data:`W_EXT_FULL_CPR` (1e-2 at 2000 counts).
 
     Why: at rest a motor that toggles one count edge moves the estimate of ``tau_ext``
-    (one count of a 2000-count encoder, 0.2-0.9 mN m) and with it the loads' estimated
-    deflection; the law answers that phantom deflection and shakes the real loads at
-    their 1-6 Hz modes.  2000-count rigs of benchmarks/random_rigs.py, five seeds (3, 7,
-    11 and the held-out 5, 13), each rig with 2e-2 and with 1e-2: 321 of 328 end still
-    against 311, the loads' p-p 7-17 % lower (mean log ratio per seed), the final
-    errors' tail longer (worst 0.105 deg against 0.065; the target there is 0.1).  At
-    4000 counts 1e-2 lowered the p-p as much but nearly doubled the final errors' 90th
-    percentile (0.031 against 0.018 deg, two rigs over 0.05 of 54): a slower
-    ``tau_ext`` splits a static torque worse, so 2e-2 is kept from 4000 counts on.
+    and with it the loads' estimated deflection; the law answers that phantom
+    deflection and shakes the real loads at their modes.  A slower ``tau_ext`` quiets
+    that on a coarse encoder but splits a static torque worse, so from 4000 counts on
+    the faster one is kept (docs/design.md, section 3.4).
     """
     if encoder_cpr <= 0 or encoder_cpr >= W_EXT_FULL_CPR:
         return W_EXT

@@ -89,7 +89,7 @@ def min_move_time(distance: float, model: IdentifiedModel, i_max: float, r: int)
         Tj = [1.0]
         for _ in range(ff.n_derivs - 1):
             Tj.append(Tj[-1] * T)
-        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):  # T = 0: nan, as before
+        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):  # T = 0 gives nan
             v = fixed_linalg.matmul(P, q / np.array(Tj))
         return abs(distance) * float(np.max(np.abs(v)))
 

@@ -12,7 +12,7 @@ identified friction removed inside the filter, it is Eq. (8): the reflected torq
 The filter is discretised exactly for an input held over the step
 (``y+ = a y + (1-a) u``, ``a = exp(-g h)``).  ``tau_ref_hat`` lags the true reflected
 torque by that filter: :class:`FirstOrderLag` gives the same lag to whatever is
-compared with it (NOTES.md).
+compared with it (docs/design.md, section 3.1).
 """
 from __future__ import annotations
 
@@ -87,7 +87,8 @@ class CountAngle:
     """Motor angle (rad) from the count-difference velocity: ``theta_m = sum omega_m h``.
 
     With an encoder, ``omega_m h`` is a whole number of counts, so the sum is the exact
-    count angle (NOTES.md: summing instantaneous velocities would be off by h omega/2).
+    count angle (summing instantaneous velocities would be off by h omega/2:
+    docs/design.md, section 2.4).
     Neumaier summation keeps the float sum exact to rounding over long runs.
     """
 

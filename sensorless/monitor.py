@@ -1,6 +1,6 @@
 """The fail-safe: checks that the controller's model fits the plant, and says which
-check failed when it does not (issue: a sensorless controller must stop itself where it
-cannot control; it never leaves a motor at its current limit).
+check failed when it does not: a sensorless controller must stop itself where it cannot
+control, and never leave a motor at its current limit (docs/design.md, section 3.9).
 
 :class:`Monitor` runs in control after the law, once per sample, on what the controller
 measures and commands (never on the plant's truth).  Each check has a physical bound:

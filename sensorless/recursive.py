@@ -20,7 +20,7 @@ recursion integrated exactly, with the stiff pole ``-k/B`` (about -18,000 1/s)
 handled by the matrix exponential instead of by an explicit integration.
 
 ``P_i`` and ``Q_i`` are improper for ``i > 1`` (derivatives of order ``2(i-1)``), so they
-are realised filtered, in *deflection form* (NOTES.md):
+are realised filtered, in *deflection form* (docs/design.md, section 3.4):
 
     th_hat_i = th_m + F_i(s) [ (P_i(s) - 1) L(s) th_m + Q_i(s) tau_ref_hat ],
     L = g_dist/(s + g_dist),  F_i = (g_lpf/(s + g_lpf))^{m_i}.
@@ -39,10 +39,8 @@ motion passes unfiltered).  For load 1 with ``m_1 = 0`` this is literally Eq. (1
 
 Default order ``m_i = 3(i-1)``.  Because ``k/B`` lies far above the Nyquist frequency,
 ``P_i`` grows like ``(J s^2/k)^{i-1}`` over the whole sampled band; ``m_i = 2(i-1)``
-would only make that gain flat, ``3(i-1)`` makes it fall.  Measured (tests): with
-``2(i-1)`` the encoder's quantisation and the first-order-hold aliasing give load 3
-errors of several times its motion; with ``3(i-1)`` load 3 is within 28 % of its lagged
-truth with realistic sensors.  More order (``4(i-1)``) halves the noise but adds lag.
+would only make that gain flat, ``3(i-1)`` makes it fall (the orders compared:
+docs/design.md, section 3.4).
 
 Discretisation: both inputs are taken as linear between their samples (first-order
 hold), which for the motor angle is what the count-difference velocity says (it is
@@ -52,12 +50,11 @@ a sampled signal.  The continuous system is realised in scaled time
 ``scipy.signal.cont2discrete(method='foh')``'s construction on the kernel-independent
 :mod:`flexdrive_common.fixed_linalg` (matrix exponentials; exact for that input).
 
-Limits (measured in tests/test_recursive_observer.py).  The chain's inverse amplifies
-any error by the ratio of motor to load motion, which exceeds 1e3 above ~45 rad/s for
-load 3.  With ideal sensors the remaining error is the DOB's own sampling error
-(``tau_ref_hat - L tau_ref = J_m g [(w - L w)(t_k) - (w~ - Lag w~)_k]``, ``w~`` the held
-mean velocity): 1e-3 of the motion for forcing up to 35 rad/s, but 0.44 (load 2) and
-2.4 (load 3) for forcing up to 100 rad/s.  Noise: see the test's budget.
+Limits.  The chain's inverse amplifies any error by the ratio of motor to load motion,
+which grows with frequency (above 1e3 beyond ~45 rad/s for load 3).  With ideal sensors
+the remaining error is the DOB's own sampling error (``tau_ref_hat - L tau_ref = J_m g
+[(w - L w)(t_k) - (w~ - Lag w~)_k]``, ``w~`` the held mean velocity); the figures are in
+docs/design.md, section 3.4, and tests/test_recursive_observer.py.
 """
 from __future__ import annotations
 

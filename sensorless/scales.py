@@ -1,7 +1,7 @@
 """The drive's own units, from what the controller is told: no hidden units.
 
 Every default of the controller with a physical unit is a dimensionless number times
-these scales (docs/design.md, "No hidden units"):
+these scales (docs/design.md, section 3.10):
 
 * ``torque`` (N m): the peak torque the command allows, ``k_t_nom i_max``;
 * ``current`` (A): the command's limit ``i_max`` (what a weight on the command is
@@ -51,10 +51,10 @@ class DriveScales:
         """The scales the off-line experiments run in: :meth:`of`, with a time no shorter
         than the rig's in samples (``RIG.time`` per the rig's 1 ms).  A current limit
         above the rig's would otherwise shorten the ramps in proportion, and a ramp that
-        takes a larger share of a larger torque rings the chain harder (the paper's Fig.
-        5 at 6 A: experiment 1's ramps 0.58 x as long, k's interval no longer bounded);
-        below it, the time is the torque's (the same share of the peak torque as the
-        rig's).  Both hold under a scaling of the drive in torque or in time."""
+        takes a larger share of a larger torque rings the chain harder (docs/design.md,
+        section 3.10); below it, the time is the torque's (the same share of the peak
+        torque as the rig's).  Both hold under a scaling of the drive in torque or in
+        time."""
         own = cls.of(drive)
         floor = RIG.time * drive.sample_time / RIG_SAMPLE_TIME
         return own if own.time >= floor else own.with_time(floor)

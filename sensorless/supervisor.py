@@ -3,7 +3,7 @@
 :class:`SensorlessController` is everything the controller FMU does, in plain Python.
 One call of :meth:`SensorlessController.step` per sample with the two measurements of
 the step just ended (``i_a`` in A, ``omega_m`` in rad/s); the command it leaves in
-``out.i_ref`` is applied by the plant one step later (INTERFACE.md coupling).  The
+``out.i_ref`` is applied by the plant one step later (the coupling of docs/interface.md).  The
 blocks, in the order a sample passes them: :mod:`~sensorless.measurement` (count
 angle, reflected torque) -> the running experiment (:mod:`~sensorless.experiments`,
 fitted by :mod:`~sensorless.fits`) or the observers (:mod:`~sensorless.observers`) ->
@@ -239,10 +239,8 @@ class SensorlessController:
         own with the rig's time, exactly the rig's on the rig.  Beyond it, the rig as if
         scaled in time to this chain: the time of its first mode on the band's
         third-octave grid (:func:`~sensorless.experiments.band_for`) and the torque that
-        time gives the drive's inertia, ``inertia / time^2`` (the rig's tuning was made
-        against the rig's modes: on a chain 4x softer the rigid-body time left the loads
-        0.09-0.24 deg p-p, the first mode's time with the peak torque 0.038-0.060, with
-        this torque 0.026)."""
+        time gives the drive's inertia, ``inertia / time^2``: the rig's tuning was made
+        against the rig's modes (the alternatives: docs/design.md, section 3.10)."""
         w1 = float(modal_frequencies(model.J_m, model.J, model.k)[0])
         if band_stands(F_INIT_RIG, w1):
             return self.scales.with_time(RIG.time)
