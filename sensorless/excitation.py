@@ -15,7 +15,7 @@ import numpy as np
 from flexdrive_common import fixed_math
 from flexdrive_common.errors import ParameterError
 from sensorless.measurement import FirstOrderLag
-from sensorless.scales import DriveScales
+from sensorless.scales import RIG_MOTOR_INERTIA, RIG_SAMPLE_TIME, DriveScales
 
 
 def ramp(tau: float, T: float) -> tuple[float, float, float]:
@@ -128,9 +128,21 @@ MOTOR_LOOP_WN, MOTOR_LOOP_KD = 2.0, 5e-3
 MOTOR_LOOP_KD_PER_SQRT_KJ = MOTOR_LOOP_KD / math.sqrt(0.1627 * 5.15299e-4)
 #: The loop's integral gain per proportional gain (1/s) on the rig (time^-1).
 MOTOR_LOOP_KI_PER_KP = 0.5
-#: The velocity filter's cut-off (rad/s) per sample rate: 300 rad/s at 1 ms, 0.3 / h
-#: (the count-difference velocity's noise is a property of the sampling).
-MOTOR_LOOP_GVEL_H = 0.3
+#: The velocity filter's cut-off (rad/s) per sample rate, ``0.5 / h``.  The loop's
+#: velocity path lags by two samples (the count difference, the command applied one step
+#: later, its hold) plus this filter; collocated damping stays passive while the lag is
+#: below 90 deg, which holds for chain modes up to ``0.43 / h`` (``0.35 / h`` at the former
+#: ``0.3 / h``, where a chain 16x stiffer than the rig, its top mode at 0.36 / h, made the
+#: loop oscillate at the current limit).  A wider filter reaches further but passes more
+#: of a coarse encoder's count noise (docs/design.md, "The experiments' motor loop").
+MOTOR_LOOP_GVEL_H = 0.5
+#: The loop's damping per ``J_m / h`` at most (the rig's, 5e-3 N m s/rad x 1 ms /
+#: 2.09e-5 kg m^2 = 0.24).  Above the chain's modes the motor feels its own inertia
+#: only; there the velocity loop crosses over at ``kd / J_m`` = 0.24 / h, where the two
+#: samples of delay and the filter leave a phase margin of 37 deg.  A larger ``kd``
+#: (the chain's ``MOTOR_LOOP_KD_PER_SQRT_KJ`` rule on a stiff chain, or a drive whose
+#: motor is light against its loads) would oscillate there.
+MOTOR_LOOP_KD_MAX_H = MOTOR_LOOP_KD * RIG_SAMPLE_TIME / RIG_MOTOR_INERTIA
 
 
 class MotorLoop:
@@ -139,19 +151,27 @@ class MotorLoop:
     Torque command ``J_ff a_ref + kp e + kd (w_ref - w_f) + ki int e + friction ff``,
     divided by ``k_t`` (A).  ``w_f`` is ``omega_m`` through a first-order lag at
     ``MOTOR_LOOP_GVEL_H / h`` (the count-difference velocity is quantised).  Collocated
-    PD is passive, so the loop is stable for any chain.  The gains are the rig's carried
-    by ``scales`` (:mod:`sensorless.scales`: a drive scaled in torque or time gets the
-    same loop in its own units); ``chain_kd`` (N m s/rad), once a stiffness is known,
-    damps the chain's first mode as the rig's ``kd`` damps the rig's.
+    PD is passive, so the loop is stable for any chain whose modes lie where the velocity
+    path lags less than 90 deg.  The gains are the rig's carried by ``scales``
+    (:mod:`sensorless.scales`: a drive scaled in torque or time gets the same loop in its
+    own units), in a slower time where the motor's inertia ``J_m`` (kg m^2) caps ``kd``
+    (:data:`MOTOR_LOOP_KD_MAX_H`), so the rigid-body damping ratio stays the rig's;
+    ``chain_kd`` (N m s/rad), once a stiffness is known, damps the chain's first mode as
+    the rig's ``kd`` damps the rig's, within the same cap.
     """
 
     def __init__(self, J_ff: float, k_t: float, h: float, i_max: float,
-                 scales: DriveScales, chain_kd: float | None = None) -> None:
+                 scales: DriveScales, J_m: float, chain_kd: float | None = None) -> None:
         self.J_ff, self.k_t, self.h, self.i_max = J_ff, k_t, h, i_max
+        # MOTOR_LOOP_KD_MAX_H J_m / h, as ratios to the rig's (exactly the rig's kd there)
+        kd_max = MOTOR_LOOP_KD * (J_m / RIG_MOTOR_INERTIA) * (RIG_SAMPLE_TIME / h)
+        kd = MOTOR_LOOP_KD * scales.factor(inertia=1, time=-1)
+        if kd > kd_max:  # the rig's loop, slowed until its kd is within the cap
+            scales = scales.with_time(scales.time * (kd / kd_max))
+            kd = kd_max
         wn = MOTOR_LOOP_WN * scales.factor(time=-1)
         self.kp = J_ff * wn * wn
-        self.kd = (MOTOR_LOOP_KD * scales.factor(inertia=1, time=-1) if chain_kd is None
-                   else chain_kd)
+        self.kd = kd if chain_kd is None else min(chain_kd, kd_max)
         self.ki = self.kp * (MOTOR_LOOP_KI_PER_KP * scales.factor(time=-1))
         self.vel = FirstOrderLag(MOTOR_LOOP_GVEL_H / h, h)
         self.integ = 0.0

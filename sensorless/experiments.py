@@ -215,7 +215,8 @@ class ActuatorExperiment(_Experiment):
         self.profile = VelocityProfile(seg, cycloidal=cycloidal)
         self.n_steps = int(round(self.profile.duration / self.h))
         self.J_total = drive.J_m_nom + float(sum(drive.J))
-        self.loop = MotorLoop(self.J_total, drive.k_t_nom, self.h, drive.i_max, scales)
+        self.loop = MotorLoop(self.J_total, drive.k_t_nom, self.h, drive.i_max, scales,
+                              drive.J_m_nom)
 
     def reference(self, k: int) -> tuple[float, float, float]:
         """The motor reference at step ``k`` (rad, rad/s, rad/s^2)."""
@@ -314,7 +315,7 @@ class ChainExperiment(_Experiment):
         chain_kd = (None if k_est is None
                     else MOTOR_LOOP_KD_PER_SQRT_KJ * math.sqrt(k_est * drive.J[0]))
         self.loop = MotorLoop(drive.J_m_nom + self.S_total, actuator.k_t, h, drive.i_max,
-                              DriveScales.for_experiments(drive), chain_kd)
+                              DriveScales.for_experiments(drive), drive.J_m_nom, chain_kd)
         self.theta_m0 = float(theta_m0)
         self.w_hat = 0.0  # rigid-motion velocity (Eq. 10, c1 = c2 = 0), end of step
         self.theta_hat_rigid = 0.0

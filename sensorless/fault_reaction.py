@@ -52,7 +52,7 @@ class FaultHold:
         self.ramp_time, self.hold_time, self.t_limit = float(ramp_time), float(hold_time), float(t_limit)
         self.h, self.i_max = drive.sample_time, drive.i_max
         self.loop = MotorLoop(drive.J_m_nom + math.fsum(drive.J), self.k_t, self.h, self.i_max,
-                              DriveScales.of(drive))
+                              DriveScales.of(drive), drive.J_m_nom)
         self.released = False
         self.run = 0  # samples in a row at one limit
         self.sign = 0.0
@@ -63,6 +63,13 @@ class FaultHold:
     def torque(self) -> float:
         """The motor torque the hold commands now (N m)."""
         return self.k_t * self.u
+
+    @property
+    def held_torque(self) -> float:
+        """The static torque the hold carries (N m): the loop's integral and the fed-forward
+        static torque, without the loop's proportional and damping terms, which answer
+        the count's and the chain's motion and average out."""
+        return self.loop.ki * self.loop.integ - self.tau_static
 
     def step(self, t: float, theta_m: float, omega_m: float) -> tuple[float, str | None]:
         """One sample: the command (A) and, when the hold releases now, what to log."""
@@ -85,7 +92,7 @@ class FaultHold:
             return u, None
         self.released = True
         msg = (f"fault hold released at t = {t:.3f} s: {why}; the motor released "
-               f"{self.torque:+.4g} N m (i_ref {self.u:+.4g} A -> 0)")
+               f"{self.held_torque:+.4g} N m held (i_ref {self.u:+.4g} A -> 0)")
         self.u = 0.0
         return 0.0, msg
 

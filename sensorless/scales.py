@@ -91,6 +91,8 @@ class DriveScales:
 
 #: The rig's sample time (s), where every default was measured.
 RIG_SAMPLE_TIME = DriveData().sample_time
+#: The rig's motor inertia (kg m^2) as the controller is told it by default.
+RIG_MOTOR_INERTIA = DriveData().J_m_nom
 #: The paper's rig as the controller is told it by default, where every default was
 #: measured: 0.0812 N m peak torque, 2 A, 1.67e-3 kg m^2, 0.143 s.
 RIG = DriveScales.of(DriveData())

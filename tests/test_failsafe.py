@@ -106,29 +106,29 @@ def test_mismatched_plant_controlled_or_stopped(name: str) -> None:
         assert ctrl.out.fault, "a plant 2.7x softer was not stopped"
 
 
-@pytest.mark.parametrize("bandwidth", [250.0, 200.0])
+@pytest.mark.parametrize("bandwidth", [175.0, 140.0])
 def test_slow_current_loop_controlled_or_stopped(bandwidth: float) -> None:
     """The lowest current-loop bandwidth the controller tolerates (README, fmu_src/README):
-    at 250 rad/s every target holds (k_hat 0.5 %, 0.05 deg, 0.05 deg p-p, 10 s into
-    control); at 200 rad/s experiment 2's loop is too slow for its lines, k_hat comes out
-    7 % low, and the fail-safe refuses the identification: the motor is released at the
-    end of experiment 2, never held at the current limit."""
+    at 175 rad/s every target holds (k_hat 0.5 %, 0.05 deg, 0.05 deg p-p, 10 s into
+    control); at 140 rad/s the identification still holds (k_hat within 0.5 %) but the
+    control phase cannot: the fail-safe stops it on the current limit and releases the
+    motor (``fault_reaction`` 0), never 1 s at the limit."""
     # mode 0: both experiments, then control of load 3 at 90 deg
     u, th, log, ctrl = closed_loop({"mode": 0, "controlled_mass": 3, "theta_ref": math.pi / 2,
                                     "fault_reaction": 0},
                                    {"current_bandwidth": bandwidth}, 44.0)
     assert longest_at_limit(u) <= 1.0
-    if bandwidth == 250.0:
+    assert abs(ctrl.out.k_hat / 0.1627 - 1) <= 0.005, ctrl.out.k_hat
+    if bandwidth == 175.0:
         assert not ctrl.out.fault, log
-        assert abs(ctrl.out.k_hat / 0.1627 - 1) <= 0.005, ctrl.out.k_hat
         err = math.degrees(th[-1000:, 2].mean() - math.pi / 2)
         p2p = math.degrees(np.ptp(th[-1000:], axis=0).max())
         assert abs(err) <= 0.05 and p2p <= 0.05, (err, p2p)
     else:
         assert ctrl.out.fault and ctrl.out.phase == P_FAULT
-        assert len(log) == 1 and "identification" in log[0], log
+        assert len(log) == 1 and "current limit" in log[0], log
         t_fault = float(re.search(r"fault at t = ([0-9.]+) s", log[0]).group(1))
-        assert 30.0 < t_fault < 40.0  # when experiment 2 ends
+        assert t_fault > 34.0  # in control, after the identification
         assert np.all(u[int(round(t_fault / H)) + 1:] == 0.0)
 
 

@@ -74,15 +74,17 @@ def test_a_wrong_model_without_load_torque_is_held_and_its_swing_decays() -> Non
 
 def test_hold_time_releases_and_says_the_torque() -> None:
     """``fault_hold_time`` 2 s: released 2 s after the fault (command 0 from then on),
-    the log naming the torque released, which is the load torque the hold carried."""
+    the log naming the static torque the hold carried, which is the plant's load torque,
+    and the command it released."""
     u, th, ph, log, ctrl = loop({**HEAVY, "tau_load": (0.0, 0.0, 1e-3)}, 11.5,
                                fault_hold_time=2.0)
     kf = int(np.argmax(ph == P_FAULT))
     assert len(log) == 2 and "fault hold released" in log[1] and "fault_hold_time" in log[1], log
     t_rel = float(re.search(r"released at t = ([0-9.]+) s", log[1]).group(1))
     assert abs(t_rel - (kf * H + 2.0)) <= 2 * H
-    torque = float(re.search(r"released ([-+0-9.e]+) N m", log[1]).group(1))
-    assert abs(torque - 0.0406 * u[int(round(t_rel / H)) - 1]) <= 1e-3 * abs(torque)  # 4 digits
+    torque = float(re.search(r"released ([-+0-9.e]+) N m held", log[1]).group(1))
+    i_ref = float(re.search(r"i_ref ([-+0-9.e]+) A -> 0", log[1]).group(1))
+    assert abs(i_ref - u[int(round(t_rel / H)) - 1]) <= 1e-3 * abs(i_ref)  # 4 digits
     assert abs(torque + 1e-3) <= 0.5e-3, torque  # it held the load torque
     assert np.all(u[int(round(t_rel / H)):] == 0.0)
 

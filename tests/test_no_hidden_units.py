@@ -47,10 +47,11 @@ KIND = {
     "config.ControlConfig.integral_hold": USER,
     "config.EstimationTestConfig.forcing_amplitude": USER,
     # the rig's calibration
-    "experiments.F_INIT_RIG": RIG, "scales.RIG_SAMPLE_TIME": RIG, "experiments.W1_RIG": RIG,
+    "experiments.F_INIT_RIG": RIG, "scales.RIG_SAMPLE_TIME": RIG, "scales.RIG_MOTOR_INERTIA": RIG, "experiments.W1_RIG": RIG,
     "fits.B_UNIT_RIG": CARRIED, "fits.PAPER_BAND": PAPER,
     "excitation.MOTOR_LOOP_WN": CARRIED, "excitation.MOTOR_LOOP_KD": CARRIED,
     "excitation.MOTOR_LOOP_KI_PER_KP": CARRIED, "excitation.MOTOR_LOOP_GVEL_H": DIMENSIONLESS,
+    "excitation.MOTOR_LOOP_KD_MAX_H": DIMENSIONLESS,
     "laws.FORCING_LINES": CARRIED, "laws.FORCING_WB": CARRIED,
     "kalman.W_EXT": CARRIED,
     **{f"damped_pid.LqrWeights.{f}": CARRIED for f in ("w_energy", "w_pos", "w_int")},
