@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import textwrap
 from dataclasses import dataclass
@@ -143,8 +144,17 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def run(argv: Sequence[str] | None = None) -> NoReturn:
     """The ``flexdrive`` console script (and ``python -m harness.cli``): :func:`main`, then
-    an exit with its code."""
-    sys.exit(main(argv))
+    an exit with its code.  Output piped into a reader that stops early (``| head``) ends
+    the command quietly, as a Unix tool does, not with a traceback."""
+    try:
+        code = main(argv)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        # the reader is gone: point stdout at devnull so the interpreter's own flush at
+        # exit does not raise again
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        code = 141  # 128 + SIGPIPE, what a shell reports for a tool stopped this way
+    sys.exit(code)
 
 
 # The commands register themselves (harness.commands uses `subcommand` above).

@@ -210,3 +210,21 @@ def test_a_run_stopped_by_a_signal_leaves_a_marked_partial_trace(
     assert code == 1
     assert out.startswith(f"FAIL: {partial} is a partial trace: stopped at step {k} of 600000")
     assert len(err.strip().splitlines()) == 1 and "is a partial trace" in err and said in err
+
+
+def test_a_reader_that_stops_early_ends_the_command_quietly() -> None:
+    """``flexdrive list | head -1``: the reader closes the pipe after its line; the command
+    ends with 141 (128 + SIGPIPE) and no traceback, however much it had left to write."""
+    code = ("import sys; from harness import cli\n"
+            "def flood(argv):\n"
+            "    for _ in range(200000): cli.say('x' * 80)\n"
+            "    return 0\n"
+            "cli.main = flood\n"
+            "cli.run([])\n")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, cwd=Path(__file__).resolve().parent.parent)
+    p.stdout.readline()
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=60) == 141, err
+    assert "Traceback" not in err, err
