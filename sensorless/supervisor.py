@@ -229,7 +229,8 @@ class SensorlessController:
                   if cfg.control.control_law == LAW_PRODUCT and not testing else 0.0)
         self.monitor = (Monitor(model, cfg.drive.i_max, self.h, cfg.drive.count,
                                 MonitorConfig().scaled(self.scales),
-                                at_rest_checks=not testing, dither=dither)
+                                at_rest_checks=not testing, dither=dither,
+                                observer=self.observers.kalman)
                         if cfg.control.fail_safe else None)
 
     def control_scales(self, model: IdentifiedModel) -> DriveScales:

@@ -87,7 +87,8 @@ def longest_at_limit(u: np.ndarray, i_max: float = 2.0) -> float:
 def test_mismatched_plant_controlled_or_stopped(name: str) -> None:
     """Controlled (within 1 deg, still) or stopped, never 1 s at the limit; 20 s: with
     the told k 63 % above the plant's (k 0.1) the loop diverges slowly (the loads
-    swing 0.7 deg at 6 s, 8 deg at 14 s) and the fail-safe stops it at 17 s."""
+    swing 0.7 deg at 6 s, 8 deg at 14 s) and the fail-safe stops it at 9.7 s (the
+    ``prediction`` check, the loads then 2.7 deg p-p; "not still" came at 14 s)."""
     u, th, log, ctrl = run(MISMATCHED[name], T=20.0, fault_reaction=0)
     assert longest_at_limit(u) <= 1.0
     if ctrl.out.fault:
@@ -95,7 +96,8 @@ def test_mismatched_plant_controlled_or_stopped(name: str) -> None:
         k = int(np.argmax(u == 0.0) if np.all(u[np.argmax(u == 0.0):] == 0.0) else len(u))
         assert np.all(u[k:] == 0.0) and k < len(u)
         assert len(log) == 1 and "fault at t =" in log[0] and "stopped itself" in log[0], log
-        assert any(c in log[0] for c in ("current limit", "runaway", "not still", "innovation"))
+        assert any(c in log[0] for c in ("current limit", "runaway", "not still", "innovation",
+                                         "prediction"))
     else:
         err = math.degrees(th[-1, 2] - math.pi / 2)
         p2p = math.degrees(np.ptp(th[-1000:], axis=0).max())

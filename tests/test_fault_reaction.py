@@ -1,11 +1,16 @@
 """The fault reaction (sensorless.fault_reaction, issue #25) on plants the controller's
-model does not fit, judged on the plant's TRUE angles.
+model does not fit, judged on the plant's TRUE angles; and how soon the fail-safe
+raises the fault (the ``prediction`` check, sensorless.monitor).
 
 Mode 2 told the rig on a plant with a heavier last load (J[3] x4) or softer joints (k
-0.1): the fail-safe stops the controller ("not still", 9-10 s into the run, the loads
-then swinging 3-18 deg p-p).  With ``fault_reaction`` 1 the motor is held at its angle
-and the chain comes to rest near where it was; with 0 it is released and a static load
-torque runs the chain away.  The command is never 1 s at its limit.
+0.1): the fail-safe stops the controller.  Softer joints make a misfit the law drives
+unstable at rest: the ``prediction`` check stops it 5.9 s into the run, the loads then
+2.2 deg p-p ("not still" came at 10 s, 10.5 deg).  The heavier load's swing, 40 deg p-p
+from the move on, decays under the law: it is left to "not still" (9 s, 17 deg).  With
+``fault_reaction`` 1 the motor is held at its angle and the chain comes to rest near
+where it was; with 0 it is released and a static load torque runs the chain away.  The
+command is never 1 s at its limit.  No fault where the model fits (a load-torque step
+at rest included).
 """
 from __future__ import annotations
 
@@ -16,7 +21,9 @@ import re
 import numpy as np
 import pytest
 
+from flexdrive_common.chain import modal_frequencies
 from sensorless.config import ControllerConfig
+from sensorless.monitor import CountPrediction
 from sensorless.supervisor import P_FAULT, SensorlessController
 from plant_models.flexible_drive_model import DEFAULT_J, DriveParameters, FlexibleDriveModel
 from test_failsafe import REAL, START, closed_loop_phases, longest_at_limit
@@ -32,25 +39,50 @@ def loop(plant: dict, T: float, **par):
     return closed_loop_phases({**START, **par}, plant, T)
 
 
-@pytest.mark.parametrize("plant, tau", [(HEAVY, 1e-3), (SOFT, -1e-3)])
-def test_hold_keeps_the_chain_release_lets_it_run_away(plant: dict, tau: float) -> None:
-    """Held: in the 10 s after the fault the motor and every load stay within 30 deg of
-    where they were (measured 16-25 deg: the chain swings at the fault and the motor loop
-    is soft, 2 rad/s on the rig), end within 8 deg of it and still (0.2 deg p-p over the
-    last second); released: more than 300 deg away (measured about 1000 deg)."""
+def first_mode_period(plant: dict) -> float:
+    """The plant's own (true) first-mode period (s)."""
+    pl = DriveParameters(**{**REAL, **plant})
+    return 2.0 * math.pi / float(modal_frequencies(pl.J_m, pl.J, pl.k)[0])
+
+
+def swing_before(th: np.ndarray, k: int, plant: dict) -> float:
+    """The loads' largest p-p (deg) over the plant's first-mode period before sample k."""
+    n = int(round(first_mode_period(plant) / H))
+    return math.degrees(float(np.ptp(th[k - n:k, 1:], axis=0).max()))
+
+
+#: per plant: the check that stops it, when (s), and the bound (deg) of the motor's and
+#: every load's deviation from their angles at the fault over the 10 s after it, held
+#: (measured: HEAVY 17.1 deg, the chain swinging 17 deg p-p at the fault; SOFT 7.8 deg)
+STOPPED = {"heavy": ("not still", 8.0, 10.5, 21.0), "soft": ("prediction", 5.0, 6.5, 10.0)}
+
+
+@pytest.mark.parametrize("name, plant, tau", [("heavy", HEAVY, 1e-3), ("soft", SOFT, -1e-3)])
+def test_hold_keeps_the_chain_release_lets_it_run_away(name: str, plant: dict, tau: float) -> None:
+    """Held: in the 10 s after the fault the motor and every load stay within the
+    bound of :data:`STOPPED` of where they were (21 deg for the heavy load, which swings
+    at the fault, and the motor loop is soft, 2 rad/s on the rig; 10 deg on the softer
+    joints, stopped by the ``prediction`` check before the loads swing 5 deg: both fail
+    if the fault comes later or the hold lets the chain go), end within 8 deg of it and
+    still (0.2 deg p-p over the last second); released: more than 300 deg away
+    (measured about 1000 deg)."""
+    check, t_lo, t_hi, dev_max = STOPPED[name]
     plant = {**plant, "tau_load": (0.0, 0.0, tau)}
     held = loop(plant, 20.5)
     gone = loop(plant, 20.5, fault_reaction=0)
     for (u, th, ph, log, ctrl), reaction in ((held, 1), (gone, 0)):
         assert ctrl.out.fault and ph[-1] == P_FAULT, log
         assert f"(fault_reaction {reaction})" in log[0], log
+        assert f": {check}: " in log[0], log
         assert longest_at_limit(u) <= 1.0
         kf = int(np.argmax(ph == P_FAULT))
-        assert 8.0 <= kf * H <= 10.5, kf * H  # "not still": three windows after 4 s
+        assert t_lo <= kf * H <= t_hi, kf * H
+        if check == "prediction":  # before the loads swing 5 deg p-p (measured 2.2 deg)
+            assert swing_before(th, kf, plant) <= 5.0, swing_before(th, kf, plant)
         post = th[kf:kf + 10000] - th[kf]
         dev = np.degrees(np.abs(post).max(axis=0))
         if reaction == 1:
-            assert dev.max() <= 30.0, dev
+            assert dev.max() <= dev_max, dev
             assert np.degrees(np.abs(post[-1]).max()) <= 8.0, np.degrees(post[-1])
             assert np.degrees(np.ptp(post[-1000:], axis=0).max()) <= 0.2
             # the hold holds the static torque: the command's end is the load torque's
@@ -125,3 +157,111 @@ def test_the_hold_continues_bit_for_bit_from_a_saved_state() -> None:
         assert a == b
         y = p.step(u, 0.0, H)
         u = a
+
+
+def test_the_softest_chain_is_stopped_before_its_loads_swing_5_deg() -> None:
+    """k 0.06 (2.7x softer than told): its swing after the move decays to 2.5 deg p-p and
+    grows again; the ``prediction`` check stops it as it grows, 8.9 s into the run, the
+    loads then 4.2 deg p-p over the plant's first-mode period (0.62 s; 7.9 deg over 1 s);
+    held, every body within 6 deg of its angle at the fault over the 10 s after it
+    (measured 3.7 deg), never 1 s at the limit."""
+    plant = dict(k=0.06)
+    u, th, ph, log, ctrl = loop(plant, 19.0)
+    assert ctrl.out.fault and ": prediction: " in log[0] and "holds the motor" in log[0], log
+    kf = int(np.argmax(ph == P_FAULT))
+    assert kf * H <= 9.5, kf * H
+    assert swing_before(th, kf, plant) <= 5.0, swing_before(th, kf, plant)
+    dev = np.degrees(np.abs(th[kf:kf + 10000] - th[kf]).max(axis=0))
+    assert dev.max() <= 6.0, dev
+    assert longest_at_limit(u) <= 1.0
+
+
+def _watch(parameters: dict, plant: dict, T: float, tau_step: tuple[float, float] = (math.inf, 0.0)
+           ) -> tuple[SensorlessController, list[str], float, int]:
+    """The controller of ``parameters`` on the rig changed by ``plant`` for ``T`` s, a
+    torque step ``(t, N m)`` on the last load; returns the controller, its log, the
+    largest window rms of the ``prediction`` check per its bound, and the most windows in
+    a row above it."""
+    ctrl = SensorlessController(ControllerConfig.from_parameters(parameters))
+    p = FlexibleDriveModel(DriveParameters(**{**REAL, **plant}))
+    y, u, log, worst, run = p.outputs, 0.0, [], 0.0, 0
+    for k in range(int(round(T / H))):
+        o = ctrl.step(y.i_a, y.omega_m)
+        log += ctrl.messages
+        ctrl.messages.clear()
+        m = ctrl.monitor
+        if m is not None and m.pred is not None:
+            worst = max(worst, m.pred_rms / m.pred.bound)
+            run = max(run, len(m.pred_run))
+        y = p.step(u, tau_step[1] if k * H >= tau_step[0] else 0.0, H)
+        u = o.i_ref
+    return ctrl, log, worst, run
+
+
+@pytest.mark.parametrize("plant, told", [
+    (dict(k=0.06), dict(k_hat_start=0.06)),  # a chain 2.7x softer than the rig, told so
+    # a coarse encoder, a last load 3x heavier and 3x the friction, all told
+    (dict(encoder_cpr=2000, tau_coulomb=6e-4, J=(DEFAULT_J[0], DEFAULT_J[1], 3 * DEFAULT_J[2])),
+     dict(encoder_cpr=2000, tau_coulomb_start=6e-4, J=[DEFAULT_J[0], DEFAULT_J[1], 3 * DEFAULT_J[2]]))])
+def test_no_prediction_fault_where_the_model_fits(plant: dict, told: dict) -> None:
+    """Drives unlike the rig, told what they are: no fault, and the ``prediction``
+    check's windows at rest stay within half of its bound (the worst case of the count's
+    quantisation; measured 0.39 and 0.24; the random rigs at most 0.36 of it, the still ones
+    of the widened benchmark 0.44)."""
+    ctrl, log, worst, _ = _watch({**START, **told}, plant, 12.0)
+    assert ctrl.monitor is not None and ctrl.monitor.pred is not None
+    assert not ctrl.out.fault, log
+    assert worst <= 0.5, worst
+
+
+@pytest.mark.parametrize("tau", [10e-3, -10e-3])
+def test_a_load_torque_step_at_rest_is_no_misfit(tau: float) -> None:
+    """A step of 10 mN m (12 % of the peak torque) on the last load at rest, the model
+    right: the model's prediction misses it for a horizon and the observer's settling,
+    so one window of the ``prediction`` check lies far above its bound (measured 5.4 x),
+    but never three in a row: no fault."""
+    ctrl, log, worst, run = _watch(START, {}, 9.0, tau_step=(6.0, tau))
+    assert not ctrl.out.fault, log
+    assert worst > 1.0 and 1 <= run < 3, (worst, run)
+
+
+def test_the_prediction_is_the_models_open_loop_prediction() -> None:
+    """:class:`CountPrediction` from the innovations alone (its recursion, and its sum
+    afresh every N samples) is the error of the model's N-step open-loop prediction,
+    ``nu_k + sum_{m=1}^{N-1} (Phi^m L)_0 nu_{k-m}``, to rounding."""
+    ctrl = SensorlessController(ControllerConfig.from_parameters(START))
+    kal = ctrl.observers.kalman
+    N = 50
+    pred = CountPrediction(kal.Phi, kal.L, kal.q, N)
+    g, M = [1.0], kal.Phi @ kal.L
+    for _ in range(1, N):
+        g.append(float(M[0]))
+        M = kal.Phi @ M
+    nu = np.random.default_rng(3).normal(0.0, kal.q, 5 * N + 7)
+    direct = np.convolve(nu, g)[:len(nu)]
+    got = np.array([pred.step(float(v)) for v in nu])
+    assert np.max(np.abs(got - direct)) <= 1e-9 * np.max(np.abs(direct))
+    # the monitor's: half the rig's first mode ahead, at most 34 counts from the quantisation
+    assert ctrl.monitor.pred.N == 187 and 30.0 <= ctrl.monitor.pred.bound / kal.q <= 40.0
+
+
+def test_the_prediction_check_continues_bit_for_bit_from_a_saved_state() -> None:
+    """FMU state: a controller restored (through JSON) at rest mid-window of the
+    ``prediction`` check (on a plant it does not fit, the windows above the bound)
+    continues with the original's check exactly."""
+    ctrl = SensorlessController(ControllerConfig.from_parameters(START))
+    p = FlexibleDriveModel(DriveParameters(**{**REAL, **SOFT, "tau_load": (0.0, 0.0, -1e-3)}))
+    y, u = p.outputs, 0.0
+    for _ in range(4800):
+        u_next = ctrl.step(y.i_a, y.omega_m).i_ref
+        y = p.step(u, 0.0, H)
+        u = u_next
+    assert ctrl.monitor.pred_n > 0 and ctrl.monitor.pred_run
+    twin = SensorlessController(ControllerConfig.from_parameters(START))
+    twin.set_state(json.loads(json.dumps(ctrl.get_state())))
+    for _ in range(800):
+        a, b = ctrl.step(y.i_a, y.omega_m).i_ref, twin.step(y.i_a, y.omega_m).i_ref
+        assert a == b
+        y = p.step(u, 0.0, H)
+        u = a
+    assert twin.monitor.get_state() == ctrl.monitor.get_state()

@@ -107,6 +107,8 @@ RATIOS = {
     "monitor.MonitorConfig.margin", "monitor.MonitorConfig.angle_still",
     "monitor.MonitorConfig.still_counts", "monitor.MonitorConfig.innovation_counts",
     "monitor.MonitorConfig.sigma", "monitor.MonitorConfig.k_ci_max", "monitor.MonitorConfig.scale_range",
+    # the prediction check's horizon and window, in periods of the identified first mode
+    "monitor.MonitorConfig.prediction_horizon", "monitor.MonitorConfig.prediction_window",
 }
 
 
