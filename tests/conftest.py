@@ -1,8 +1,15 @@
 """Shared fixtures: FMUs extracted once per session, and FMI 2.0 co-simulation slaves
-whose log messages are captured (for tests that check what an FMU reports)."""
+whose log messages are captured (for tests that check what an FMU reports); and
+:func:`once_per_session`, which makes an expensive result once for all pytest-xdist
+workers."""
 from __future__ import annotations
 
+import fcntl
+import os
+import pickle
 import shutil
+import subprocess
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +25,42 @@ import pythonfmu.builder  # noqa: F401,E402
 
 ROOT = Path(__file__).resolve().parent.parent
 DIST = ROOT / "dist"
+
+
+def once_per_session(tmp_path_factory: pytest.TempPathFactory, name: str,
+                     make: Callable[[Path], object]) -> object:
+    """``make(folder)``, once per test session even under pytest-xdist: the first worker
+    that needs it calls it and pickles what it returns, the others wait for it (an fcntl
+    lock orders them) and read the pickle.  ``folder`` (empty) is the session's, seen by
+    every worker, so paths into it that ``make`` returns are valid everywhere.  If
+    ``make`` raises, nothing is kept: the next worker that needs it tries again (and
+    fails its own tests the same way)."""
+    shared = os.environ.get("PYTEST_XDIST_WORKER") is not None
+    root = tmp_path_factory.getbasetemp().parent if shared else tmp_path_factory.getbasetemp()
+    folder, data = root / f"shared_{name}", root / f"shared_{name}.pickle"
+    with open(root / f"shared_{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if data.is_file():
+            return pickle.loads(data.read_bytes())
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir()
+        out = make(folder)
+        data.write_bytes(pickle.dumps(out))
+        return out
+
+
+@pytest.fixture(scope="session")
+def n1_fmus(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """FMUs for one load (plant and controller), built once per session (for every
+    xdist worker) with the CLI itself, from this tree."""
+    def build(dest: Path) -> Path:
+        proc = subprocess.run([sys.executable, "-m", "harness.cli", "build", "--plant-n", "1",
+                               "--controller-n", "1", "--dest", str(dest)],
+                              capture_output=True, text=True, cwd=ROOT)
+        assert proc.returncode == 0, proc.stderr
+        return dest
+
+    return once_per_session(tmp_path_factory, "fmus_n1", build)
 
 
 @dataclass
@@ -107,3 +150,4 @@ def make_slave() -> Iterator[Callable[..., tuple[object, CapturedLog]]]:
     yield make
     for slave, _ in list(made):
         free(slave)
+

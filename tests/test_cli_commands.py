@@ -12,8 +12,6 @@ scenario controlling a load the drive does not have is refused naming
 from __future__ import annotations
 
 import shlex
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -29,14 +27,9 @@ DRIVES = ("dist", "n1")
 
 
 @pytest.fixture(scope="session")
-def n1_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """FMUs for one load, built once per session with the CLI itself."""
-    dest = tmp_path_factory.mktemp("fmus_n1")
-    proc = subprocess.run([sys.executable, "-m", "harness.cli", "build", "--plant-n", "1",
-                           "--controller-n", "1", "--dest", str(dest)],
-                          capture_output=True, text=True, cwd=ROOT)
-    assert proc.returncode == 0, proc.stderr
-    return dest
+def n1_dir(n1_fmus: Path) -> Path:
+    """FMUs for one load, built once per session with the CLI itself (conftest.py)."""
+    return n1_fmus
 
 
 @pytest.fixture(autouse=True)

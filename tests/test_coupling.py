@@ -223,17 +223,12 @@ def test_failed_initialisation_is_reported_and_recovered(plant_only: CoSimulatio
     assert len(run(plant_only, 0.1, record=["plant.theta_m"])["time"]) == 101
 
 
-def test_same_script_name_of_another_build_does_not_leak(tmp_path: Path, fmu_cache: Path) -> None:
+def test_same_script_name_of_another_build_does_not_leak(n1_fmus: Path, fmu_cache: Path) -> None:
     """PythonFMU FMUs share this interpreter's sys.modules and bake build options into
     their script: a plant built for n = 1 loaded first must not turn the n = 3 plant
-    into an n = 1 one."""
-    import subprocess
-    import sys
-
-    proc = subprocess.run([sys.executable, "-m", "harness.cli", "build", "--plant-n", "1",
-                           "--dest", str(tmp_path)], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
-    with CoSimulation(tmp_path / "FlexibleDrive_n_loads1.fmu", cache_dir=fmu_cache) as one:
+    into an n = 1 one.  (The n = 1 plant is the session's, conftest.py's ``n1_fmus``:
+    ``flexdrive build --plant-n 1 ...``.)"""
+    with CoSimulation(n1_fmus / "FlexibleDrive_n_loads1.fmu", cache_dir=fmu_cache) as one:
         tr1 = run(one, 0.05, plant_start={"seed": 3}, inputs={"i_ref": lambda t: 0.1})
         assert "plant.theta[1]" in tr1 and "plant.theta[2]" not in tr1
         with CoSimulation(PLANT, cache_dir=fmu_cache) as three:

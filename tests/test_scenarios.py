@@ -7,14 +7,12 @@ signal leaving its tube (harness.comparison), with where and by how much.
 """
 from __future__ import annotations
 
-import fcntl
-import os
-import pickle
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import once_per_session
 from harness.report import evaluate
 from harness.runner import check_reference
 from harness.scenarios import list_scenarios
@@ -57,18 +55,9 @@ def _all_scenario_runs() -> dict[str, list[tuple[dict, dict]]]:
 def scenario_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, list[tuple[dict, dict]]]:
     """:func:`_all_scenario_runs`, once per test session: under pytest-xdist the first
     worker that needs them runs them and the others read its pickle (a lock file orders
-    them)."""
-    if not os.environ.get("PYTEST_XDIST_WORKER"):
-        return _all_scenario_runs()
-    root = tmp_path_factory.getbasetemp().parent
-    data = root / "scenario_runs.pickle"
-    with open(root / "scenario_runs.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if data.is_file():
-            return pickle.loads(data.read_bytes())
-        out = _all_scenario_runs()
-        data.write_bytes(pickle.dumps(out))
-        return out
+    them: conftest.py's ``once_per_session``).  The tests that use them are one
+    ``xdist_group``, so one worker runs them while the other goes on with the rest."""
+    return once_per_session(tmp_path_factory, "scenario_runs", lambda _: _all_scenario_runs())
 
 
 def _runs(scenario_runs, name: str) -> list[tuple[dict, dict]]:
@@ -152,22 +141,38 @@ def test_sweep_runs_every_point_and_names_its_files(tmp_path: Path) -> None:
         assert np.array_equal(read_trace(r.csv_path)["controller.i_ref"], r.traces["controller.i_ref"])
 
 
-def test_cli_run_check_and_report(tmp_path: Path, capsys) -> None:
+@pytest.fixture(scope="module")
+def fig8_cli_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[int, Path]:
+    """``flexdrive run fig8_setpoint_load1 --check`` through the CLI, once for the two
+    tests below (one ``xdist_group``): its exit code and its output folder."""
+    from harness.cli import main
+
+    out = tmp_path_factory.mktemp("fig8_cli")
+    return main(["run", "fig8_setpoint_load1", "--out", str(out), "--check", "--no-progress"]), out
+
+
+def test_cli_run_check_and_report(fig8_cli_run: tuple[int, Path], capsys) -> None:
     """Through the CLI: a paper experiment runs, matches its reference (exit 0), and its
     report from the CSV meets the targets (exit 0) and writes report.md and the plot."""
     from harness.cli import main
 
-    assert main(["run", "fig8_setpoint_load1", "--out", str(tmp_path), "--check",
-                 "--no-progress"]) == 0
-    assert main(["report", "fig8_setpoint_load1", "--from-csv", "--out", str(tmp_path)]) == 0
+    rc, out_dir = fig8_cli_run
+    assert rc == 0
+    assert main(["report", "fig8_setpoint_load1", "--from-csv", "--out", str(out_dir)]) == 0
     out = capsys.readouterr().out
     assert "final_error_deg" in out and "fig8_setpoint_load1: pass" in out
-    assert (tmp_path / "report.md").read_text().count("| final_error_deg |") == 1
-    assert (tmp_path / "fig8_setpoint_load1.png").stat().st_size > 10_000
+    assert (out_dir / "report.md").read_text().count("| final_error_deg |") == 1
+    assert (out_dir / "fig8_setpoint_load1.png").stat().st_size > 10_000
 
 
-def test_cli_report_exits_1_when_a_target_fails(tmp_path: Path, capsys) -> None:
-    """A target the run misses makes `report` exit 1 and name the scenario."""
+def test_cli_report_exits_1_when_a_target_fails(fig8_cli_run: tuple[int, Path], tmp_path: Path,
+                                                capsys) -> None:
+    """A target the run misses makes `report` exit 1 and name the scenario.  The run is
+    fig8_setpoint_load1's through the CLI (``strict`` is that scenario under another name,
+    with one target unreachable: the co-simulation is the same, so running it again would
+    only repeat :func:`fig8_cli_run`); `report --from-csv` evaluates its trace against
+    ``strict``'s targets."""
+    import shutil
     import tomllib
 
     from harness.cli import main
@@ -178,8 +183,14 @@ def test_cli_report_exits_1_when_a_target_fails(tmp_path: Path, capsys) -> None:
     text = text.replace("max = 0.05", "max = 1e-9")  # unreachable: 1e-9 deg
     (tmp_path / "strict.toml").write_text(text)
     assert data["targets"]["final_error"]["max"] == 0.05
-    rc = main(["report", str(tmp_path / "strict.toml"), "--out", str(tmp_path), "--no-plots",
-               "--no-progress"])
+    assert tomllib.loads(text)["targets"]["final_error"]["max"] == 1e-9
+    assert {k: v for k, v in tomllib.loads(text).items() if k not in ("name", "targets")} == \
+        {k: v for k, v in data.items() if k not in ("name", "targets")}  # the same run
+    rc, out_dir = fig8_cli_run
+    assert rc == 0
+    shutil.copy(out_dir / "fig8_setpoint_load1.csv", tmp_path / "strict.csv")
+    rc = main(["report", str(tmp_path / "strict.toml"), "--from-csv", "--out", str(tmp_path),
+               "--no-plots", "--no-progress"])
     assert rc == 1
     assert "targets failed in strict" in capsys.readouterr().err
 
