@@ -14,6 +14,9 @@ controller's results do not:
   floats;
 * :mod:`flexdrive_common.fixed_linalg` agrees with the LAPACK routines it replaces to
   rounding (so determinism did not cost accuracy).
+
+The closed-loop runs are made once per session (:func:`kernel_runs`); `flexdrive
+compare`'s tests at the end take two of them as a reference and its rerun.
 """
 from __future__ import annotations
 
@@ -29,6 +32,7 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
+from conftest import once_per_session
 from flexdrive_common import fixed_linalg as fl
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -98,21 +102,22 @@ def _env(kernel: str) -> dict[str, str]:
 
 
 def _run_all(script: str, args: dict[str, list[str]] | None = None) -> dict[str, tuple[str, str]]:
-    """Run ``python -c script *args[kernel]`` under every kernel, two at a time; returns
-    ``{kernel: (probe hash, rest of stdout)}``."""
-    out: dict[str, tuple[str, str]] = {}
-    for i in range(0, len(KERNELS), 2):
-        procs = {k: subprocess.Popen([sys.executable, "-c", _PROBE + script,
-                                      *(args or {}).get(k, [])], cwd=ROOT, env=_env(k),
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-                 for k in KERNELS[i:i + 2]}
-        for k, p in procs.items():
-            stdout, stderr = p.communicate(timeout=900)
-            assert p.returncode == 0, f"{k}: {stderr[-3000:]}"
-            first, _, rest = stdout.partition("\n")
-            assert first.startswith("PROBE "), stdout[:200]
-            out[k] = (first.split()[1], rest)
-    return out
+    """Run ``python -c script *args[kernel]`` under every kernel, two at a time (the next
+    starts as soon as one ends); returns ``{kernel: (probe hash, rest of stdout)}``."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(k: str) -> tuple[str, str]:
+        p = subprocess.Popen([sys.executable, "-c", _PROBE + script, *(args or {}).get(k, [])],
+                             cwd=ROOT, env=_env(k), stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+        stdout, stderr = p.communicate(timeout=900)
+        assert p.returncode == 0, f"{k}: {stderr[-3000:]}"
+        first, _, rest = stdout.partition("\n")
+        assert first.startswith("PROBE "), stdout[:200]
+        return first.split()[1], rest
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(zip(KERNELS, pool.map(one, KERNELS)))
 
 
 def _kernels_differ(results: dict[str, tuple[str, str]]) -> None:
@@ -125,13 +130,16 @@ def _kernels_differ(results: dict[str, tuple[str, str]]) -> None:
         print(f"configurations computing alike: {same}")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def fmus(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Both FMUs built from this tree (not dist/: that may be stale while working)."""
-    dest = tmp_path_factory.mktemp("fmus")
-    subprocess.run([sys.executable, "-m", "harness.cli", "build", "--dest", str(dest)], cwd=ROOT,
-                   check=True, capture_output=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
-    return dest
+    """Both FMUs built from this tree (not dist/: that may be stale while working), once
+    per session (conftest.py's ``once_per_session``)."""
+    def build(dest: Path) -> Path:
+        subprocess.run([sys.executable, "-m", "harness.cli", "build", "--dest", str(dest)], cwd=ROOT,
+                       check=True, capture_output=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        return dest
+
+    return once_per_session(tmp_path_factory, "determinism_fmus", build)
 
 
 _CLOSED_LOOP = """
@@ -142,11 +150,22 @@ run(["run", "setpoint_load3", "--plant", sys.argv[1] + "/FlexibleDrive.fmu",
 """
 
 
-def test_closed_loop_bit_identical_across_kernels(fmus: Path, tmp_path: Path) -> None:
+@pytest.fixture(scope="session")
+def kernel_runs(fmus: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[str, Path]]:
+    """The default closed loop (``setpoint_load3`` on :func:`fmus`) run under every
+    kernel, each in its own subprocess, once per session: ``{kernel: (probe hash, its
+    setpoint_load3.csv)}``."""
+    def run_all(dest: Path) -> dict[str, tuple[str, Path]]:
+        res = _run_all(_CLOSED_LOOP, {k: [str(fmus), str(dest / k)] for k in KERNELS})
+        return {k: (probe, dest / k / "setpoint_load3.csv") for k, (probe, _) in res.items()}
+
+    return once_per_session(tmp_path_factory, "determinism_kernel_runs", run_all)
+
+
+def test_closed_loop_bit_identical_across_kernels(kernel_runs: dict[str, tuple[str, Path]]) -> None:
     """mode 0 (identification and control, realistic sensors, 44 s): the same bytes."""
-    res = _run_all(_CLOSED_LOOP, {k: [str(fmus), str(tmp_path / k)] for k in KERNELS})
-    _kernels_differ(res)
-    traces = {k: (tmp_path / k / "setpoint_load3.csv").read_text() for k in KERNELS}
+    _kernels_differ({k: (probe, "") for k, (probe, _) in kernel_runs.items()})
+    traces = {k: csv.read_text() for k, (_, csv) in kernel_runs.items()}
     lines = [ln for ln in traces[KERNELS[0]].splitlines() if not ln.startswith("#")]
     head = lines[0].split(",")
     phase = [float(ln.split(",")[head.index('"controller.phase"')]) for ln in lines[1:]]
@@ -274,18 +293,14 @@ def test_fixed_linalg_agrees_with_lapack() -> None:
 
 # ------------------------------------------------------------------ tubes that can fail (item 3)
 @pytest.fixture(scope="module")
-def default_loop(fmus: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+def default_loop(kernel_runs: dict[str, tuple[str, Path]]) -> tuple[Path, Path]:
     """The default closed loop's reference, regenerated here (not in tests/reference), and
-    a rerun of it: two independent runs in subprocesses."""
-    base = tmp_path_factory.mktemp("tubes")
-    procs = [subprocess.Popen([sys.executable, "-c", _CLOSED_LOOP, str(fmus), str(base / d)],
-                              cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for d in ("reference", "rerun")]
-    for p in procs:
-        _, err = p.communicate(timeout=900)
-        assert p.returncode == 0, err[-3000:]
-    return base / "reference" / "setpoint_load3.csv", base / "rerun" / "setpoint_load3.csv"
+    a rerun of it: two independent runs in subprocesses of the same command on the same
+    FMUs.  They are two of :func:`kernel_runs` (the reference under the CPU's own best
+    OpenBLAS kernel, the rerun under the generic one), as a reference made on one CPU and
+    rerun on another would be; running the same command twice more in the default
+    environment would only repeat them."""
+    return kernel_runs[_core_types()[-1]][1], kernel_runs[KERNELS[0]][1]
 
 
 def _write_changed(ref: Path, out: Path, change) -> Path:
