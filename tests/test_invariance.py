@@ -51,11 +51,17 @@ def _run(S: float = 1.0, F: float = 1.0) -> tuple[np.ndarray, SensorlessControll
 
 
 @pytest.fixture(scope="module")
-def rig() -> np.ndarray:
+def rig_run() -> tuple[np.ndarray, float]:
+    """The rig's own run: its rows and the gain its law ended with (``kp_used``)."""
     rows, ctrl = _run()
     assert ctrl.phase == 4 and not ctrl.out.fault, ctrl.messages
     assert abs(math.degrees(rows[-1, -1]) - 90.0) < 0.05  # the move has arrived
-    return rows
+    return rows, ctrl.out.kp_used
+
+
+@pytest.fixture(scope="module")
+def rig(rig_run: tuple[np.ndarray, float]) -> np.ndarray:
+    return rig_run[0]
 
 
 def _same(rows: np.ndarray, rig: np.ndarray) -> None:
@@ -66,11 +72,12 @@ def _same(rows: np.ndarray, rig: np.ndarray) -> None:
 
 @settings(max_examples=3, deadline=None)
 @given(st.integers(min_value=-10, max_value=10).filter(lambda e: e != 0))
-def test_a_drive_scaled_in_torque_gives_the_rigs_trace(rig: np.ndarray, e: int) -> None:
+def test_a_drive_scaled_in_torque_gives_the_rigs_trace(rig_run: tuple[np.ndarray, float], e: int) -> None:
     """S = 2^e, 1e-3 .. 1e3."""
+    rig, rig_gain = rig_run
     rows, ctrl = _run(S=2.0 ** e)
     _same(rows, rig)
-    assert ctrl.out.kp_used == pytest.approx(_rig_gains(), rel=1e-12)
+    assert ctrl.out.kp_used == pytest.approx(rig_gain, rel=1e-12)
 
 
 @pytest.mark.parametrize("F", [0.5, 2.0])
@@ -79,11 +86,3 @@ def test_a_drive_scaled_in_time_gives_the_rigs_trace_in_scaled_time(rig: np.ndar
     _same(rows, rig)
     assert ctrl.f_init == F  # experiment 2's band moved with the modes
 
-
-_GAINS: list[float] = []
-
-
-def _rig_gains() -> float:
-    if not _GAINS:
-        _GAINS.append(_run()[1].out.kp_used)
-    return _GAINS[0]
