@@ -151,3 +151,59 @@ def make_slave() -> Iterator[Callable[..., tuple[object, CapturedLog]]]:
     for slave, _ in list(made):
         free(slave)
 
+
+# ------------------------------------------------------------- scheduling under pytest-xdist
+#: (test file, fixture or test function, or "*" for the whole file) -> xdist group.  The
+#: tests that share one of these expensive results (a module- or session-scoped fixture,
+#: a module's cache) run on one worker (pyproject's addopts: ``--dist loadgroup``): it is
+#: made once, not once per worker, and the other worker goes on with other tests instead
+#: of waiting for it.
+XDIST_GROUPS = {
+    ("test_scenarios.py", "scenario_runs"): "scenario_runs",  # every packaged scenario
+    ("test_determinism.py", "kernel_runs"): "kernel_runs",    # 7 closed loops
+    # one folder for the examples: `report --from-csv` reads the trace `report` wrote
+    ("test_cli_commands.py", "workdir"): "cli_examples",
+    ("test_hosts.py", "host"): "hosts",
+    ("test_hosts.py", "fmpy_reference"): "hosts",
+    ("test_closed_loop_fmu.py", "unzipped"): "closed_loop_fmu",
+    ("test_commissioning.py", "identified"): "commissioning",
+    ("test_ssp.py", "libcosim_run"): "ssp",
+    ("test_invariance.py", "rig_run"): "invariance",
+    ("test_scenarios.py", "fig8_cli_run"): "fig8_cli",
+    ("test_identification.py", "*"): "identification",        # identified()'s cache
+    # the second reuses the first's mode-0 closed loop (_MODE0)
+    ("test_controller_fmu.py", "test_fmu_state_restores_bit_for_bit_in_every_phase_of_mode_0"):
+        "controller_mode0",
+    ("test_controller_fmu.py", "test_fmu_equals_plain_controller_in_mode_0"): "controller_mode0",
+}
+
+
+def _group(item: pytest.Item) -> str | None:
+    return next((g for (module, name), g in XDIST_GROUPS.items() if item.path.name == module
+                 and (name == "*" or name in item.fixturenames
+                      or name == getattr(item, "originalname", None))), None)
+
+
+#: Taken first, in this order (the longest work first, so that none starts last while
+#: the other worker idles): the groups above, then the longest single tests.  Only the
+#: order changes; every test runs.
+FIRST = ["scenario_runs", "kernel_runs", "cli_examples", "hosts", "closed_loop_fmu",
+         "tests/test_sweep.py::test_local_resumed_and_separate_scheduler_give_the_same_table",
+         "tests/test_determinism.py::test_identification_fits_identical_across_kernels",
+         "tests/test_hosts.py::test_the_binaries_touch_no_freed_memory_at_exit",
+         "tests/test_docs.py::test_readme_identify_then_run_commands_run",
+         "tests/test_block_properties.py::test_chain_experiment_bounded_and_restores",
+         "tests/test_cli_commands.py::test_identify_as_its_help_says",
+         "identification", "commissioning", "controller_mode0", "ssp", "invariance",
+         "fig8_cli"]
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    def rank(item: pytest.Item) -> int:
+        group = _group(item)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
+            return FIRST.index(group) if group in FIRST else len(FIRST)
+        return next((i for i, key in enumerate(FIRST) if item.nodeid.startswith(key)), len(FIRST))
+
+    items.sort(key=rank)  # stable: otherwise in the order collected
