@@ -3,7 +3,11 @@ on dist/'s FMUs (n = 3) and on FMUs built for one load (n = 1), in short scenari
 
 Each example runs as a user would type it, with the test's own files: the FMUs of the
 drive under test (``--plant``/``--controller``), a short stop time where the command
-takes ``--set``, the output in a temporary folder. What each must do follows from the
+takes ``--set``, the output in a temporary folder; sweeps on one local worker (a
+``report`` of every scenario runs their sweeps' points in this process, ``--workers 1``:
+Dask worker processes would take longer to start than the 0.5 s points take to run, and
+what is checked, the exit code and the message of each run, is the same wherever a
+point runs). What each must do follows from the
 drive and the scenario, not from a recorded result: a closed-loop run stopped after
 ``SHORT`` s never reaches control (exit 3, the phase it stopped in on stderr); a
 scenario controlling a load the drive does not have is refused naming
@@ -93,6 +97,8 @@ def _adapt(argv: list[str], n: int, plant: Path, ctrl: Path, tmp: Path,
                for a in out]
     if cmd in ("run", "report", "demo", "identify", "sweep"):
         out += ["--set", f"duration={SHORT}"]
+    if cmd == "report" and "--workers" not in out:  # its sweeps' points one after the other
+        out += ["--workers", "1"]
     if cmd in ("run", "report", "demo", "identify", "reference", "sweep"):
         names = _scenario_names(out)
         closed = any(load_scenario(s).closed_loop for s in names) if names else True
