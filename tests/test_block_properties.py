@@ -59,6 +59,11 @@ def through_json(state: Any) -> Any:
 
 def bits(x: Any) -> Any:
     """Exact representation for bit-for-bit comparison (NaN and -0.0 included)."""
+    kind = type(x)
+    if kind is float:  # the common cases first (what the checks below give them)
+        return x.hex()
+    if kind is list or kind is tuple:
+        return [bits(v) for v in x]
     if isinstance(x, bool | int | str) or x is None:
         return x
     if isinstance(x, float | np.floating):
@@ -72,6 +77,8 @@ def bits(x: Any) -> Any:
 
 def flat_floats(x: Any) -> list[float]:
     """Every number in a nested output (bools and ints included)."""
+    if type(x) is float:  # the common case first
+        return [x]
     if isinstance(x, dict):
         return [v for item in x.values() for v in flat_floats(item)]
     if isinstance(x, list | tuple | np.ndarray):
