@@ -164,12 +164,16 @@ def test_reference_regenerates_identical_bytes(capsys: pytest.CaptureFixture, tm
     committed = scenarios.load_scenario("plant_multisine").reference_path().read_bytes()
     monkeypatch.setattr(naming, "REFERENCE_DIR", tmp_path)
     # --all over two scenarios (an open-loop one and a closed-loop one): the path is the
-    # same for every scenario, and tests/test_scenarios.py runs every one of them
-    kept = [s for s in scenarios.list_scenarios() if s.name in ("plant_multisine", "setpoint_load3")]
+    # same for every scenario, and tests/test_scenarios.py runs every one of them.  Only
+    # the open-loop one's bytes are compared: the closed-loop one runs its first 0.5 s
+    # (its length changes nothing on the path; the whole run is test_scenarios.py's).
+    kept = [s if s.name == "plant_multisine" else s.with_overrides({"duration": 0.5})
+            for s in scenarios.list_scenarios() if s.name in ("plant_multisine", "setpoint_load3")]
     monkeypatch.setattr(scenarios, "list_scenarios", lambda: kept)
     code, out, _ = flexdrive(capsys, "reference", "--all", "--no-progress")
     assert code == 0 and "wrote" in out
     assert (tmp_path / "plant_multisine.csv").read_bytes() == committed
+    assert (tmp_path / "setpoint_load3.csv").is_file()
 
 
 @pytest.mark.parametrize("sig, said", [(signal.SIGTERM, "stopped by SIGTERM"),
