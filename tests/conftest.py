@@ -27,6 +27,15 @@ ROOT = Path(__file__).resolve().parent.parent
 DIST = ROOT / "dist"
 
 
+def cores_per_worker() -> int:
+    """This test process's share of the machine's cores: all of them alone, one per
+    pytest-xdist worker under ``-n``.  A test that runs things in parallel processes runs
+    this many at a time: more would only make the workers' processes take turns on the
+    same cores (each slower, the sum of their CPU times higher)."""
+    cores = len(os.sched_getaffinity(0))
+    return max(1, cores // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+
+
 def once_per_session(tmp_path_factory: pytest.TempPathFactory, name: str,
                      make: Callable[[Path], object]) -> object:
     """``make(folder)``, once per test session even under pytest-xdist: the first worker

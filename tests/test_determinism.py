@@ -32,7 +32,7 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
-from conftest import once_per_session
+from conftest import cores_per_worker, once_per_session
 from flexdrive_common import fixed_linalg as fl
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -103,7 +103,8 @@ def _env(kernel: str) -> dict[str, str]:
 
 def _run_all(script: str, args: dict[str, list[str]] | None = None) -> dict[str, tuple[str, str]]:
     """Run ``python -c script *args[kernel]`` under every kernel, two at a time (the next
-    starts as soon as one ends); returns ``{kernel: (probe hash, rest of stdout)}``."""
+    starts as soon as one ends; one at a time where this test process has one core,
+    conftest.py's ``cores_per_worker``); returns ``{kernel: (probe hash, rest of stdout)}``."""
     from concurrent.futures import ThreadPoolExecutor
 
     def one(k: str) -> tuple[str, str]:
@@ -116,7 +117,7 @@ def _run_all(script: str, args: dict[str, list[str]] | None = None) -> dict[str,
         assert first.startswith("PROBE "), stdout[:200]
         return first.split()[1], rest
 
-    with ThreadPoolExecutor(max_workers=2) as pool:
+    with ThreadPoolExecutor(max_workers=min(2, cores_per_worker())) as pool:
         return dict(zip(KERNELS, pool.map(one, KERNELS)))
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import once_per_session
+from conftest import cores_per_worker, once_per_session
 from harness.report import evaluate
 from harness.runner import check_reference
 from harness.scenarios import list_scenarios
@@ -40,11 +40,14 @@ def _run_all(scn_point):
 
 def _all_scenario_runs() -> dict[str, list[tuple[dict, dict]]]:
     """Traces of every scenario point, run on Dask worker processes (fresh interpreters:
-    PythonFMU FMUs of concurrent co-simulations must not share one)."""
+    PythonFMU FMUs of concurrent co-simulations must not share one), as many as this
+    test process has cores (conftest.py's ``cores_per_worker``: under ``-n 2`` on two
+    cores one, while the other worker runs other tests)."""
     import dask
 
     jobs = [(scn, point) for scn in SCENARIOS.values() for point in scn.sweep_points()]
-    traces = dask.compute(*[dask.delayed(_run_all)(j) for j in jobs], scheduler="processes")
+    traces = dask.compute(*[dask.delayed(_run_all)(j) for j in jobs], scheduler="processes",
+                          num_workers=cores_per_worker())
     out: dict[str, list[tuple[dict, dict]]] = {}
     for (scn, point), tr in zip(jobs, traces):
         out.setdefault(scn.name, []).append((point, tr))
