@@ -60,11 +60,6 @@ class FaultHold:
         self._at_limit = self.i_max * (1.0 - 1e-9)
 
     @property
-    def torque(self) -> float:
-        """The motor torque the hold commands now (N m)."""
-        return self.k_t * self.u
-
-    @property
     def held_torque(self) -> float:
         """The static torque the hold carries (N m): the loop's integral and the fed-forward
         static torque, without the loop's proportional and damping terms, which answer

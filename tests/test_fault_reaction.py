@@ -57,6 +57,21 @@ def swing_before(th: np.ndarray, k: int, plant: dict) -> float:
 STOPPED = {"heavy": ("not still", 8.0, 10.5, 21.0), "soft": ("prediction", 5.0, 6.5, 10.0)}
 
 
+def twin_follows(ctrl: SensorlessController, p: FlexibleDriveModel, y, u: float,
+                 steps: int) -> SensorlessController:
+    """A controller restored from ``ctrl``'s state (through JSON) commands what ``ctrl``
+    does, bit for bit, for ``steps`` samples of the loop on plant ``p`` (its outputs ``y``,
+    the command ``u`` it applies next); returns the twin."""
+    twin = SensorlessController(ControllerConfig.from_parameters(START))
+    twin.set_state(json.loads(json.dumps(ctrl.get_state())))
+    for _ in range(steps):
+        a, b = ctrl.step(y.i_a, y.omega_m).i_ref, twin.step(y.i_a, y.omega_m).i_ref
+        assert a == b
+        y = p.step(u, 0.0, H)
+        u = a
+    return twin
+
+
 @pytest.mark.parametrize("name, plant, tau", [("heavy", HEAVY, 1e-3), ("soft", SOFT, -1e-3)])
 def test_hold_keeps_the_chain_release_lets_it_run_away(name: str, plant: dict, tau: float) -> None:
     """Held: in the 10 s after the fault the motor and every load stay within the
@@ -150,13 +165,7 @@ def test_the_hold_continues_bit_for_bit_from_a_saved_state() -> None:
         if k_fault is not None and k == k_fault + 1000:
             break
     assert k_fault is not None
-    twin = SensorlessController(ControllerConfig.from_parameters(START))
-    twin.set_state(json.loads(json.dumps(ctrl.get_state())))
-    for _ in range(500):
-        a, b = ctrl.step(y.i_a, y.omega_m).i_ref, twin.step(y.i_a, y.omega_m).i_ref
-        assert a == b
-        y = p.step(u, 0.0, H)
-        u = a
+    twin_follows(ctrl, p, y, u, 500)
 
 
 def test_the_softest_chain_is_stopped_before_its_loads_swing_5_deg() -> None:
@@ -257,11 +266,5 @@ def test_the_prediction_check_continues_bit_for_bit_from_a_saved_state() -> None
         y = p.step(u, 0.0, H)
         u = u_next
     assert ctrl.monitor.pred_n > 0 and ctrl.monitor.pred_run
-    twin = SensorlessController(ControllerConfig.from_parameters(START))
-    twin.set_state(json.loads(json.dumps(ctrl.get_state())))
-    for _ in range(800):
-        a, b = ctrl.step(y.i_a, y.omega_m).i_ref, twin.step(y.i_a, y.omega_m).i_ref
-        assert a == b
-        y = p.step(u, 0.0, H)
-        u = a
+    twin = twin_follows(ctrl, p, y, u, 800)
     assert twin.monitor.get_state() == ctrl.monitor.get_state()
