@@ -251,8 +251,9 @@ class ControlConfig:
         dither_freq: the dither's frequency (Hz), above twice the chain's highest mode;
             the period is rounded to a whole number of samples.  -1 (the default):
             :data:`~sensorless.dither.DITHER_PER_TOP_MODE` times the identified chain's
-            highest mode (50 Hz on the rig), at most a quarter of the sample rate
-            (:func:`~sensorless.dither.dither_frequency`).
+            highest mode (50 Hz on the rig), at most a quarter of the sample rate, lower
+            (and then the default amplitude smaller) where the dither's current would
+            exceed 0.8 of ``i_max`` (:func:`~sensorless.dither.dither_plan`).
         dither_trigger: the dither starts once the motor, 1 s after the reference came
             to rest, spans more than this many counts within three of the last six 0.25 s
             windows (it hunts; a motor that sits toggles one count edge), and runs on;

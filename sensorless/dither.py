@@ -61,8 +61,15 @@ def top_mode(dm: DiscreteModel) -> float:
 def dither_frequency(cfg: ControllerConfig, dm: DiscreteModel) -> float:
     """The dither's frequency (Hz): ``dither_freq`` as given, or with ``dither_freq`` -1
     :data:`DITHER_PER_TOP_MODE` times the identified top mode, at most
-    ``1 / (DITHER_MIN_STEPS h)``; 0 where even that is not above twice the top mode (a
+    ``1 / (DITHER_MIN_STEPS h)``, lowered towards :data:`DITHER_MIN_PER_TOP_MODE` times it
+    where the amplitude would ask for more than :data:`DITHER_CURRENT_SHARE` of ``i_max``
+    (:func:`dither_plan`); 0 where even the highest is not above twice the top mode (a
     chain too stiff for the sample time: no dither)."""
+    return dither_plan(cfg, dm)[0]
+
+
+def _rule_frequency(cfg: ControllerConfig, dm: DiscreteModel) -> float:
+    """``dither_freq`` as given, or its rule before the current's cap (Hz; 0: none)."""
     c = cfg.control
     if c.dither_freq != DITHER_AUTO:
         return c.dither_freq
@@ -150,20 +157,74 @@ def dither_counts(cfg: ControllerConfig, dm: DiscreteModel) -> float:
     """The dither's amplitude (counts) on the identified model: ``dither`` as given, or
     with ``dither`` -1 the encoder's amplitude (:func:`~sensorless.config.auto_dither_counts`),
     raised to :data:`HIGH_FRICTION_COUNTS` where its torque is below
-    :data:`DITHER_FRICTION_RATIO` times the identified Coulomb friction."""
+    :data:`DITHER_FRICTION_RATIO` times the identified Coulomb friction, and lowered to
+    what :data:`DITHER_CURRENT_SHARE` of ``i_max`` moves (none below
+    :data:`DITHER_MIN_COUNTS`): :func:`dither_plan`."""
+    return dither_plan(cfg, dm)[1]
+
+
+#: The dither's current amplitude at most this share of ``i_max``, a fifth left to the
+#: feedback, the static torque and the friction: a dither that reaches the limit clips,
+#: and its clipped half-waves push the chain's rigid mode into a cycle at the limit (seen
+#: on a 4000-count drive whose motor needed 108 % of ``i_max`` for 1.5 counts at a quarter
+#: of the sample rate).  The rig's dither takes 3 % at 8000 counts, 64 % at 500; half of
+#: ``i_max`` was tried and cost a drive at 64 % (8x stiffer joints, 4000 counts) 0.044 deg
+#: p-p against 0.026.
+DITHER_CURRENT_SHARE = 0.8
+#: The lowest frequency per the identified top mode the dither is moved down to for its
+#: current (the current falls with the frequency squared): above twice the top mode,
+#: which its response model needs, with a margin for the mode's error.
+DITHER_MIN_PER_TOP_MODE = 2.5
+#: A default dither lowered for its current below this many counts is not run: it
+#: would not cross a count edge.
+DITHER_MIN_COUNTS = 0.5
+
+
+def dither_plan(cfg: ControllerConfig, dm: DiscreteModel) -> tuple[float, float]:
+    """``(frequency Hz, amplitude counts)`` of the dither at rest (``(0, 0)``: none).
+
+    The rules' frequency (:func:`_rule_frequency`) and amplitude; where the amplitude's
+    current (:class:`RestDither`'s, through the identified chain) exceeds
+    :data:`DITHER_CURRENT_SHARE` ``i_max``, a default frequency is lowered (at most to
+    :data:`DITHER_MIN_PER_TOP_MODE` times the top mode) and then a default amplitude,
+    so that it fits.  A value the user gave is kept."""
     c = cfg.control
-    freq = dither_frequency(cfg, dm)
+    freq = _rule_frequency(cfg, dm)
     if freq <= 0.0:
-        return 0.0
+        return 0.0, 0.0
+    q = cfg.drive.count
     if c.dither != DITHER_AUTO:
-        return c.dither
-    counts = auto_dither_counts(cfg.drive.encoder_cpr)
-    q, tau_c = cfg.drive.count, dm.model.tau_coulomb
-    if q <= 0.0 or tau_c <= 0.0 or counts >= HIGH_FRICTION_COUNTS:
-        return counts
+        counts = c.dither
+    else:
+        counts = auto_dither_counts(cfg.drive.encoder_cpr)
+        tau_c = dm.model.tau_coulomb
+        if q > 0.0 and tau_c > 0.0 and counts < HIGH_FRICTION_COUNTS:
+            torque = counts * _current_per_count(cfg, dm, freq) * dm.model.k_t  # N m
+            if torque < DITHER_FRICTION_RATIO * tau_c:
+                counts = HIGH_FRICTION_COUNTS
+    if q <= 0.0 or counts <= 0.0:
+        return freq, counts
+    cap = DITHER_CURRENT_SHARE * cfg.drive.i_max
+    if c.dither_freq == DITHER_AUTO:
+        f_low = DITHER_MIN_PER_TOP_MODE * top_mode(dm) / (2.0 * math.pi)
+        for _ in range(3):  # J w^2: one step nearly lands; the period's rounding aside
+            need = counts * _current_per_count(cfg, dm, freq)
+            if need <= cap or freq <= f_low:
+                break
+            freq = max(f_low, freq * math.sqrt(cap / need))
+    if c.dither == DITHER_AUTO:
+        per_count = _current_per_count(cfg, dm, freq)
+        if counts * per_count > cap:
+            counts = cap / per_count
+            if counts < DITHER_MIN_COUNTS:
+                counts = 0.0
+    return freq, counts
+
+
+def _current_per_count(cfg: ControllerConfig, dm: DiscreteModel, freq: float) -> float:
+    """The dither current's amplitude (A) per count of the motor's at ``freq`` (Hz)."""
     Xr, Xi = _periodic_response(dm, dither_period(dm, freq), current_pole(cfg, dm))
-    torque = counts * q / _motor_gain(Xr, Xi) * dm.model.k_t  # the command's torque amplitude (N m)
-    return HIGH_FRICTION_COUNTS if torque < DITHER_FRICTION_RATIO * tau_c else counts
+    return cfg.drive.count / _motor_gain(Xr, Xi)
 
 
 def dither_trigger(cfg: ControllerConfig) -> float:

@@ -136,6 +136,39 @@ MOTOR_LOOP_KI_PER_KP = 0.5
 #: loop oscillate at the current limit).  A wider filter reaches further but passes more
 #: of a coarse encoder's count noise (docs/design.md, "The experiments' motor loop").
 MOTOR_LOOP_GVEL_H = 0.5
+
+
+def _passive_edge(g: float) -> float:
+    """``w h`` where two samples of delay and a first-order filter at ``g / h`` lag 90
+    deg (bisection on ``2 x + atan(x / g) = pi / 2``)."""
+    lo, hi = 0.0, 0.5 * math.pi
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if 2.0 * mid + math.atan(mid / g) < 0.5 * math.pi else (lo, mid)
+    return lo
+
+
+#: ``w h`` up to which the rig's velocity path (two samples, the filter at
+#: ``MOTOR_LOOP_GVEL_H / h``) stays passive: 0.43.
+MOTOR_LOOP_PASSIVE_H = _passive_edge(MOTOR_LOOP_GVEL_H)
+#: The widest velocity filter (per sample rate): at the Nyquist rate, a filter no more.
+MOTOR_LOOP_GVEL_MAX_H = math.pi
+
+
+def velocity_filter_h(current_bandwidth: float, h: float) -> float:
+    """The motor loop's velocity filter cut-off per sample rate (``g h``) for a current
+    loop of ``current_bandwidth`` (rad/s; 0 ideal or not yet known): the filter and the
+    current loop in series lag at :data:`MOTOR_LOOP_PASSIVE_H` as the rig's filter alone,
+    so the loop stays passive as far up (both low-pass the count's noise on its way to
+    the chain); at most :data:`MOTOR_LOOP_GVEL_MAX_H` where the current loop alone lags
+    more (then the edge is lower: a run that oscillates is slowed)."""
+    if current_bandwidth <= 0.0:
+        return MOTOR_LOOP_GVEL_H
+    x = MOTOR_LOOP_PASSIVE_H
+    phi = math.atan(x / MOTOR_LOOP_GVEL_H) - math.atan(x / (current_bandwidth * h))
+    if phi <= math.atan(x / MOTOR_LOOP_GVEL_MAX_H):
+        return MOTOR_LOOP_GVEL_MAX_H
+    return x / math.tan(phi)
 #: The loop's damping per ``J_m / h`` at most (the rig's, 5e-3 N m s/rad x 1 ms /
 #: 2.09e-5 kg m^2 = 0.24).  Above the chain's modes the motor feels its own inertia
 #: only; there the velocity loop crosses over at ``kd / J_m`` = 0.24 / h, where the two
@@ -157,14 +190,21 @@ class MotorLoop:
     own units), in a slower time where the motor's inertia ``J_m`` (kg m^2) caps ``kd``
     (:data:`MOTOR_LOOP_KD_MAX_H`), so the rigid-body damping ratio stays the rig's;
     ``chain_kd`` (N m s/rad), once a stiffness is known, damps the chain's first mode as
-    the rig's ``kd`` damps the rig's, within the same cap.
+    the rig's ``kd`` damps the rig's, within the same cap.  ``slowdown`` (>= 1) divides
+    the cap: a run whose command sat at the current limit (the loop oscillated on a lag
+    these rules do not know) runs again slower.  ``current_bandwidth`` (rad/s, 0 ideal or
+    unknown), the identified current loop's: the velocity filter widens by its lag
+    (:func:`velocity_filter_h`).
     """
 
     def __init__(self, J_ff: float, k_t: float, h: float, i_max: float,
-                 scales: DriveScales, J_m: float, chain_kd: float | None = None) -> None:
+                 scales: DriveScales, J_m: float, chain_kd: float | None = None,
+                 slowdown: float = 1.0, current_bandwidth: float = 0.0) -> None:
+        if not slowdown >= 1.0:
+            raise ParameterError("slowdown", slowdown, "must be >= 1")
         self.J_ff, self.k_t, self.h, self.i_max = J_ff, k_t, h, i_max
         # MOTOR_LOOP_KD_MAX_H J_m / h, as ratios to the rig's (exactly the rig's kd there)
-        kd_max = MOTOR_LOOP_KD * (J_m / RIG_MOTOR_INERTIA) * (RIG_SAMPLE_TIME / h)
+        kd_max = MOTOR_LOOP_KD * (J_m / RIG_MOTOR_INERTIA) * (RIG_SAMPLE_TIME / h) / slowdown
         kd = MOTOR_LOOP_KD * scales.factor(inertia=1, time=-1)
         if kd > kd_max:  # the rig's loop, slowed until its kd is within the cap
             scales = scales.with_time(scales.time * (kd / kd_max))
@@ -173,7 +213,7 @@ class MotorLoop:
         self.kp = J_ff * wn * wn
         self.kd = kd if chain_kd is None else min(chain_kd, kd_max)
         self.ki = self.kp * (MOTOR_LOOP_KI_PER_KP * scales.factor(time=-1))
-        self.vel = FirstOrderLag(MOTOR_LOOP_GVEL_H / h, h)
+        self.vel = FirstOrderLag(velocity_filter_h(current_bandwidth, h) / h, h)
         self.integ = 0.0
 
     def step(self, theta_m: float, omega_m: float, ref: tuple[float, float, float],

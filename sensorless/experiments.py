@@ -47,8 +47,17 @@ W1_RIG = float(modal_frequencies(2.09e-5, NOMINAL_J, 0.1627)[0])
 #: Steps of the band per octave: a third of an octave (ISO 266's series), so a first
 #: mode known within +-12 % puts the band where the rig's stands.
 BAND_STEPS_PER_OCTAVE = 3
-#: Most runs of experiment 2 while the band is placed.
+#: Most runs of experiment 2 while the band is placed (and the loop slowed).
 BAND_RUNS = 4
+#: The share of a run's commands at the current limit beyond which an experiment runs
+#: again with its motor loop twice slower (experiment 1 also with its velocity filter
+#: made for the current loop the run identified).  The drift and the excitation ask at most the
+#: rig's share of the peak torque (the rig's runs never reach the limit), so a command at
+#: the limit is the loop's own oscillation or count noise through its damping, which
+#: leaves the lines unreadable (k's interval 8 % .. 2e5 % on the drives it was seen on).
+SATURATION_SHARE_MAX = 0.01
+#: Most runs of experiment 1 (the first, and one slowed after a saturated one).
+EXP1_RUNS = 2
 
 
 def band_for(w1: float) -> float:
@@ -135,6 +144,12 @@ class _Experiment:
             self.i_ref.append(u)
         return u
 
+    @property
+    def saturated_share(self) -> float:
+        """The share of the commands so far at the current limit (0 .. 1)."""
+        return (sum(abs(u) >= self.i_max for u in self.i_ref) / len(self.i_ref)
+                if self.i_ref else 0.0)
+
     def records(self) -> Records:
         """The recorded arrays (after :attr:`done`)."""
         if not self.done:
@@ -174,6 +189,9 @@ class ActuatorExperiment(_Experiment):
             at the end of each plateau (s) on the rig.
         t_rest, t_final: rest before the first ramp and after the last (s) on the rig.
         cycloidal: cycloidal ramps (less ringing) instead of raised-cosine ones.
+        current_bandwidth, slowdown: the motor loop's (:class:`~sensorless.excitation.MotorLoop`):
+            a rerun's, after a run whose command sat at the current limit.
+        theta_m0: the count angle at the start (rad): the profile runs from it.
 
     The speeds and times are the rig's (:data:`sensorless.scales.RIG`), carried to the
     drive by its experiments' time (:meth:`~sensorless.scales.DriveScales.for_experiments`):
@@ -183,7 +201,9 @@ class ActuatorExperiment(_Experiment):
 
     def __init__(self, drive: DriveData, speeds: tuple[float, float] = (2.0, 6.0),
                  t_ramp: float = 0.8, t_plateau: float = 1.1, t_window: float = 0.75,
-                 t_rest: float = 0.3, t_final: float = 1.2, cycloidal: bool = True) -> None:
+                 t_rest: float = 0.3, t_final: float = 1.2, cycloidal: bool = True,
+                 current_bandwidth: float = 0.0, slowdown: float = 1.0,
+                 theta_m0: float = 0.0) -> None:
         super().__init__(drive.sample_time)
         for name, val in (("t_ramp", t_ramp), ("t_plateau", t_plateau), ("t_window", t_window)):
             require_positive(name, val)
@@ -216,11 +236,15 @@ class ActuatorExperiment(_Experiment):
         self.n_steps = int(round(self.profile.duration / self.h))
         self.J_total = drive.J_m_nom + float(sum(drive.J))
         self.loop = MotorLoop(self.J_total, drive.k_t_nom, self.h, drive.i_max, scales,
-                              drive.J_m_nom)
+                              drive.J_m_nom, slowdown=slowdown,
+                              current_bandwidth=current_bandwidth)
+        self.i_max = drive.i_max
+        self.theta_m0 = float(theta_m0)
 
     def reference(self, k: int) -> tuple[float, float, float]:
         """The motor reference at step ``k`` (rad, rad/s, rad/s^2)."""
-        return self.profile.at(k * self.h)
+        p, v, a = self.profile.at(k * self.h)
+        return p + self.theta_m0, v, a
 
     def step(self, s: Sample) -> float:
         """Record the sample and return the current command (A)."""
@@ -248,6 +272,8 @@ class ChainExperiment(_Experiment):
             0.5 % also on a heavier chain).
         t_final: rest at the end (s).
         theta_m0: the count angle at the start (rad); the reference is absolute.
+        slowdown, current_bandwidth: the motor loop's (:class:`~sensorless.excitation.MotorLoop`):
+            a rerun's, after a run whose command sat at the current limit.
 
     The amplitudes and times are the rig's with ``f_init`` = 1 rad/s
     (:data:`sensorless.scales.RIG`): times scale with the slower of the excitation's
@@ -261,8 +287,10 @@ class ChainExperiment(_Experiment):
                  f_init: float | None = None, k_est: float | None = None,
                  n_lines: int = MULTISINE_LINES, amplitude: float = 0.3,
                  sine_amplitude: float = 2.0, drift: float = 1.25, t_ramp: float = 1.5,
-                 t_settle: float = 3.0, t_final: float = 1.0, theta_m0: float = 0.0) -> None:
+                 t_settle: float = 3.0, t_final: float = 1.0, theta_m0: float = 0.0,
+                 slowdown: float = 1.0, current_bandwidth: float = 0.0) -> None:
         super().__init__(drive.sample_time)
+        self.i_max = drive.i_max
         if int(n_lines) != n_lines or n_lines < 1:
             raise ParameterError("n_lines", n_lines, "must be an integer >= 1")
         for name, val in (("amplitude", amplitude), ("sine_amplitude", sine_amplitude),
@@ -315,7 +343,8 @@ class ChainExperiment(_Experiment):
         chain_kd = (None if k_est is None
                     else MOTOR_LOOP_KD_PER_SQRT_KJ * math.sqrt(k_est * drive.J[0]))
         self.loop = MotorLoop(drive.J_m_nom + self.S_total, actuator.k_t, h, drive.i_max,
-                              DriveScales.for_experiments(drive), drive.J_m_nom, chain_kd)
+                              DriveScales.for_experiments(drive), drive.J_m_nom, chain_kd,
+                              slowdown, current_bandwidth)
         self.theta_m0 = float(theta_m0)
         self.w_hat = 0.0  # rigid-motion velocity (Eq. 10, c1 = c2 = 0), end of step
         self.theta_hat_rigid = 0.0

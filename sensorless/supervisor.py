@@ -29,8 +29,9 @@ from sensorless.config import MODE_CONTROL, MODE_IDENTIFY, LAW_PAPER, LAW_PRODUC
 from sensorless.damped_pid import DampedPid
 from sensorless.dither import PeriodMean, dither_counts
 from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
-from sensorless.experiments import (BAND_RUNS, F_INIT_RIG, ActuatorExperiment, ChainExperiment,
-                                    band_for, band_stands)
+from sensorless.current import fit_current_loop
+from sensorless.experiments import (BAND_RUNS, EXP1_RUNS, F_INIT_RIG, SATURATION_SHARE_MAX,
+                                    ActuatorExperiment, ChainExperiment, band_for, band_stands)
 from sensorless.fault_reaction import REACTION_HOLD, FaultHold
 from sensorless.fits import fit_actuator, fit_chain
 from sensorless.kalman import KalmanTuning
@@ -108,6 +109,12 @@ class SensorlessController:
         self.f_init: float | None = None
         self.band_runs = 1
         self.k_est: float | None = None  # the last run's stiffness (N m/rad), for the next
+        #: each experiment's motor loop (MotorLoop's slowdown and current_bandwidth: a
+        #: rerun's after a saturated run that did not fit; experiment 2 starts from
+        #: experiment 1's) and the runs of experiment 1 so far
+        self.exp1_slowdown, self.exp1_bandwidth = 1.0, 0.0
+        self.loop_slowdown, self.loop_bandwidth = 1.0, 0.0
+        self.exp1_runs = 1
         self.actuator: ActuatorEstimate | None = None
         self.chain: ChainEstimate | None = None
         self.model: IdentifiedModel | None = None
@@ -138,7 +145,7 @@ class SensorlessController:
                 current_bandwidth=s.current_bandwidth_start,
                 tau_load=cfg.control.tau_load_start))
         else:
-            self.exp = ActuatorExperiment(cfg.drive)
+            self._start_actuator_experiment(0.0)
             for needs in experiment_needs(cfg, self.exp):
                 check_travel(cfg, needs)
                 self.notes.append(needs.line(cfg.drive.i_max))
@@ -160,12 +167,73 @@ class SensorlessController:
         self.measure.set_actuator(self.cfg.drive.J_m_nom, actuator.k_t,
                                   *actuator.friction_coefficients)
         self.exp = ChainExperiment(self.cfg.drive, self.cfg.identification, actuator,
-                                   f_init=self.f_init, k_est=self.k_est, theta_m0=theta_m0)
+                                   f_init=self.f_init, k_est=self.k_est, theta_m0=theta_m0,
+                                   slowdown=self.loop_slowdown,
+                                   current_bandwidth=self.loop_bandwidth)
         if self.f_init is not None:  # a band of its own: what it needs, before it starts
             needs = chain_needs(self.cfg, self.exp)
             check_travel(self.cfg, needs)
             self.notes.append(needs.line(self.cfg.drive.i_max))
         self.f_init = self.exp.f_init
+
+    def _actuator_again(self, exp: ActuatorExperiment, theta_m: float) -> bool:
+        """Whether experiment 1's command sat at the current limit for more than
+        :data:`~sensorless.experiments.SATURATION_SHARE_MAX` of its samples (its loop
+        oscillated) and its fit is not the drive's (no fit, or ``k_t`` beyond the
+        identification check's torque-scale range of ``k_t_nom``); if so, it runs again once from
+        where the motor is, its loop twice slower and its velocity filter made for the
+        current loop the run shows (:func:`~sensorless.current.fit_current_loop`)."""
+        share = exp.saturated_share
+        if share <= SATURATION_SHARE_MAX or self.exp1_runs >= EXP1_RUNS:
+            return False
+        rec = exp.records()
+        lo, hi = MonitorConfig().scale_range
+        try:  # a run whose fit is the drive's (k_t within the check's range) is kept
+            k_t = fit_actuator(rec, exp.plateaus, exp.J_total).k_t
+            if lo <= k_t / self.cfg.drive.k_t_nom <= hi:
+                return False
+        except FlexDriveError:
+            pass
+        self.exp1_bandwidth = fit_current_loop(rec.i_ref, rec.i_a, self.h).bandwidth
+        self.exp1_slowdown *= 2.0
+        self.exp1_runs += 1
+        self.notes.append(f"experiment 1's command sat at the current limit in {100 * share:.1f} % "
+                          f"of its samples (its motor loop oscillated): again with the loop "
+                          f"{self.exp1_slowdown:g}x slower, its velocity filter made for the "
+                          f"current loop it showed ({self.exp1_bandwidth:.4g} rad/s)")
+        self._start_actuator_experiment(theta_m)
+        return True
+
+    def _start_actuator_experiment(self, theta_m0: float) -> None:
+        self.exp = ActuatorExperiment(self.cfg.drive, current_bandwidth=self.exp1_bandwidth,
+                                      slowdown=self.exp1_slowdown, theta_m0=theta_m0)
+
+    def _loop_slows(self, chain: ChainEstimate) -> bool:
+        """Whether the run's command sat at the current limit for more than
+        :data:`~sensorless.experiments.SATURATION_SHARE_MAX` of its samples and its fit
+        ``chain`` is not determined (k's interval or the torque scale beyond the
+        identification check's bounds); if so, experiment 2 runs again on the same band
+        with its motor loop twice slower and its velocity filter made for the identified
+        current loop, from where the motor is (within ``BAND_RUNS`` runs in all).  A run
+        whose lines still determine k is kept, saturated or not (count noise through the
+        loop's damping clips a few samples of a coarse encoder's run)."""
+        share = self.exp.saturated_share
+        if share <= SATURATION_SHARE_MAX or self.band_runs >= BAND_RUNS:
+            return False
+        mc = MonitorConfig()
+        lo, hi = mc.scale_range
+        if (math.isfinite(chain.k_hat) and chain.k_hat > 0.0
+                and chain.k_ci <= mc.k_ci_max * chain.k_hat and lo <= chain.torque_scale <= hi):
+            return False
+        self.loop_slowdown *= 2.0
+        self.loop_bandwidth = self.actuator.current_bandwidth
+        self.notes.append(f"experiment 2's command sat at the current limit in {100 * share:.1f} % "
+                          f"of its samples (its motor loop oscillated): again with the loop "
+                          f"{self.loop_slowdown:g}x slower, its velocity filter made for the "
+                          f"identified current loop ({self.loop_bandwidth:.4g} rad/s)")
+        self.band_runs += 1
+        self._start_chain_experiment(self.actuator, self.measure.angle.value)
+        return True
 
     def _band_moves(self, k_hat: float, k_ci: float) -> bool:
         """With ``f_init`` -1: whether the first mode of the chain of stiffness
@@ -262,6 +330,8 @@ class SensorlessController:
         cfg, exp = self.cfg, self.exp
         self.chain = fit_chain(exp.records(), exp.windows, exp.lines_w, cfg.drive, self.actuator,
                                cfg.measurement.g_dist, exp.multisine)
+        if self._loop_slows(self.chain):
+            return
         if self._band_moves(self.chain.k_hat, self.chain.k_ci):
             return
         model = identify(self.actuator, self.chain, cfg.drive, cfg.identification.k_source)
@@ -309,9 +379,10 @@ class SensorlessController:
         ramp_time = self.scales.time
         if model is not None:
             ramp_time = 2.0 * math.pi / float(modal_frequencies(model.J_m, model.J, model.k)[0])
+        bw = model.current_bandwidth if model else (act.current_bandwidth if act else self.exp1_bandwidth)
         return FaultHold(cfg.drive, k_t, self.t_now, self.measure.angle.value, self.u_last,
                          tau_static, ramp_time, cfg.control.fault_hold_time,
-                         MonitorConfig().scaled(self.scales).t_limit)
+                         MonitorConfig().scaled(self.scales).t_limit, bw)
 
     def _step_fault(self, s: Sample) -> float:
         if self.reaction is None:
@@ -354,12 +425,17 @@ class SensorlessController:
         u = exp.step(s)
         self.out.theta_hat = [s.theta_m] * self.cfg.n
         if exp.done:
+            if self._actuator_again(exp, s.theta_m):
+                return u
             act = fit_actuator(exp.records(), exp.plateaus, exp.J_total)
             out = self.out
             out.k_t_hat = act.k_t
             out.tau_coulomb_hat, out.b_visc_hat = act.tau_coulomb, act.b_visc
             out.tau_load_hat = act.tau_load
             out.current_bandwidth_hat, out.current_noise_hat = act.current_bandwidth, act.current_noise
+            # experiment 2's loop starts as experiment 1's ended (slowed only where a
+            # saturated run did not fit)
+            self.loop_slowdown, self.loop_bandwidth = self.exp1_slowdown, self.exp1_bandwidth
             self._start_chain_experiment(act, s.theta_m)
             self._set_phase(P_EXP2)
         return u
@@ -417,7 +493,9 @@ class SensorlessController:
         """Everything needed to continue bit for bit (JSON-able): ``{block: state}``."""
         return {
             "out": asdict(self.out), "f_init": self.f_init, "band_runs": self.band_runs,
-            "k_est": self.k_est,
+            "k_est": self.k_est, "loop_slowdown": self.loop_slowdown,
+            "loop_bandwidth": self.loop_bandwidth, "exp1_runs": self.exp1_runs,
+            "exp1_slowdown": self.exp1_slowdown, "exp1_bandwidth": self.exp1_bandwidth,
             "t_now": self.t_now, "t_phase": self.t_phase, "theta_hold": self.theta_hold,
             "u_last": self.u_last, "tau_known": self.tau_known,
             "measure": self.measure.get_state(),
@@ -444,8 +522,11 @@ class SensorlessController:
         self.measure = Measurement(cfg.measurement.g_dist, self.h)
         self.exp = self.observers = self.law = self.start = self.monitor = None
         self.f_init, self.band_runs, self.k_est = st["f_init"], int(st["band_runs"]), st["k_est"]
+        self.loop_slowdown = float(st["loop_slowdown"])
+        self.loop_bandwidth, self.exp1_runs = float(st["loop_bandwidth"]), int(st["exp1_runs"])
+        self.exp1_slowdown, self.exp1_bandwidth = float(st["exp1_slowdown"]), float(st["exp1_bandwidth"])
         if self.phase == P_EXP1:
-            self.exp = ActuatorExperiment(cfg.drive)
+            self._start_actuator_experiment(0.0)  # its state holds theta_m0
         elif self.phase == P_EXP2:
             self._start_chain_experiment(self.actuator, 0.0)
         elif self.phase in (P_CONTROL, P_FORCING):

@@ -15,6 +15,19 @@ so ``sensorless.fits.told_stiffness`` is the plant's ``k``) and its true angles.
   drive's inertia, is 8x what the motor's own inertia takes at this sample time
   (``sensorless.excitation.MOTOR_LOOP_KD_MAX_H``); the loop oscillated, identification
   faulted and the hold after the fault ran away.
+* Joints 16x stiffer at 4000 counts/rev: the dither runs from rest, at 3.5x the top
+  mode (200 Hz), where 2 counts of the motor took 130 % of ``i_max``; the clipped dither
+  drove the rigid mode into a cycle at the current limit ("not still").  The dither now
+  takes at most 0.8 of ``i_max`` (``sensorless.dither.dither_plan``).
+* Joints 8x stiffer with the current loop at 0.8 / h: its lag made experiment 2's motor
+  loop oscillate at the current limit (20 % of the samples, k's interval 10.6 %); a run whose command sat
+  at the limit and did not fit now runs again with the loop slower and its velocity
+  filter made for the identified current loop
+  (``sensorless.experiments.SATURATION_SHARE_MAX``).
+* Joints 16x stiffer with the current loop at 0.8 / h: the top mode at 0.36 / h lies
+  where the velocity path with the current loop lags 90 deg; experiment 1's loop
+  oscillated (88 % of its commands at the limit) and identification faulted.  Experiment
+  1 now runs again once, its filter made for the current loop its first run showed.
 """
 from __future__ import annotations
 
@@ -23,29 +36,37 @@ import pytest
 from plain_loops import supervised_rest
 from plant_models.flexible_drive_model import DEFAULT_J
 
-#: targets (deg): the README's, for an 8000-count encoder
-FINAL, PP = 0.05, 0.05
+#: the p-p target (deg); the final error's is the README's for the encoder (0.1 deg where
+#: a count is coarser than 0.05 deg at the load, as benchmarks/random_rigs.py judges)
+PP = 0.05
 #: k_hat's error against the plant's stiffness (the told inertias are the true ones)
 K_TOL = 0.005
 
 
-def _drive(stiffness: float = 1.0, motor: float = 1.0) -> tuple[dict, dict]:
+def _drive(stiffness: float = 1.0, motor: float = 1.0, cpr: int = 8000,
+           bw_h: float = 0.0) -> tuple[dict, dict]:
+    """The rig with its joints ``stiffness`` x, its motor ``motor`` x, ``cpr`` counts/rev
+    and a current loop of ``bw_h / h`` (0: ideal)."""
     J = tuple(DEFAULT_J)
     rig = dict(J_m=motor * 2.09e-5, J=J, k=stiffness * 0.1627, B=8.82e-6, k_t=0.0406,
-               tau_coulomb=2e-4, b_visc=0.0, current_noise=2e-3, encoder_cpr=8000, seed=1,
-               current_bandwidth=0.0)
+               tau_coulomb=2e-4, b_visc=0.0, current_noise=2e-3, encoder_cpr=cpr, seed=1,
+               current_bandwidth=bw_h / 1e-3)
     par = dict(J_m_nom=motor * 2.09e-5, k_t_nom=0.0406, J=list(J), i_max=2.0,
-               encoder_cpr=8000, controlled_mass=len(J))
+               encoder_cpr=cpr, controlled_mass=len(J))
     return rig, par
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("stiffness, motor", [(16.0, 1.0), (1.0, 0.125)],
-                         ids=["joints_16x_stiffer", "motor_8x_lighter"])
-def test_the_drive_reaches_the_targets(stiffness: float, motor: float) -> None:
-    rig, par = _drive(stiffness, motor)
+@pytest.mark.parametrize("stiffness, motor, cpr, bw_h", [
+    (16.0, 1.0, 8000, 0.0), (1.0, 0.125, 8000, 0.0), (16.0, 1.0, 4000, 0.0),
+    (8.0, 1.0, 8000, 0.8), (16.0, 1.0, 8000, 0.8)],
+    ids=["joints_16x_stiffer", "motor_8x_lighter", "joints_16x_stiffer_4000_counts",
+         "joints_8x_stiffer_current_loop_0.8_per_h", "joints_16x_stiffer_current_loop_0.8_per_h"])
+def test_the_drive_reaches_the_targets(stiffness: float, motor: float, cpr: int,
+                                       bw_h: float) -> None:
+    rig, par = _drive(stiffness, motor, cpr, bw_h)
     pp, err, ctrl = supervised_rest(rig, par, seconds=10.0, t_max=300.0)
     assert ctrl.phase == 4 and not ctrl.out.fault, ctrl.messages
     assert abs(ctrl.out.k_hat / rig["k"] - 1.0) <= K_TOL, (ctrl.out.k_hat, rig["k"])
-    assert abs(err) <= FINAL, err
+    assert abs(err) <= (0.1 if 360.0 / cpr > 0.05 else 0.05), err
     assert pp <= PP, pp

@@ -51,7 +51,8 @@ KIND = {
     "fits.B_UNIT_RIG": CARRIED, "fits.PAPER_BAND": PAPER,
     "excitation.MOTOR_LOOP_WN": CARRIED, "excitation.MOTOR_LOOP_KD": CARRIED,
     "excitation.MOTOR_LOOP_KI_PER_KP": CARRIED, "excitation.MOTOR_LOOP_GVEL_H": DIMENSIONLESS,
-    "excitation.MOTOR_LOOP_KD_MAX_H": DIMENSIONLESS,
+    "excitation.MOTOR_LOOP_KD_MAX_H": DIMENSIONLESS, "excitation.MOTOR_LOOP_PASSIVE_H": DIMENSIONLESS,
+    "excitation.MOTOR_LOOP_GVEL_MAX_H": DIMENSIONLESS,
     "laws.FORCING_LINES": CARRIED, "laws.FORCING_WB": CARRIED,
     "kalman.W_EXT": CARRIED,
     **{f"damped_pid.LqrWeights.{f}": CARRIED for f in ("w_energy", "w_pos", "w_int")},
@@ -109,6 +110,9 @@ RATIOS = {
     "monitor.MonitorConfig.sigma", "monitor.MonitorConfig.k_ci_max", "monitor.MonitorConfig.scale_range",
     # the prediction check's horizon and window, in periods of the identified first mode
     "monitor.MonitorConfig.prediction_horizon", "monitor.MonitorConfig.prediction_window",
+    # shares of i_max, per top mode, counts; a share of a run's samples
+    "dither.DITHER_CURRENT_SHARE", "dither.DITHER_MIN_PER_TOP_MODE", "dither.DITHER_MIN_COUNTS",
+    "experiments.SATURATION_SHARE_MAX",
 }
 
 
