@@ -180,12 +180,13 @@ def main() -> None:
     n_ok = sum(r["ok"] for r in res)
     print(f"{n_ok} of {len(res)} rigs meet every target ({100.0 * n_ok / len(res):.1f} %)")
     for r in res:
-        if not r["ok"]:
+        if not (r["ok"] and r["ok_told"]):
             pl = r["plant"]
             print(f"  miss #{r['i']}: n {len(pl['J'])} load {r['load']} k {pl['k']:.3g} B {pl['B']:.1e} cpr "
                   f"{pl['encoder_cpr']} tau_c {1e3 * pl['tau_coulomb']:.3g} mN m tau_L "
                   f"{1e3 * pl['tau_load'][-1]:+.3g} mN m bw {pl['current_bandwidth']:.0f} {r['drive']}: k_err "
-                  f"{r['k_err']:+.3f} % err {r['err']:+.4f} deg p2p {r['p2p']:.4f} deg"
+                  f"{r['k_err']:+.3f} % (against the told inertias' {r['k_err_told']:+.3f} %) err "
+                  f"{r['err']:+.4f} deg p2p {r['p2p']:.4f} deg"
                   + (f" FAULT {r['why']}" if r["fault"] else ""))
     for key in ("err", "p2p", "k_err"):
         v = np.abs([r[key] for r in res if math.isfinite(r[key])])

@@ -191,10 +191,12 @@ class MotorLoop:
     (:data:`MOTOR_LOOP_KD_MAX_H`), so the rigid-body damping ratio stays the rig's;
     ``chain_kd`` (N m s/rad), once a stiffness is known, damps the chain's first mode as
     the rig's ``kd`` damps the rig's, within the same cap.  ``slowdown`` (>= 1) divides
-    the cap: a run whose command sat at the current limit (the loop oscillated on a lag
-    these rules do not know) runs again slower.  ``current_bandwidth`` (rad/s, 0 ideal or
-    unknown), the identified current loop's: the velocity filter widens by its lag
-    (:func:`velocity_filter_h`).
+    the cap, and a slowed loop (``slowdown`` > 1: a rerun after a run whose command sat
+    at the current limit, the loop oscillating on a lag these rules do not know) has no
+    velocity filter: its path then lags its two samples only, passive up to ``0.79 / h``,
+    and the halved ``kd`` keeps the count noise's torque near the filtered loop's.
+    ``current_bandwidth`` (rad/s, 0 ideal or unknown), the identified current loop's:
+    the velocity filter widens by its lag (:func:`velocity_filter_h`; the fault hold).
     """
 
     def __init__(self, J_ff: float, k_t: float, h: float, i_max: float,
@@ -213,7 +215,8 @@ class MotorLoop:
         self.kp = J_ff * wn * wn
         self.kd = kd if chain_kd is None else min(chain_kd, kd_max)
         self.ki = self.kp * (MOTOR_LOOP_KI_PER_KP * scales.factor(time=-1))
-        self.vel = FirstOrderLag(velocity_filter_h(current_bandwidth, h) / h, h)
+        g = MOTOR_LOOP_GVEL_MAX_H if slowdown > 1.0 else velocity_filter_h(current_bandwidth, h)
+        self.vel = FirstOrderLag(g / h, h)
         self.integ = 0.0
 
     def step(self, theta_m: float, omega_m: float, ref: tuple[float, float, float],

@@ -30,11 +30,14 @@ from typing import Any
 import numpy as np
 
 from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
+from flexdrive_common import fixed_math
 from flexdrive_common.chain import modal_frequencies
 from sensorless.config import MULTISINE_LINES, NOMINAL_J, DriveData, IdentificationConfig
 from sensorless.estimates import ActuatorEstimate
-from sensorless.excitation import MOTOR_LOOP_KD_PER_SQRT_KJ, MotorLoop, MultiSine, VelocityProfile, ramp
+from sensorless.excitation import (MOTOR_LOOP_KD_PER_SQRT_KJ, MULTISINE_MIN_STEPS, MotorLoop, MultiSine,
+                                   VelocityProfile, ramp)
 from sensorless.measurement import Sample
+from sensorless.monitor import MonitorConfig
 from sensorless.scales import DriveScales
 
 #: The fundamental (rad/s) the chain experiment's times and amplitudes were measured at.
@@ -50,14 +53,16 @@ BAND_STEPS_PER_OCTAVE = 3
 #: Most runs of experiment 2 while the band is placed (and the loop slowed).
 BAND_RUNS = 4
 #: The share of a run's commands at the current limit beyond which an experiment runs
-#: again with its motor loop twice slower (experiment 1 also with its velocity filter
-#: made for the current loop the run identified).  The drift and the excitation ask at most the
+#: again with its motor loop twice slower (and no velocity filter: MotorLoop).  The drift and the excitation ask at most the
 #: rig's share of the peak torque (the rig's runs never reach the limit), so a command at
 #: the limit is the loop's own oscillation or count noise through its damping, which
 #: leaves the lines unreadable (k's interval 8 % .. 2e5 % on the drives it was seen on).
 SATURATION_SHARE_MAX = 0.01
 #: Most runs of experiment 1 (the first, and one slowed after a saturated one).
 EXP1_RUNS = 2
+#: A run whose command sits at the current limit for more than this share of the
+#: monitor's window (its ``duty_limit``) is stopped at once (``oscillating``).
+DUTY_MAX = MonitorConfig().duty_limit
 
 
 def band_for(w1: float) -> float:
@@ -77,6 +82,15 @@ def band_for(w1: float) -> float:
 #: on (k -32 .. +54 %) and keeps every line below 0.42 of the first mode (the
 #: identification check asks for 0.6).
 BAND_TOLERANCE_OCTAVES = 0.5
+
+
+def highest_band(top_line_per_f: float, h: float) -> float:
+    """The highest fundamental (rad/s) on the band's third-octave grid whose top line
+    (``top_line_per_f`` times it) keeps ``MULTISINE_MIN_STEPS`` samples per period at
+    ``h`` s."""
+    f_max = 2.0 * math.pi / (MULTISINE_MIN_STEPS * h * top_line_per_f)
+    steps = math.floor(BAND_STEPS_PER_OCTAVE * math.log2(f_max / F_INIT_RIG) + 1e-9)
+    return F_INIT_RIG * 2.0 ** (steps / BAND_STEPS_PER_OCTAVE)
 
 
 def band_stands(f_init: float, w1: float) -> bool:
@@ -114,6 +128,10 @@ class _Experiment:
         self.h = h
         self.k = 0
         self.n_steps = 0
+        self.i_max = math.inf
+        #: the share of commands at the limit, averaged over ``t_watch`` s (first order)
+        self.duty = 0.0
+        self.t_watch, self._a_watch = math.inf, 1.0
         self.i_a: list[float] = []
         self.omega_m: list[float] = []
         self.tau_hat: list[float] = []
@@ -138,11 +156,25 @@ class _Experiment:
                 self.tau_hat.append(s.tau_ref_hat)
         self.k += 1
 
+    def _watch(self, i_max: float, t_window: float) -> None:
+        """Watch the commands against ``i_max`` (A) over ``t_window`` (s): :attr:`oscillating`."""
+        self.i_max, self.t_watch = float(i_max), float(t_window)
+        self._a_watch = fixed_math.exp(-self.h / self.t_watch)
+
     def _command(self, u: float) -> float:
         """Record the command computed at the sample just recorded; returns it."""
         if len(self.i_ref) < self.n_steps:
             self.i_ref.append(u)
+        a = self._a_watch
+        self.duty = a * self.duty + (1.0 - a) * (1.0 if abs(u) >= self.i_max else 0.0)
         return u
+
+    @property
+    def oscillating(self) -> bool:
+        """The command at the current limit for more than ``DUTY_MAX`` of the last
+        ``t_watch`` s: the motor loop oscillates (the experiments' references ask at most
+        the rig's share of the peak torque), and the run is stopped."""
+        return self.k * self.h >= self.t_watch and self.duty > DUTY_MAX
 
     @property
     def saturated_share(self) -> float:
@@ -158,13 +190,14 @@ class _Experiment:
                        np.asarray(self.tau_hat), self.theta_m0, np.asarray(self.i_ref))
 
     def get_state(self) -> dict[str, Any]:
-        return {"k": self.k, "loop": self.loop.get_state(), "i_a": list(self.i_a),
+        return {"k": self.k, "loop": self.loop.get_state(), "duty": self.duty, "i_a": list(self.i_a),
                 "omega_m": list(self.omega_m), "tau_hat": list(self.tau_hat),
                 "i_ref": list(self.i_ref), "theta_m0": self.theta_m0, **self._extra_state()}
 
     def set_state(self, s: dict[str, Any]) -> None:
         self.k = int(s["k"])
         self.loop.set_state(s["loop"])
+        self.duty = float(s["duty"])
         self.i_a = [float(v) for v in s["i_a"]]
         self.omega_m = [float(v) for v in s["omega_m"]]
         self.tau_hat = [float(v) for v in s["tau_hat"]]
@@ -189,8 +222,8 @@ class ActuatorExperiment(_Experiment):
             at the end of each plateau (s) on the rig.
         t_rest, t_final: rest before the first ramp and after the last (s) on the rig.
         cycloidal: cycloidal ramps (less ringing) instead of raised-cosine ones.
-        current_bandwidth, slowdown: the motor loop's (:class:`~sensorless.excitation.MotorLoop`):
-            a rerun's, after a run whose command sat at the current limit.
+        slowdown: the motor loop's (:class:`~sensorless.excitation.MotorLoop`): a rerun's,
+            after a run whose command sat at the current limit.
         theta_m0: the count angle at the start (rad): the profile runs from it.
 
     The speeds and times are the rig's (:data:`sensorless.scales.RIG`), carried to the
@@ -202,8 +235,7 @@ class ActuatorExperiment(_Experiment):
     def __init__(self, drive: DriveData, speeds: tuple[float, float] = (2.0, 6.0),
                  t_ramp: float = 0.8, t_plateau: float = 1.1, t_window: float = 0.75,
                  t_rest: float = 0.3, t_final: float = 1.2, cycloidal: bool = True,
-                 current_bandwidth: float = 0.0, slowdown: float = 1.0,
-                 theta_m0: float = 0.0) -> None:
+                 slowdown: float = 1.0, theta_m0: float = 0.0) -> None:
         super().__init__(drive.sample_time)
         for name, val in (("t_ramp", t_ramp), ("t_plateau", t_plateau), ("t_window", t_window)):
             require_positive(name, val)
@@ -236,9 +268,8 @@ class ActuatorExperiment(_Experiment):
         self.n_steps = int(round(self.profile.duration / self.h))
         self.J_total = drive.J_m_nom + float(sum(drive.J))
         self.loop = MotorLoop(self.J_total, drive.k_t_nom, self.h, drive.i_max, scales,
-                              drive.J_m_nom, slowdown=slowdown,
-                              current_bandwidth=current_bandwidth)
-        self.i_max = drive.i_max
+                              drive.J_m_nom, slowdown=slowdown)
+        self._watch(drive.i_max, MonitorConfig().scaled(scales).t_window)
         self.theta_m0 = float(theta_m0)
 
     def reference(self, k: int) -> tuple[float, float, float]:
@@ -272,8 +303,8 @@ class ChainExperiment(_Experiment):
             0.5 % also on a heavier chain).
         t_final: rest at the end (s).
         theta_m0: the count angle at the start (rad); the reference is absolute.
-        slowdown, current_bandwidth: the motor loop's (:class:`~sensorless.excitation.MotorLoop`):
-            a rerun's, after a run whose command sat at the current limit.
+        slowdown: the motor loop's (:class:`~sensorless.excitation.MotorLoop`): a rerun's,
+            after a run whose command sat at the current limit.
 
     The amplitudes and times are the rig's with ``f_init`` = 1 rad/s
     (:data:`sensorless.scales.RIG`): times scale with the slower of the excitation's
@@ -288,9 +319,9 @@ class ChainExperiment(_Experiment):
                  n_lines: int = MULTISINE_LINES, amplitude: float = 0.3,
                  sine_amplitude: float = 2.0, drift: float = 1.25, t_ramp: float = 1.5,
                  t_settle: float = 3.0, t_final: float = 1.0, theta_m0: float = 0.0,
-                 slowdown: float = 1.0, current_bandwidth: float = 0.0) -> None:
+                 slowdown: float = 1.0) -> None:
         super().__init__(drive.sample_time)
-        self.i_max = drive.i_max
+        self._watch(drive.i_max, MonitorConfig().scaled(DriveScales.for_experiments(drive)).t_window)
         if int(n_lines) != n_lines or n_lines < 1:
             raise ParameterError("n_lines", n_lines, "must be an integer >= 1")
         for name, val in (("amplitude", amplitude), ("sine_amplitude", sine_amplitude),
@@ -344,7 +375,7 @@ class ChainExperiment(_Experiment):
                     else MOTOR_LOOP_KD_PER_SQRT_KJ * math.sqrt(k_est * drive.J[0]))
         self.loop = MotorLoop(drive.J_m_nom + self.S_total, actuator.k_t, h, drive.i_max,
                               DriveScales.for_experiments(drive), drive.J_m_nom, chain_kd,
-                              slowdown, current_bandwidth)
+                              slowdown)
         self.theta_m0 = float(theta_m0)
         self.w_hat = 0.0  # rigid-motion velocity (Eq. 10, c1 = c2 = 0), end of step
         self.theta_hat_rigid = 0.0

@@ -43,18 +43,20 @@ class FaultHold:
             twice it (1 s on any drive) across the fault.
         current_bandwidth: the identified current loop (rad/s; 0 ideal or not known):
             the hold's velocity filter is made for it (:class:`MotorLoop`).
+        slowdown: the hold's loop :class:`MotorLoop` ``slowdown`` (a fault in an
+            experiment that was slowed holds with its loop).
     """
 
     def __init__(self, drive: DriveData, k_t: float, t0: float, theta0: float, u0: float,
                  tau_static: float, ramp_time: float, hold_time: float,
-                 t_limit: float, current_bandwidth: float = 0.0) -> None:
+                 t_limit: float, current_bandwidth: float = 0.0, slowdown: float = 1.0) -> None:
         self.drive, self.k_t = drive, float(k_t)
         self.t0, self.theta0, self.u0 = float(t0), float(theta0), float(u0)
         self.tau_static = float(tau_static)
         self.ramp_time, self.hold_time, self.t_limit = float(ramp_time), float(hold_time), float(t_limit)
         self.h, self.i_max = drive.sample_time, drive.i_max
         self.loop = MotorLoop(drive.J_m_nom + math.fsum(drive.J), self.k_t, self.h, self.i_max,
-                              DriveScales.of(drive), drive.J_m_nom,
+                              DriveScales.of(drive), drive.J_m_nom, slowdown=slowdown,
                               current_bandwidth=current_bandwidth)
         self.released = False
         self.run = 0  # samples in a row at one limit

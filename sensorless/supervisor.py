@@ -29,9 +29,9 @@ from sensorless.config import MODE_CONTROL, MODE_IDENTIFY, LAW_PAPER, LAW_PRODUC
 from sensorless.damped_pid import DampedPid
 from sensorless.dither import PeriodMean, dither_counts
 from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
-from sensorless.current import fit_current_loop
 from sensorless.experiments import (BAND_RUNS, EXP1_RUNS, F_INIT_RIG, SATURATION_SHARE_MAX,
-                                    ActuatorExperiment, ChainExperiment, band_for, band_stands)
+                                    ActuatorExperiment, ChainExperiment, band_for, band_stands,
+                                    highest_band)
 from sensorless.fault_reaction import REACTION_HOLD, FaultHold
 from sensorless.fits import fit_actuator, fit_chain
 from sensorless.kalman import KalmanTuning
@@ -109,11 +109,10 @@ class SensorlessController:
         self.f_init: float | None = None
         self.band_runs = 1
         self.k_est: float | None = None  # the last run's stiffness (N m/rad), for the next
-        #: each experiment's motor loop (MotorLoop's slowdown and current_bandwidth: a
-        #: rerun's after a saturated run that did not fit; experiment 2 starts from
-        #: experiment 1's) and the runs of experiment 1 so far
-        self.exp1_slowdown, self.exp1_bandwidth = 1.0, 0.0
-        self.loop_slowdown, self.loop_bandwidth = 1.0, 0.0
+        #: each experiment's motor loop (MotorLoop's slowdown: a rerun's, after a run
+        #: that oscillated; experiment 2 starts from experiment 1's) and the runs of
+        #: experiment 1 so far
+        self.exp1_slowdown = self.loop_slowdown = 1.0
         self.exp1_runs = 1
         self.actuator: ActuatorEstimate | None = None
         self.chain: ChainEstimate | None = None
@@ -168,8 +167,7 @@ class SensorlessController:
                                   *actuator.friction_coefficients)
         self.exp = ChainExperiment(self.cfg.drive, self.cfg.identification, actuator,
                                    f_init=self.f_init, k_est=self.k_est, theta_m0=theta_m0,
-                                   slowdown=self.loop_slowdown,
-                                   current_bandwidth=self.loop_bandwidth)
+                                   slowdown=self.loop_slowdown)
         if self.f_init is not None:  # a band of its own: what it needs, before it starts
             needs = chain_needs(self.cfg, self.exp)
             check_travel(self.cfg, needs)
@@ -181,8 +179,7 @@ class SensorlessController:
         :data:`~sensorless.experiments.SATURATION_SHARE_MAX` of its samples (its loop
         oscillated) and its fit is not the drive's (no fit, or ``k_t`` beyond the
         identification check's torque-scale range of ``k_t_nom``); if so, it runs again once from
-        where the motor is, its loop twice slower and its velocity filter made for the
-        current loop the run shows (:func:`~sensorless.current.fit_current_loop`)."""
+        where the motor is, its loop twice slower (:class:`~sensorless.excitation.MotorLoop`)."""
         share = exp.saturated_share
         if share <= SATURATION_SHARE_MAX or self.exp1_runs >= EXP1_RUNS:
             return False
@@ -194,27 +191,48 @@ class SensorlessController:
                 return False
         except FlexDriveError:
             pass
-        self.exp1_bandwidth = fit_current_loop(rec.i_ref, rec.i_a, self.h).bandwidth
         self.exp1_slowdown *= 2.0
         self.exp1_runs += 1
         self.notes.append(f"experiment 1's command sat at the current limit in {100 * share:.1f} % "
-                          f"of its samples (its motor loop oscillated): again with the loop "
-                          f"{self.exp1_slowdown:g}x slower, its velocity filter made for the "
-                          f"current loop it showed ({self.exp1_bandwidth:.4g} rad/s)")
+                          f"of its samples (its motor loop oscillated) and did not fit: again "
+                          f"with the loop {self.exp1_slowdown:g}x slower")
         self._start_actuator_experiment(theta_m)
         return True
 
+    def _stop_oscillating_run(self, which: int, exp: ActuatorExperiment | ChainExperiment,
+                              theta_m: float) -> None:
+        """Stop experiment ``which`` (1 or 2) now: its command sat at the current limit
+        for more than :data:`~sensorless.experiments.DUTY_MAX` of the last ``t_watch`` s.
+        It runs again from where the motor is with its loop twice slower while runs are
+        left (experiment 1: ``EXP1_RUNS``, experiment 2: ``BAND_RUNS``); else the
+        controller stops itself (:class:`~sensorless.monitor.FaultDetected`)."""
+        what = (f"experiment {which}'s command sat at the current limit for "
+                f"{100 * exp.duty:.0f} % of the last {exp.t_watch:.3g} s (its motor loop "
+                f"oscillates)")
+        if which == 1 and self.exp1_runs < EXP1_RUNS:
+            self.exp1_runs += 1
+            self.exp1_slowdown *= 2.0
+            self.notes.append(f"{what}: stopped, again with the loop {self.exp1_slowdown:g}x slower")
+            self._start_actuator_experiment(theta_m)
+        elif which == 2 and self.band_runs < BAND_RUNS:
+            self.band_runs += 1
+            self.loop_slowdown *= 2.0
+            self.notes.append(f"{what}: stopped, again with the loop {self.loop_slowdown:g}x slower")
+            self._start_chain_experiment(self.actuator, theta_m)
+        else:
+            raise FaultDetected("current limit", f"{what}, also slowed: this drive's chain "
+                                "lies beyond what the motor loop can damp at this sample time")
+
     def _start_actuator_experiment(self, theta_m0: float) -> None:
-        self.exp = ActuatorExperiment(self.cfg.drive, current_bandwidth=self.exp1_bandwidth,
-                                      slowdown=self.exp1_slowdown, theta_m0=theta_m0)
+        self.exp = ActuatorExperiment(self.cfg.drive, slowdown=self.exp1_slowdown, theta_m0=theta_m0)
 
     def _loop_slows(self, chain: ChainEstimate) -> bool:
         """Whether the run's command sat at the current limit for more than
         :data:`~sensorless.experiments.SATURATION_SHARE_MAX` of its samples and its fit
         ``chain`` is not determined (k's interval or the torque scale beyond the
         identification check's bounds); if so, experiment 2 runs again on the same band
-        with its motor loop twice slower and its velocity filter made for the identified
-        current loop, from where the motor is (within ``BAND_RUNS`` runs in all).  A run
+        with its motor loop twice slower, from where the motor is (within ``BAND_RUNS``
+        runs in all).  A run
         whose lines still determine k is kept, saturated or not (count noise through the
         loop's damping clips a few samples of a coarse encoder's run)."""
         share = self.exp.saturated_share
@@ -226,11 +244,9 @@ class SensorlessController:
                 and chain.k_ci <= mc.k_ci_max * chain.k_hat and lo <= chain.torque_scale <= hi):
             return False
         self.loop_slowdown *= 2.0
-        self.loop_bandwidth = self.actuator.current_bandwidth
         self.notes.append(f"experiment 2's command sat at the current limit in {100 * share:.1f} % "
-                          f"of its samples (its motor loop oscillated): again with the loop "
-                          f"{self.loop_slowdown:g}x slower, its velocity filter made for the "
-                          f"identified current loop ({self.loop_bandwidth:.4g} rad/s)")
+                          f"of its samples (its motor loop oscillated) and did not fit: again "
+                          f"with the loop {self.loop_slowdown:g}x slower")
         self.band_runs += 1
         self._start_chain_experiment(self.actuator, self.measure.angle.value)
         return True
@@ -249,9 +265,12 @@ class SensorlessController:
               if math.isfinite(k_up) and k_up > 0.0 else math.nan)
         if math.isfinite(w1) and band_stands(self.f_init, w1):
             return False
+        # at most two octaves up a run (a run whose lines saw nothing of the chain has an
+        # unbounded interval), and no higher than the sample time allows the top line
         f_new = band_for(w1)
-        if not math.isfinite(f_new):
+        if not math.isfinite(f_new) or f_new > 4.0 * self.f_init:
             f_new = 4.0 * self.f_init
+        f_new = min(f_new, highest_band(self.cfg.identification.top_line(1.0), self.h))
         if f_new == self.f_init:
             return False
         self.notes.append(f"experiment 2 at f_init = {self.f_init:.4g} rad/s saw a first mode of "
@@ -379,10 +398,13 @@ class SensorlessController:
         ramp_time = self.scales.time
         if model is not None:
             ramp_time = 2.0 * math.pi / float(modal_frequencies(model.J_m, model.J, model.k)[0])
-        bw = model.current_bandwidth if model else (act.current_bandwidth if act else self.exp1_bandwidth)
+        bw = model.current_bandwidth if model else (act.current_bandwidth if act else 0.0)
+        # during the experiments, the loop they last ran (slowed where one oscillated)
+        slow = (self.exp1_slowdown if self.phase == P_EXP1 else
+                self.loop_slowdown if self.phase == P_EXP2 else 1.0)
         return FaultHold(cfg.drive, k_t, self.t_now, self.measure.angle.value, self.u_last,
                          tau_static, ramp_time, cfg.control.fault_hold_time,
-                         MonitorConfig().scaled(self.scales).t_limit, bw)
+                         MonitorConfig().scaled(self.scales).t_limit, bw, slow)
 
     def _step_fault(self, s: Sample) -> float:
         if self.reaction is None:
@@ -424,6 +446,9 @@ class SensorlessController:
         assert isinstance(exp, ActuatorExperiment)
         u = exp.step(s)
         self.out.theta_hat = [s.theta_m] * self.cfg.n
+        if exp.oscillating:
+            self._stop_oscillating_run(1, exp, s.theta_m)
+            return 0.0
         if exp.done:
             if self._actuator_again(exp, s.theta_m):
                 return u
@@ -435,7 +460,7 @@ class SensorlessController:
             out.current_bandwidth_hat, out.current_noise_hat = act.current_bandwidth, act.current_noise
             # experiment 2's loop starts as experiment 1's ended (slowed only where a
             # saturated run did not fit)
-            self.loop_slowdown, self.loop_bandwidth = self.exp1_slowdown, self.exp1_bandwidth
+            self.loop_slowdown = self.exp1_slowdown
             self._start_chain_experiment(act, s.theta_m)
             self._set_phase(P_EXP2)
         return u
@@ -444,6 +469,9 @@ class SensorlessController:
         exp = self.exp
         assert isinstance(exp, ChainExperiment)
         u = exp.step(s)
+        if exp.oscillating:
+            self._stop_oscillating_run(2, exp, s.theta_m)
+            return 0.0
         out = self.out
         out.theta_hat_rigid = exp.theta_hat_rigid
         out.tau_ref_hat = s.tau_ref_hat
@@ -494,8 +522,7 @@ class SensorlessController:
         return {
             "out": asdict(self.out), "f_init": self.f_init, "band_runs": self.band_runs,
             "k_est": self.k_est, "loop_slowdown": self.loop_slowdown,
-            "loop_bandwidth": self.loop_bandwidth, "exp1_runs": self.exp1_runs,
-            "exp1_slowdown": self.exp1_slowdown, "exp1_bandwidth": self.exp1_bandwidth,
+            "exp1_runs": self.exp1_runs, "exp1_slowdown": self.exp1_slowdown,
             "t_now": self.t_now, "t_phase": self.t_phase, "theta_hold": self.theta_hold,
             "u_last": self.u_last, "tau_known": self.tau_known,
             "measure": self.measure.get_state(),
@@ -523,8 +550,7 @@ class SensorlessController:
         self.exp = self.observers = self.law = self.start = self.monitor = None
         self.f_init, self.band_runs, self.k_est = st["f_init"], int(st["band_runs"]), st["k_est"]
         self.loop_slowdown = float(st["loop_slowdown"])
-        self.loop_bandwidth, self.exp1_runs = float(st["loop_bandwidth"]), int(st["exp1_runs"])
-        self.exp1_slowdown, self.exp1_bandwidth = float(st["exp1_slowdown"]), float(st["exp1_bandwidth"])
+        self.exp1_runs, self.exp1_slowdown = int(st["exp1_runs"]), float(st["exp1_slowdown"])
         if self.phase == P_EXP1:
             self._start_actuator_experiment(0.0)  # its state holds theta_m0
         elif self.phase == P_EXP2:

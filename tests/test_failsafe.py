@@ -165,19 +165,27 @@ def test_identification_outside_physical_sense_is_refused(bad: dict, check: str)
         check_identification(_chain(k_hat=0.01, k_ci=1e-5), soft, 5.0)
 
 
-def test_a_band_beyond_the_sample_rate_is_refused_or_a_fault(monkeypatch) -> None:
+def test_a_band_beyond_the_sample_rate_is_refused_or_never_placed(monkeypatch) -> None:
     """A band whose top line the sample time cannot carry (f_init 700 rad/s at 1 ms: 9
-    samples a period for 5 lines): given, it is refused at initialisation, naming f_init;
-    placed by the chain (f_init -1, a band walking up on a chain too stiff to see, as
-    on the widened random drives), the controller stops with a fault naming it and
-    nothing escapes ``step``."""
+    samples a period for 5 lines): given, it is refused at initialisation, naming f_init.
+    Placed by the chain (f_init -1, a band walking up on a chain too stiff to see, as on
+    the widened random drives), it moves at most two octaves a run and never past the
+    highest band the multi-sine can carry at this sample time (the MultiSine refuses
+    the next grid point: the independent check)."""
     from flexdrive_common.errors import ParameterError
     from sensorless import supervisor
+    from sensorless.excitation import MultiSine
+    from sensorless.experiments import BAND_STEPS_PER_OCTAVE, highest_band
 
     with pytest.raises(ParameterError, match="f_init = 700.*samples per period"):
         SensorlessController(ControllerConfig.from_parameters({"f_init": 700.0}))
+    h = 1e-3
+    top = highest_band(5.0, h)
+    MultiSine(top, h, 5, 0.01)  # carried
+    with pytest.raises(ParameterError, match="samples per period"):
+        MultiSine(top * 2.0 ** (1.0 / BAND_STEPS_PER_OCTAVE), h, 5, 0.01)
     monkeypatch.setattr(supervisor, "band_stands", lambda f, w1: False)
     monkeypatch.setattr(supervisor, "band_for", lambda w1: 700.0)
     us, th, log, ctrl = closed_loop({}, {}, 36.0)
-    assert ctrl.out.fault and ctrl.phase == P_FAULT
-    assert any("f_init = 700" in m and "samples per period" in m for m in log), log
+    assert any("again at f_init = 4 rad/s" in m for m in ctrl.notes), ctrl.notes
+    assert not any("samples per period" in m for m in log), log

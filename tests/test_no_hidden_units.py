@@ -112,7 +112,7 @@ RATIOS = {
     "monitor.MonitorConfig.prediction_horizon", "monitor.MonitorConfig.prediction_window",
     # shares of i_max, per top mode, counts; a share of a run's samples
     "dither.DITHER_CURRENT_SHARE", "dither.DITHER_MIN_PER_TOP_MODE", "dither.DITHER_MIN_COUNTS",
-    "experiments.SATURATION_SHARE_MAX",
+    "experiments.SATURATION_SHARE_MAX", "experiments.DUTY_MAX",
 }
 
 
