@@ -9,7 +9,9 @@ static torque the controller knew at the fault fed forward and the loop's integr
 absorbing the rest.  The chain's motion decays through the loop's damping.  The
 command ramps from its last value into the hold, and the hold releases (command 0)
 after ``fault_hold_time`` s (0: never) or when it cannot hold (the command at one
-current limit for ``t_limit`` s in a row: a torque beyond the drive).
+current limit for ``t_limit`` s in a row: a torque beyond the drive; or at either limit
+for more than half of ``t_limit`` with its loop slowed up to :data:`HOLD_SLOWDOWN_MAX`:
+it oscillates on a chain whose modes lie beyond what the loop damps at this sample time).
 ``fault_reaction`` 0 (:data:`REACTION_RELEASE`): command 0 at once.
 """
 from __future__ import annotations
@@ -17,11 +19,17 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from flexdrive_common import fixed_math
 from sensorless.config import DriveData
 from sensorless.excitation import MotorLoop, ramp
 from sensorless.scales import DriveScales
 
 REACTION_RELEASE, REACTION_HOLD = 0, 1
+#: The hold's command at either limit for more than this share of ``t_limit`` (averaged,
+#: first order) oscillates: the loop is slowed, then released (the monitor's duty bound).
+HOLD_DUTY_MAX = 0.5
+#: The slowest hold loop (MotorLoop's ``slowdown``) before an oscillating hold releases.
+HOLD_SLOWDOWN_MAX = 4.0
 
 
 class FaultHold:
@@ -55,14 +63,22 @@ class FaultHold:
         self.tau_static = float(tau_static)
         self.ramp_time, self.hold_time, self.t_limit = float(ramp_time), float(hold_time), float(t_limit)
         self.h, self.i_max = drive.sample_time, drive.i_max
-        self.loop = MotorLoop(drive.J_m_nom + math.fsum(drive.J), self.k_t, self.h, self.i_max,
-                              DriveScales.of(drive), drive.J_m_nom, slowdown=slowdown,
-                              current_bandwidth=current_bandwidth)
+        self.current_bandwidth, self.slowdown = float(current_bandwidth), float(slowdown)
+        self.loop = self._make_loop()
+        #: the share of commands at either limit, averaged over t_limit (first order)
+        self.duty = 0.0
+        self._a = fixed_math.exp(-self.h / self.t_limit)
         self.released = False
         self.run = 0  # samples in a row at one limit
         self.sign = 0.0
         self.u = self.u0
         self._at_limit = self.i_max * (1.0 - 1e-9)
+
+    def _make_loop(self) -> MotorLoop:
+        d = self.drive
+        return MotorLoop(d.J_m_nom + math.fsum(d.J), self.k_t, self.h, self.i_max,
+                         DriveScales.of(d), d.J_m_nom, slowdown=self.slowdown,
+                         current_bandwidth=self.current_bandwidth)
 
     @property
     def held_torque(self) -> float:
@@ -81,10 +97,23 @@ class FaultHold:
         s = (1.0 if u > 0.0 else -1.0) if abs(u) >= self._at_limit else 0.0
         self.run = self.run + 1 if s != 0.0 and s == self.sign else (1 if s != 0.0 else 0)
         self.sign = s
+        self.duty = self._a * self.duty + (1.0 - self._a) * (1.0 if s != 0.0 else 0.0)
         why = None
         if self.run * self.h >= self.t_limit:
             why = (f"the command sat at {s * self.i_max:+g} A for {self.run * self.h:.3f} s: the "
                    "motor cannot be held (a torque beyond the drive)")
+        elif (self.duty > HOLD_DUTY_MAX and t - self.t0 >= self.t_limit
+              and self.run * self.h < 0.5 * self.t_limit):  # short runs: it swings
+            if self.slowdown < HOLD_SLOWDOWN_MAX:  # the loop oscillates: slower, once more
+                integ = self.loop.integ
+                self.slowdown *= 2.0
+                self.loop = self._make_loop()
+                self.loop.integ = integ
+                self.duty = 0.0
+            else:
+                why = (f"the command sat at the current limit for {100 * self.duty:.0f} % of the "
+                       f"last {self.t_limit:g} s, the hold's loop {self.slowdown:g}x slowed: it "
+                       "oscillates on this chain")
         elif self.hold_time > 0.0 and t - self.t0 >= self.hold_time:
             why = f"fault_hold_time = {self.hold_time:g} s has passed"
         if why is None:
@@ -100,15 +129,18 @@ class FaultHold:
         return {"k_t": self.k_t, "t0": self.t0, "theta0": self.theta0, "u0": self.u0,
                 "tau_static": self.tau_static, "ramp_time": self.ramp_time,
                 "hold_time": self.hold_time, "t_limit": self.t_limit,
+                "current_bandwidth": self.current_bandwidth, "slowdown": self.slowdown,
                 "loop": self.loop.get_state(), "released": self.released, "run": self.run,
-                "sign": self.sign, "u": self.u}
+                "sign": self.sign, "u": self.u, "duty": self.duty}
 
     @classmethod
     def from_state(cls, drive: DriveData, st: dict[str, Any]) -> "FaultHold":
         """The hold :meth:`get_state` saved, continued bit for bit."""
         hold = cls(drive, *(float(st[k]) for k in ("k_t", "t0", "theta0", "u0", "tau_static",
-                                                    "ramp_time", "hold_time", "t_limit")))
+                                                    "ramp_time", "hold_time", "t_limit",
+                                                    "current_bandwidth", "slowdown")))
         hold.loop.set_state(st["loop"])
+        hold.duty = float(st["duty"])
         hold.released, hold.run = bool(st["released"]), int(st["run"])
         hold.sign, hold.u = float(st["sign"]), float(st["u"])
         return hold

@@ -268,3 +268,37 @@ def test_the_prediction_check_continues_bit_for_bit_from_a_saved_state() -> None
     assert ctrl.monitor.pred_n > 0 and ctrl.monitor.pred_run
     twin = twin_follows(ctrl, p, y, u, 800)
     assert twin.monitor.get_state() == ctrl.monitor.get_state()
+
+
+@pytest.mark.slow
+def test_a_chain_beyond_the_loop_stops_the_experiments_and_the_hold_lets_go() -> None:
+    """The rig 25x stiffer sampled at 2 ms: its top mode at 0.89 / h lies beyond where
+    even an unfiltered collocated loop stays passive (0.79 / h), so experiment 1's loop
+    oscillates at the current limit, slowed or not.  The run is stopped and run again
+    slower, then the controller stops itself ("current limit") long before experiment 1
+    would have ended (19.8 s), and the hold, oscillating too, is slowed and then
+    released: once the fault is raised the command is at either limit for at most 1 s in
+    all, and 0 after the release.  Before, the experiments ran on at the limit and the
+    hold oscillated at the limit for ever."""
+    from test_any_drive import _drive
+
+    rig, par = _drive(25.0)
+    h = 2e-3
+    par["sample_time"] = h
+    ctrl = SensorlessController(ControllerConfig.from_parameters(par))
+    plant = FlexibleDriveModel(DriveParameters(**rig))
+    y, u, us, k_fault = plant.outputs, 0.0, [], None
+    for k in range(int(round(15.0 / h))):
+        o = ctrl.step(y.i_a, y.omega_m)
+        y = plant.step(u, 0.0, h)
+        u = o.i_ref
+        us.append(u)
+        if o.phase == P_FAULT and k_fault is None:
+            k_fault = k
+    assert k_fault is not None and k_fault * h < 10.0, ctrl.messages
+    assert any("current limit: experiment 1" in m for m in ctrl.messages), ctrl.messages
+    after = np.array(us[k_fault:])
+    assert np.count_nonzero(np.abs(after) >= 2.0 * (1 - 1e-9)) * h <= 1.0
+    k_rel = int(round(float(re.search(r"released at t = ([0-9.]+) s",
+                                      [m for m in ctrl.messages if "released" in m][0]).group(1)) / h))
+    assert np.all(np.array(us[k_rel + 1:]) == 0.0)

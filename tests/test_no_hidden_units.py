@@ -113,6 +113,7 @@ RATIOS = {
     # shares of i_max, per top mode, counts; a share of a run's samples
     "dither.DITHER_CURRENT_SHARE", "dither.DITHER_MIN_PER_TOP_MODE", "dither.DITHER_MIN_COUNTS",
     "experiments.SATURATION_SHARE_MAX", "experiments.DUTY_MAX",
+    "fault_reaction.HOLD_DUTY_MAX", "fault_reaction.HOLD_SLOWDOWN_MAX",
 }
 
 
