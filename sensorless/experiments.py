@@ -58,6 +58,9 @@ BAND_RUNS = 4
 #: the limit is the loop's own oscillation or count noise through its damping, which
 #: leaves the lines unreadable (k's interval 8 % .. 2e5 % on the drives it was seen on).
 SATURATION_SHARE_MAX = 0.01
+#: The most analysis periods a rerun of experiment 2 takes, per the first run's: k's
+#: interval falls as one over the root of the data (4x: half the interval).
+PERIODS_FACTOR_MAX = 4
 #: Most runs of experiment 1 (the first, and one slowed after a saturated one).
 EXP1_RUNS = 2
 #: A run whose command sits at the current limit for more than this share of the
@@ -305,6 +308,8 @@ class ChainExperiment(_Experiment):
         theta_m0: the count angle at the start (rad); the reference is absolute.
         slowdown: the motor loop's (:class:`~sensorless.excitation.MotorLoop`): a rerun's,
             after a run whose command sat at the current limit.
+        periods_factor: times as many analysis periods (a rerun's, after a run whose
+            interval on k was too wide).
 
     The amplitudes and times are the rig's with ``f_init`` = 1 rad/s
     (:data:`sensorless.scales.RIG`): times scale with the slower of the excitation's
@@ -319,8 +324,10 @@ class ChainExperiment(_Experiment):
                  n_lines: int = MULTISINE_LINES, amplitude: float = 0.3,
                  sine_amplitude: float = 2.0, drift: float = 1.25, t_ramp: float = 1.5,
                  t_settle: float = 3.0, t_final: float = 1.0, theta_m0: float = 0.0,
-                 slowdown: float = 1.0) -> None:
+                 slowdown: float = 1.0, periods_factor: int = 1) -> None:
         super().__init__(drive.sample_time)
+        if int(periods_factor) != periods_factor or periods_factor < 1:
+            raise ParameterError("periods_factor", periods_factor, "must be an integer >= 1")
         self._watch(drive.i_max, MonitorConfig().scaled(DriveScales.for_experiments(drive)).t_window)
         if int(n_lines) != n_lines or n_lines < 1:
             raise ParameterError("n_lines", n_lines, "must be an integer >= 1")
@@ -356,7 +363,7 @@ class ChainExperiment(_Experiment):
         # whole periods analysed per direction: as many as take the rig's one period in
         # this drive's time (a band above the rig's gets more periods: the same data)
         rig_period = 2.0 * math.pi / F_INIT_RIG * DriveScales.for_experiments(drive).factor(time=1)
-        self.periods = max(1, int(round(rig_period / (self.N0 * h))))
+        self.periods = max(1, int(round(rig_period / (self.N0 * h)))) * int(periods_factor)
         n_win = self.periods * self.N0
         v_d = drift * self.sine.peak_speed
         T1 = t_settle + n_win * h

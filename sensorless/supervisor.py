@@ -29,7 +29,8 @@ from sensorless.config import MODE_CONTROL, MODE_IDENTIFY, LAW_PAPER, LAW_PRODUC
 from sensorless.damped_pid import DampedPid
 from sensorless.dither import PeriodMean, dither_counts
 from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
-from sensorless.experiments import (BAND_RUNS, EXP1_RUNS, F_INIT_RIG, SATURATION_SHARE_MAX,
+from sensorless.experiments import (BAND_RUNS, EXP1_RUNS, F_INIT_RIG, PERIODS_FACTOR_MAX,
+                                    SATURATION_SHARE_MAX,
                                     ActuatorExperiment, ChainExperiment, band_for, band_stands,
                                     highest_band)
 from sensorless.fault_reaction import REACTION_HOLD, FaultHold
@@ -114,6 +115,11 @@ class SensorlessController:
         #: experiment 1 so far
         self.exp1_slowdown = self.loop_slowdown = 1.0
         self.exp1_runs = 1
+        self.periods_factor = 1  # experiment 2's analysis periods per its rule's
+        #: the best earlier run of experiment 2 the identification check accepts, and
+        #: its top line (rad/s): used where the last run's interval is too wide
+        self.best_chain: ChainEstimate | None = None
+        self.best_top = 0.0
         self.actuator: ActuatorEstimate | None = None
         self.chain: ChainEstimate | None = None
         self.model: IdentifiedModel | None = None
@@ -167,7 +173,8 @@ class SensorlessController:
                                   *actuator.friction_coefficients)
         self.exp = ChainExperiment(self.cfg.drive, self.cfg.identification, actuator,
                                    f_init=self.f_init, k_est=self.k_est, theta_m0=theta_m0,
-                                   slowdown=self.loop_slowdown)
+                                   slowdown=self.loop_slowdown,
+                                   periods_factor=self.periods_factor)
         if self.f_init is not None:  # a band of its own: what it needs, before it starts
             needs = chain_needs(self.cfg, self.exp)
             check_travel(self.cfg, needs)
@@ -248,6 +255,59 @@ class SensorlessController:
                           f"of its samples (its motor loop oscillated) and did not fit: again "
                           f"with the loop {self.loop_slowdown:g}x slower")
         self.band_runs += 1
+        self._start_chain_experiment(self.actuator, self.measure.angle.value)
+        return True
+
+    @property
+    def _checked_band(self) -> bool:
+        """Experiment 2 is the product's to repeat and choose among: the band placed by
+        the chain (``f_init`` -1) and the fail-safe's check on (``fail_safe`` 1).  A band
+        the user gave, or a run measured as it is, stays one run."""
+        return bool(self.cfg.identification.auto_band and self.cfg.control.fail_safe)
+
+    def _accepted(self, chain: ChainEstimate, top_line: float) -> bool:
+        """Whether the identification check (:func:`~sensorless.monitor.check_identification`)
+        accepts the run's fit ``chain`` on a band whose top line is ``top_line`` (rad/s)."""
+        d = self.cfg.drive
+        try:
+            check_identification(chain, identify(self.actuator, chain, d,
+                                                 self.cfg.identification.k_source), top_line)
+        except (FaultDetected, FlexDriveError):
+            return False
+        return True
+
+    def _keep_if_best(self, chain: ChainEstimate, top_line: float) -> None:
+        """Keep ``chain`` as the best run so far if the check accepts it and its relative
+        interval on k is the narrowest yet."""
+        if not (self._checked_band and self._accepted(chain, top_line)):
+            return
+        best = self.best_chain
+        if best is None or chain.k_ci / chain.k_hat < best.k_ci / best.k_hat:
+            self.best_chain, self.best_top = chain, float(top_line)
+
+    def _more_periods(self, chain: ChainEstimate) -> bool:
+        """Whether the run, on a band that stands, left k's interval wider than the
+        identification check accepts (``k_ci_max``); if so, experiment 2 runs again on
+        the same band with as many more analysis periods as bring the interval, falling
+        as one over the root of the data, to 0.8 of the bound (at most
+        :data:`~sensorless.experiments.PERIODS_FACTOR_MAX` times the rule's; within
+        ``BAND_RUNS`` runs in all)."""
+        bound = MonitorConfig().k_ci_max
+        if not self._checked_band:
+            return False
+        if not (math.isfinite(chain.k_hat) and chain.k_hat > 0.0 and math.isfinite(chain.k_ci)):
+            return False
+        rel = chain.k_ci / chain.k_hat
+        if (rel <= bound or self.band_runs >= BAND_RUNS
+                or self.periods_factor >= PERIODS_FACTOR_MAX):
+            return False
+        want = math.ceil(self.periods_factor * (rel / (0.8 * bound)) ** 2)
+        self.periods_factor = min(PERIODS_FACTOR_MAX, max(self.periods_factor + 1, want))
+        self.notes.append(f"experiment 2 left k's interval at {100 * rel:.1f} % (more than "
+                          f"{100 * bound:g} %): again on the same band with "
+                          f"{self.periods_factor}x the analysis periods")
+        self.band_runs += 1
+        self.k_est = chain.k_hat
         self._start_chain_experiment(self.actuator, self.measure.angle.value)
         return True
 
@@ -349,13 +409,23 @@ class SensorlessController:
         cfg, exp = self.cfg, self.exp
         self.chain = fit_chain(exp.records(), exp.windows, exp.lines_w, cfg.drive, self.actuator,
                                cfg.measurement.g_dist, exp.multisine)
+        top = exp.top_line
         if self._loop_slows(self.chain):
             return
+        self._keep_if_best(self.chain, top)
         if self._band_moves(self.chain.k_hat, self.chain.k_ci):
             return
+        if self._more_periods(self.chain):
+            return
+        if (self._checked_band and self.best_chain is not None
+                and not self._accepted(self.chain, top)):
+            self.notes.append(f"the last run of experiment 2 left k's interval at "
+                              f"{100 * self.chain.k_ci / self.chain.k_hat:.3g} %: the identification "
+                              f"takes an earlier run's ({100 * self.best_chain.k_ci / self.best_chain.k_hat:.3g} %)")
+            self.chain, top = self.best_chain, self.best_top
         model = identify(self.actuator, self.chain, cfg.drive, cfg.identification.k_source)
         if cfg.control.fail_safe:
-            check_identification(self.chain, model, exp.top_line)
+            check_identification(self.chain, model, top)
         out = self.out
         out.k_hat_ci, out.B_hat_ci = self.chain.k_ci, self.chain.B_ci
         out.k_hat_paper = self.chain.k_hat_paper
@@ -523,6 +593,8 @@ class SensorlessController:
             "out": asdict(self.out), "f_init": self.f_init, "band_runs": self.band_runs,
             "k_est": self.k_est, "loop_slowdown": self.loop_slowdown,
             "exp1_runs": self.exp1_runs, "exp1_slowdown": self.exp1_slowdown,
+            "periods_factor": self.periods_factor, "best_top": self.best_top,
+            "best_chain": self.best_chain.to_dict() if self.best_chain else None,
             "t_now": self.t_now, "t_phase": self.t_phase, "theta_hold": self.theta_hold,
             "u_last": self.u_last, "tau_known": self.tau_known,
             "measure": self.measure.get_state(),
@@ -551,6 +623,9 @@ class SensorlessController:
         self.f_init, self.band_runs, self.k_est = st["f_init"], int(st["band_runs"]), st["k_est"]
         self.loop_slowdown = float(st["loop_slowdown"])
         self.exp1_runs, self.exp1_slowdown = int(st["exp1_runs"]), float(st["exp1_slowdown"])
+        self.periods_factor = int(st["periods_factor"])
+        self.best_chain = ChainEstimate.from_dict(st["best_chain"]) if st["best_chain"] else None
+        self.best_top = float(st["best_top"])
         if self.phase == P_EXP1:
             self._start_actuator_experiment(0.0)  # its state holds theta_m0
         elif self.phase == P_EXP2:
