@@ -140,11 +140,13 @@ MOTOR_LOOP_GVEL_H = 0.5
 
 def _passive_edge(g: float) -> float:
     """``w h`` where two samples of delay and a first-order filter at ``g / h`` lag 90
-    deg (bisection on ``2 x + atan(x / g) = pi / 2``)."""
-    lo, hi = 0.0, 0.5 * math.pi
+    deg: ``2 x + atan(x / g) = pi / 2``, i.e. ``x sin 2x = g cos 2x``, by bisection
+    (fixed_math's sin and cos: libm's differ between CPUs)."""
+    lo, hi = 0.0, 0.25 * math.pi
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if 2.0 * mid + math.atan(mid / g) < 0.5 * math.pi else (lo, mid)
+        sn, cs = fixed_math.sincos(2.0 * mid)
+        lo, hi = (mid, hi) if mid * sn < g * cs else (lo, mid)
     return lo
 
 
@@ -164,11 +166,12 @@ def velocity_filter_h(current_bandwidth: float, h: float) -> float:
     more (then the edge is lower: a run that oscillates is slowed)."""
     if current_bandwidth <= 0.0:
         return MOTOR_LOOP_GVEL_H
-    x = MOTOR_LOOP_PASSIVE_H
-    phi = math.atan(x / MOTOR_LOOP_GVEL_H) - math.atan(x / (current_bandwidth * h))
-    if phi <= math.atan(x / MOTOR_LOOP_GVEL_MAX_H):
+    x, g, b = MOTOR_LOOP_PASSIVE_H, MOTOR_LOOP_GVEL_H, current_bandwidth * h
+    # tan of the filter's lag, atan(x/g) - atan(x/b), by the difference formula (no libm)
+    t = (x / g - x / b) / (1.0 + x * x / (g * b))
+    if t <= x / MOTOR_LOOP_GVEL_MAX_H:
         return MOTOR_LOOP_GVEL_MAX_H
-    return x / math.tan(phi)
+    return x / t
 #: The loop's damping per ``J_m / h`` at most (the rig's, 5e-3 N m s/rad x 1 ms /
 #: 2.09e-5 kg m^2 = 0.24).  Above the chain's modes the motor feels its own inertia
 #: only; there the velocity loop crosses over at ``kd / J_m`` = 0.24 / h, where the two

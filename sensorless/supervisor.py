@@ -301,7 +301,8 @@ class SensorlessController:
         if (rel <= bound or self.band_runs >= BAND_RUNS
                 or self.periods_factor >= PERIODS_FACTOR_MAX):
             return False
-        want = math.ceil(self.periods_factor * (rel / (0.8 * bound)) ** 2)
+        ratio = rel / (0.8 * bound)
+        want = math.ceil(self.periods_factor * ratio * ratio)
         self.periods_factor = min(PERIODS_FACTOR_MAX, max(self.periods_factor + 1, want))
         self.notes.append(f"experiment 2 left k's interval at {100 * rel:.1f} % (more than "
                           f"{100 * bound:g} %): again on the same band with "
