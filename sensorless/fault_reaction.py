@@ -22,12 +22,13 @@ from typing import Any
 from flexdrive_common import fixed_math
 from sensorless.config import DriveData
 from sensorless.excitation import MotorLoop, ramp
+from sensorless.monitor import MonitorConfig
 from sensorless.scales import DriveScales
 
 REACTION_RELEASE, REACTION_HOLD = 0, 1
 #: The hold's command at either limit for more than this share of ``t_limit`` (averaged,
 #: first order) oscillates: the loop is slowed, then released (the monitor's duty bound).
-HOLD_DUTY_MAX = 0.5
+HOLD_DUTY_MAX = MonitorConfig().duty_limit
 #: The slowest hold loop (MotorLoop's ``slowdown``) before an oscillating hold releases.
 HOLD_SLOWDOWN_MAX = 4.0
 

@@ -198,12 +198,31 @@ class SensorlessController:
                 return False
         except FlexDriveError:
             pass
-        self.exp1_slowdown *= 2.0
-        self.exp1_runs += 1
-        self.notes.append(f"experiment 1's command sat at the current limit in {100 * share:.1f} % "
-                          f"of its samples (its motor loop oscillated) and did not fit: again "
-                          f"with the loop {self.exp1_slowdown:g}x slower")
-        self._start_actuator_experiment(theta_m)
+        return self._rerun_slower(1, f"experiment 1's command sat at the current limit in "
+                                  f"{100 * share:.1f} % of its samples (its motor loop "
+                                  f"oscillated) and did not fit:", theta_m)
+
+    def _rerun_slower(self, which: int, why: str, theta_m: float) -> bool:
+        """Run experiment ``which`` (1 or 2) again from ``theta_m`` (rad) with its motor
+        loop twice slower, if it has runs left (``EXP1_RUNS``; ``BAND_RUNS`` for
+        experiment 2), and say ``why``; False if none is left."""
+        if which == 1:
+            if self.exp1_runs >= EXP1_RUNS:
+                return False
+            self.exp1_runs += 1
+            self.exp1_slowdown *= 2.0
+            slow = self.exp1_slowdown
+        else:
+            if self.band_runs >= BAND_RUNS:
+                return False
+            self.band_runs += 1
+            self.loop_slowdown *= 2.0
+            slow = self.loop_slowdown
+        self.notes.append(f"{why} again with the loop {slow:g}x slower")
+        if which == 1:
+            self._start_actuator_experiment(theta_m)
+        else:
+            self._start_chain_experiment(self.actuator, theta_m)
         return True
 
     def _stop_oscillating_run(self, which: int, exp: ActuatorExperiment | ChainExperiment,
@@ -216,17 +235,7 @@ class SensorlessController:
         what = (f"experiment {which}'s command sat at the current limit for "
                 f"{100 * exp.duty:.0f} % of the last {exp.t_watch:.3g} s (its motor loop "
                 f"oscillates)")
-        if which == 1 and self.exp1_runs < EXP1_RUNS:
-            self.exp1_runs += 1
-            self.exp1_slowdown *= 2.0
-            self.notes.append(f"{what}: stopped, again with the loop {self.exp1_slowdown:g}x slower")
-            self._start_actuator_experiment(theta_m)
-        elif which == 2 and self.band_runs < BAND_RUNS:
-            self.band_runs += 1
-            self.loop_slowdown *= 2.0
-            self.notes.append(f"{what}: stopped, again with the loop {self.loop_slowdown:g}x slower")
-            self._start_chain_experiment(self.actuator, theta_m)
-        else:
+        if not self._rerun_slower(which, f"{what}: stopped,", theta_m):
             raise FaultDetected("current limit", f"{what}, also slowed: this drive's chain "
                                 "lies beyond what the motor loop can damp at this sample time")
 
@@ -250,13 +259,9 @@ class SensorlessController:
         if (math.isfinite(chain.k_hat) and chain.k_hat > 0.0
                 and chain.k_ci <= mc.k_ci_max * chain.k_hat and lo <= chain.torque_scale <= hi):
             return False
-        self.loop_slowdown *= 2.0
-        self.notes.append(f"experiment 2's command sat at the current limit in {100 * share:.1f} % "
-                          f"of its samples (its motor loop oscillated) and did not fit: again "
-                          f"with the loop {self.loop_slowdown:g}x slower")
-        self.band_runs += 1
-        self._start_chain_experiment(self.actuator, self.measure.angle.value)
-        return True
+        return self._rerun_slower(2, f"experiment 2's command sat at the current limit in "
+                                  f"{100 * share:.1f} % of its samples (its motor loop "
+                                  f"oscillated) and did not fit:", self.measure.angle.value)
 
     @property
     def _checked_band(self) -> bool:
@@ -276,10 +281,10 @@ class SensorlessController:
             return False
         return True
 
-    def _keep_if_best(self, chain: ChainEstimate, top_line: float) -> None:
-        """Keep ``chain`` as the best run so far if the check accepts it and its relative
-        interval on k is the narrowest yet."""
-        if not (self._checked_band and self._accepted(chain, top_line)):
+    def _keep_if_best(self, chain: ChainEstimate, top_line: float, accepted: bool) -> None:
+        """Keep ``chain`` as the best run so far if the check ``accepted`` it
+        (:meth:`_accepted`) and its relative interval on k is the narrowest yet."""
+        if not accepted:
             return
         best = self.best_chain
         if best is None or chain.k_ci / chain.k_hat < best.k_ci / best.k_hat:
@@ -413,13 +418,13 @@ class SensorlessController:
         top = exp.top_line
         if self._loop_slows(self.chain):
             return
-        self._keep_if_best(self.chain, top)
+        accepted = self._checked_band and self._accepted(self.chain, top)
+        self._keep_if_best(self.chain, top, accepted)
         if self._band_moves(self.chain.k_hat, self.chain.k_ci):
             return
         if self._more_periods(self.chain):
             return
-        if (self._checked_band and self.best_chain is not None
-                and not self._accepted(self.chain, top)):
+        if self._checked_band and self.best_chain is not None and not accepted:
             self.notes.append(f"the last run of experiment 2 left k's interval at "
                               f"{100 * self.chain.k_ci / self.chain.k_hat:.3g} %: the identification "
                               f"takes an earlier run's ({100 * self.best_chain.k_ci / self.best_chain.k_hat:.3g} %)")

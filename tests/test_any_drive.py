@@ -21,13 +21,12 @@ so ``sensorless.fits.told_stiffness`` is the plant's ``k``) and its true angles.
   takes at most 0.8 of ``i_max`` (``sensorless.dither.dither_plan``).
 * Joints 8x stiffer with the current loop at 0.8 / h: its lag made experiment 2's motor
   loop oscillate at the current limit (20 % of the samples, k's interval 10.6 %); a run whose command sat
-  at the limit and did not fit now runs again with the loop slower and its velocity
-  filter made for the identified current loop
-  (``sensorless.experiments.SATURATION_SHARE_MAX``).
+  at the limit and did not fit now runs again with the loop slower and no velocity
+  filter (``sensorless.experiments.SATURATION_SHARE_MAX``).
 * Joints 16x stiffer with the current loop at 0.8 / h: the top mode at 0.36 / h lies
   where the velocity path with the current loop lags 90 deg; experiment 1's loop
   oscillated (88 % of its commands at the limit) and identification faulted.  Experiment
-  1 now runs again once, its filter made for the current loop its first run showed.
+  1 is now stopped and runs again once, slower and with no velocity filter.
 """
 from __future__ import annotations
 
