@@ -274,6 +274,10 @@ class DampedPid:
                                   self.opt.hunt_windows, self.opt.hunt_recent)
                      if self.dither is not None and trigger > 0.0 else None)
         self.dithering = self.dither is not None and self.hunt is None
+        #: when a dither the limit kept clipping was stopped (s; None: it was not)
+        self.dither_stopped: float | None = None
+        #: what the law has to say for the log (the supervisor takes them as notes)
+        self.events: list[str] = []
         # ... and the integrator held once arrived (sensorless.integral)
         self.hold = (IntegralHold(self.traj.t_end + c.integral_hold, self.opt.hold_torque,
                                   self.opt.hold_tau, self.opt.hold_again, cfg.h)
@@ -382,7 +386,7 @@ class DampedPid:
         # motor).  The identified value, not the observer's live estimate: that one is
         # noisy, and its noise would reach the loads through the energy weights
         # (docs/design.md, section 3.5).
-        if not moving and not self.dithering and self.hunt is not None:
+        if not moving and not self.dithering and self.hunt is not None and self.dither is not None:
             if self.hunt.step(t, k, s.theta_m):
                 self.dithering = True
                 self.dither.start(t)
@@ -427,7 +431,27 @@ class DampedPid:
         pid = -Kdx[1] - self._Ki_pid * xi_new if self.pid_given else 0.0
         self.v_last = u_fb - pid + (u_sat - u)
         self.u_last = u_sat
+        if self.dithering and not moving:
+            self._watch_dither(t, k, u != u_sat and -i_max <= u - dither <= i_max)
         return u_sat
+
+    def _watch_dither(self, t: float, k: int, clipped: bool) -> None:
+        """A clip the dither makes (the command without it is within the limit) counts
+        against it (:meth:`~sensorless.dither.RestDither.watch`); one the feedback makes
+        anyway is not the dither's.  Each halving is noted (:attr:`events`); below half a
+        count there is no dither from then on."""
+        d = self.dither
+        scale = d.scale
+        d.watch(clipped, k)
+        if d.scale == scale:
+            return
+        if d.running:
+            self.events.append(f"the dither at rest made the command clip at the current limit "
+                               f"in two periods in a row: halved to {d.counts * d.scale:.3g} counts")
+            return
+        self.dithering, self.dither, self.dither_stopped = False, None, t
+        self.events.append(f"the dither at rest made the command clip at the current limit "
+                           f"down to {d.counts * d.scale:.3g} counts: stopped")
 
     @property
     def t_rest(self) -> float:
@@ -446,6 +470,10 @@ class DampedPid:
                 "tau_fric": self.tau_fric, "theta_ref_now": self.theta_ref_now,
                 "dithering": self.dithering,
                 "dither_start": self.dither.t_start if self.dither is not None else None,
+                "dither_scale": self.dither.scale if self.dither is not None else None,
+                "dither_clipped": ([self.dither._clipped_last, self.dither._clipped]
+                                   if self.dither is not None else None),
+                "dither_stopped": self.dither_stopped,
                 "hunt": self.hunt.get_state() if self.hunt is not None else None,
                 "hold": self.hold.get_state() if self.hold is not None else None}
 
@@ -455,8 +483,13 @@ class DampedPid:
         for name in ("xi", "u_last", "v_last", "tau_fric", "theta_ref_now"):
             setattr(self, name, float(st[name]))
         self.dithering = bool(st["dithering"])
+        self.dither_stopped = st["dither_stopped"]
+        if self.dither_stopped is not None:
+            self.dither = None
         if self.dither is not None:
             self.dither.start(float(st["dither_start"]))
+            self.dither.scale = float(st["dither_scale"])
+            self.dither._clipped_last, self.dither._clipped = (bool(v) for v in st["dither_clipped"])
         if self.hunt is not None:
             self.hunt.set_state(st["hunt"])
         if self.hold is not None:

@@ -253,6 +253,11 @@ class RestDither:
     def __init__(self, dm: DiscreteModel, counts: float, freq: float, q: float, t_start: float,
                  t_ramp: float = 0.3, current_pole: float = 0.0) -> None:
         self.period = n = dither_period(dm, freq)
+        self.counts = float(counts)
+        #: the share of the planned amplitude in use (:meth:`watch` halves it)
+        self.scale = 1.0
+        self._clipped = False  # a command of the running period was clipped
+        self._clipped_last = False  # ... and of the period before
         Xr, Xi = _periodic_response(dm, n, current_pole)
         #: amplitude of the dither current (A)
         self.amplitude = counts * q / _motor_gain(Xr, Xi)
@@ -281,6 +286,29 @@ class RestDither:
         """The amplitude's share at ``t`` (s): 0 to 1 over ``t_ramp`` from the start."""
         return (t - self.t_start) / self.t_ramp if self.t_ramp > 0.0 else 1.0
 
+    def watch(self, clipped: bool, k: int) -> None:
+        """Sample ``k``: whether the dither made the command it is part of clip at the
+        current limit.  Two periods in a row with a clip halve the amplitude from the next
+        period on (one alone is the feedback's noise peak meeting the dither's; in every
+        period it is the dither's own peak); below :data:`DITHER_MIN_COUNTS`
+        (:attr:`running` False) the dither is to stop.  Why: the feedback acts on the motion the dither's periodic response
+        on the identified chain (``x_d``) does not explain, and a clipped dither is not that
+        response.  The difference is fed back as motion of the chain, which drives the
+        command further into the limit: the motor then swings tens of counts (seen on a
+        single-load drive whose count noise took half of ``i_max``, where the default
+        dither took 0.71 ``i_max``)."""
+        self._clipped = self._clipped or clipped
+        if (k + 1) % self.period == 0:
+            if self._clipped and self._clipped_last:
+                self.scale *= 0.5
+                self._clipped = False
+            self._clipped_last, self._clipped = self._clipped, False
+
+    @property
+    def running(self) -> bool:
+        """Whether the amplitude :meth:`watch` left is at least :data:`DITHER_MIN_COUNTS`."""
+        return self.counts * self.scale >= DITHER_MIN_COUNTS
+
     def motor_velocity(self, t: float, k: int) -> float:
         """The dither response's motor velocity (rad/s) over ``[t_{k+1}, t_{k+2}]``, the
         step the command of sample ``k`` (time ``t``, s) is held over (the mean of its
@@ -288,7 +316,7 @@ class RestDither:
         motion is the dither's (the loop's is slow and small against it), and this sign
         carries no count noise, unlike the observer's (docs/design.md, section 3.6).  It
         grows with the ramp as the dither does, so the compensation does too."""
-        scale = self.amplitude * min(max(self._ramp(t), 0.0), 1.0)
+        scale = self.amplitude * min(max(self._ramp(t), 0.0), 1.0) * self.scale
         return scale * self.velocity[(k + 1) % self.period]
 
     def step(self, t: float, k: int) -> float:
@@ -296,10 +324,10 @@ class RestDither:
         returns the dither (A) for ``[t_{k+1}, t_{k+2}]``."""
         i = (k + 1) % self.period
         ramp = self._ramp(t)
-        if ramp >= 1.0:  # the per-step path: the tables at full amplitude
+        if ramp >= 1.0 and self.scale == 1.0:  # the per-step path: the tables at full amplitude
             self.x_d = self.response_full[i]
             return self.table_full[i]
-        scale = self.amplitude * max(ramp, 0.0)
+        scale = self.amplitude * min(max(ramp, 0.0), 1.0) * self.scale
         self.x_d = [scale * v for v in self.response[i]]
         return scale * self.table[i]
 

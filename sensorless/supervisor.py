@@ -573,6 +573,10 @@ class SensorlessController:
             self.law = self._make_law(self.start)
             out.kp_used, out.ki_used, out.kd_used = self.law.gains
         u = self.law.step(s.t, est, s)
+        events = getattr(self.law, "events", None)
+        if events:
+            self.notes.extend(f"t = {s.t:.3f} s: {e}" for e in events)
+            events.clear()
         self.tau_known = self.law.known_torque()
         out.theta_ref_traj = self.law.theta_ref_now
         if self.monitor is not None:

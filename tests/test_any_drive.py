@@ -69,3 +69,31 @@ def test_the_drive_reaches_the_targets(stiffness: float, motor: float, cpr: int,
     assert abs(ctrl.out.k_hat / rig["k"] - 1.0) <= K_TOL, (ctrl.out.k_hat, rig["k"])
     assert abs(err) <= (0.1 if 360.0 / cpr > 0.05 else 0.05), err
     assert pp <= PP, pp
+
+
+#: A single load on a tiny, fast drive (benchmarks/random_rigs.py --widened, seed 4049,
+#: draw 9): torque 0.0145x the rig's, the mode at 452 rad/s = 0.115 / h (h 0.254 ms),
+#: 4000 counts/rev, the controller told the inertias within 2-9 %.
+TINY_FAST_ONE_LOAD = (
+    dict(k=0.06509004937723743, B=7.908183746126816e-07, J=(7.143558687832111e-06,),
+         k_t=0.0005816418934437208, J_m=3.32760304461322e-07, tau_coulomb=7.828463604264533e-06,
+         b_visc=1.1195798397935972e-07, tau_load=(9.454100292740065e-06,), encoder_cpr=4000,
+         current_noise=0.002975666449333816, current_bandwidth=0.0, seed=1896306104),
+    dict(mode=0, controlled_mass=1, encoder_cpr=4000, J=[7.243532545973014e-06],
+         J_m_nom=3.037592991419327e-07, k_t_nom=0.0005900778729742807, i_max=5.720209453596688,
+         sample_time=0.00025433996407442713))
+
+
+@pytest.mark.slow
+def test_a_dither_that_clips_at_the_limit_is_halved_and_the_drive_ends_still() -> None:
+    """The count noise through the loop that damps a mode at 0.115 / h takes about half of
+    ``i_max``; the default dither (0.71 ``i_max``) on top of it clipped in every period,
+    the feedback answered the clipped dither as motion of the chain, the motor swung 80
+    counts and the controller stopped itself ("not still").  A dither that makes the
+    command clip in two periods in a row is now halved (``RestDither.watch``)."""
+    rig, par = TINY_FAST_ONE_LOAD
+    pp, err, ctrl = supervised_rest(rig, par, seconds=10.0, t_max=300.0)
+    assert ctrl.phase == 4 and not ctrl.out.fault, ctrl.messages
+    assert any("halved" in n for n in ctrl.notes), ctrl.notes
+    assert abs(err) <= 0.1, err  # a count is 0.09 deg
+    assert pp <= PP, pp

@@ -345,6 +345,32 @@ def test_the_friction_takes_the_dithers_sign() -> None:
     assert by_dither >= 0.90 and by_observer <= 0.80, (by_dither, by_observer)
 
 
+def test_a_clip_in_two_periods_in_a_row_halves_the_dither() -> None:
+    """``RestDither.watch``: a clip in one period alone keeps the amplitude (the feedback's
+    noise peak meeting the dither's), clips in two periods in a row halve it (the
+    command, its motor velocity and its response with it), and below half a count the
+    dither is to stop."""
+    dm = DiscreteModel(_model(DriveParameters()), H, 100.0)
+    d = RestDither(dm, 2.0, 50.0, 2.0 * math.pi / 8000, 0.0)
+    n = d.period
+    full = [d.step(1.0, k) for k in range(n)]
+    x_full, v_full = d.x_d, d.motor_velocity(1.0, n - 1)
+    for k in range(n, 3 * n):  # a clip in the first of two periods only
+        d.watch(k == n + 3, k)
+    assert d.scale == 1.0
+    for k in range(3 * n, 5 * n):  # a clip in each of two periods
+        d.watch(k % n == 2, k)
+    assert d.scale == 0.5 and d.running
+    assert [d.step(1.0, k) for k in range(n)] == [0.5 * u for u in full]
+    assert d.x_d == [0.5 * x for x in x_full] and d.motor_velocity(1.0, n - 1) == 0.5 * v_full
+    for k in range(5 * n, 7 * n):  # clipping on: 0.5 counts, still running
+        d.watch(True, k)
+    assert d.scale == 0.25 and d.running
+    for k in range(7 * n, 9 * n):  # 0.25 counts: to stop
+        d.watch(True, k)
+    assert d.scale == 0.125 and not d.running
+
+
 def test_restored_mid_dither_continues_bit_for_bit() -> None:
     """Saved with the dither running (started by the hunting motor), restored into a
     fresh controller: the same commands bit for bit."""
