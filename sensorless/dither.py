@@ -144,20 +144,23 @@ def _motor_gain(Xr: np.ndarray, Xi: np.ndarray) -> float:
 
 
 #: With ``dither`` -1, a dither whose torque amplitude is below this many times the
-#: identified Coulomb friction is raised to :data:`HIGH_FRICTION_COUNTS`: against a high
-#: friction the encoder's amplitude leaves the motor sticking at its reversals.  Fixed
-#: counts, not a floor proportional to the friction, which did worse (docs/design.md,
-#: section 3.7).
+#: identified Coulomb friction is raised until it is not (and to at least
+#: :data:`HIGH_FRICTION_COUNTS`): a sinusoidal torque of amplitude ``T`` against Coulomb
+#: friction ``tau_c`` leaves the motor sticking wherever ``|T sin| < tau_c``, a fifth of
+#: the period at ``T = 3 tau_c`` (docs/design.md, section 3.7).
 DITHER_FRICTION_RATIO = 3.0
-#: The amplitude (counts) of a dither against a high friction (above).
+#: The fewest counts of a dither raised against a high friction (above): measured at 5x
+#: the rig's friction, where 1.5 counts (2.25 mN m) left the motor sticking at its
+#: reversals and 2 held the loads within 0.05 deg.
 HIGH_FRICTION_COUNTS = 2.0
 
 
 def dither_counts(cfg: ControllerConfig, dm: DiscreteModel) -> float:
     """The dither's amplitude (counts) on the identified model: ``dither`` as given, or
     with ``dither`` -1 the encoder's amplitude (:func:`~sensorless.config.auto_dither_counts`),
-    raised to :data:`HIGH_FRICTION_COUNTS` where its torque is below
-    :data:`DITHER_FRICTION_RATIO` times the identified Coulomb friction, and lowered to
+    raised where its torque is below :data:`DITHER_FRICTION_RATIO` times the identified
+    Coulomb friction to the counts whose torque is that (at least
+    :data:`HIGH_FRICTION_COUNTS`), and lowered to
     what :data:`DITHER_CURRENT_SHARE` of ``i_max`` moves (none below
     :data:`DITHER_MIN_COUNTS`): :func:`dither_plan`."""
     return dither_plan(cfg, dm)[1]
@@ -198,10 +201,10 @@ def dither_plan(cfg: ControllerConfig, dm: DiscreteModel) -> tuple[float, float]
     else:
         counts = auto_dither_counts(cfg.drive.encoder_cpr)
         tau_c = dm.model.tau_coulomb
-        if q > 0.0 and tau_c > 0.0 and counts < HIGH_FRICTION_COUNTS:
+        if q > 0.0 and tau_c > 0.0:
             torque = counts * _current_per_count(cfg, dm, freq) * dm.model.k_t  # N m
             if torque < DITHER_FRICTION_RATIO * tau_c:
-                counts = HIGH_FRICTION_COUNTS
+                counts = max(HIGH_FRICTION_COUNTS, counts * DITHER_FRICTION_RATIO * tau_c / torque)
     if q <= 0.0 or counts <= 0.0:
         return freq, counts
     cap = DITHER_CURRENT_SHARE * cfg.drive.i_max

@@ -216,20 +216,30 @@ def test_a_coarse_encoders_drive_dithers_from_rest(rig: dict, par: dict, final_m
     assert abs(err) <= final_max, err
 
 
-@pytest.mark.parametrize("tau_c,dither,counts", [(6e-4, -1.0, 1.5), (1e-3, -1.0, 2.0),
-                                                 (1e-3, 1.5, 1.5), (0.0, -1.0, 1.5)])
-def test_a_high_friction_gets_two_counts(tau_c: float, dither: float, counts: float) -> None:
+@pytest.mark.parametrize("tau_c,dither,counts", [(6e-4, -1.0, 1.5), (9e-4, -1.0, 2.0),
+                                                 (1e-3, 1.5, 1.5), (0.0, -1.0, 1.5),
+                                                 (2e-3, -1.0, None), (5e-3, -1.0, None)])
+def test_a_high_friction_raises_the_dither(tau_c: float, dither: float, counts: float | None) -> None:
     """At 8000 counts the default 1.5 counts stay where their torque (the dither current
-    RestDither makes, times k_t) is at least 3x the identified Coulomb friction, and
-    become 2 where it is not (0.75 mN m on the rig); a given amplitude is kept."""
+    RestDither makes, times k_t) is at least 3x the identified Coulomb friction (0.75 mN m
+    on the rig); where it is not, the amplitude is raised to at least 2 counts and until
+    that torque is 3x the friction (None: above 2 counts, checked by the torque
+    RestDither makes at the amplitude chosen); a given amplitude is kept."""
     from sensorless.dither import dither_counts
     p = DriveParameters()
     model = IdentifiedModel(J_m=p.J_m, J=p.J, k=p.k, B=p.B, k_t=p.k_t, tau_coulomb=tau_c)
     dm = DiscreteModel(model, H, 100.0)
     cfg = ControllerConfig.from_parameters({"encoder_cpr": 8000, "dither": dither})
-    torque = RestDither(dm, 1.5, 50.0, 2.0 * math.pi / 8000, 0.0).amplitude * p.k_t
-    assert (torque < 3.0 * tau_c) == (tau_c == 1e-3)  # the cases straddle the threshold
-    assert dither_counts(cfg, dm) == counts
+    q = 2.0 * math.pi / 8000
+    torque = RestDither(dm, 1.5, 50.0, q, 0.0).amplitude * p.k_t
+    assert (torque < 3.0 * tau_c) == (tau_c > 7.5e-4 and dither == -1.0) or dither != -1.0
+    got = dither_counts(cfg, dm)
+    if counts is not None:
+        assert got == counts
+    else:
+        assert got > 2.0
+        raised = RestDither(dm, got, 50.0, q, 0.0).amplitude * p.k_t
+        assert raised == pytest.approx(3.0 * tau_c, rel=1e-12)
 
 
 def test_the_periodic_response_is_solved_once_per_model(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -250,7 +260,7 @@ def test_the_periodic_response_is_solved_once_per_model(monkeypatch: pytest.Monk
     dm = DiscreteModel(model, H, 100.0)
     cfg = ControllerConfig.from_parameters({"encoder_cpr": 8000})
     first = RestDither(dm, 1.5, 50.0, 2.0 * math.pi / 8000, 0.0)
-    assert dither_mod.dither_counts(cfg, dm) == 2.0  # reads the response too
+    assert dither_mod.dither_counts(cfg, dm) > 2.0  # the friction's raise reads the response too
     again = RestDither(dm, 1.5, 50.0, 2.0 * math.pi / 8000, 0.0)
     assert calls == [20]
     assert again.response_full == first.response_full
