@@ -294,8 +294,10 @@ class RestDither:
         current limit.  Two periods in a row with a clip halve the amplitude from the next
         period on (one alone is the feedback's noise peak meeting the dither's; in every
         period it is the dither's own peak); below :data:`DITHER_MIN_COUNTS`
-        (:attr:`running` False) the dither is to stop.  Why: the feedback acts on the motion the dither's periodic response
-        on the identified chain (``x_d``) does not explain, and a clipped dither is not that
+        (:attr:`running` False) the dither is to stop.
+
+        Why: the feedback acts on the motion the dither's periodic response on the
+        identified chain (``x_d``) does not explain, and a clipped dither is not that
         response.  The difference is fed back as motion of the chain, which drives the
         command further into the limit: the motor then swings tens of counts (seen on a
         single-load drive whose count noise took half of ``i_max``, where the default

@@ -30,10 +30,15 @@ so ``sensorless.fits.told_stiffness`` is the plant's ``k``) and its true angles.
 """
 from __future__ import annotations
 
+import json
+
+import numpy as np
 import pytest
 
 from plain_loops import supervised_rest
-from plant_models.flexible_drive_model import DEFAULT_J
+from plant_models.flexible_drive_model import DEFAULT_J, DriveParameters, FlexibleDriveModel
+from sensorless.config import ControllerConfig
+from sensorless.supervisor import SensorlessController
 
 #: the p-p target (deg); the final error's is the README's for the encoder (0.1 deg where
 #: a count is coarser than 0.05 deg at the load, as benchmarks/random_rigs.py judges)
@@ -90,10 +95,39 @@ def test_a_dither_that_clips_at_the_limit_is_halved_and_the_drive_ends_still() -
     ``i_max``; the default dither (0.71 ``i_max``) on top of it clipped in every period,
     the feedback answered the clipped dither as motion of the chain, the motor swung 80
     counts and the controller stopped itself ("not still").  A dither that makes the
-    command clip in two periods in a row is now halved (``RestDither.watch``)."""
+    command clip in two periods in a row is now halved (``RestDither.watch``).  Judged as
+    ``supervised_rest`` judges, on the plant's true angles over the last of 10 s of
+    control; the state saved after the halving continues bit for bit."""
     rig, par = TINY_FAST_ONE_LOAD
-    pp, err, ctrl = supervised_rest(rig, par, seconds=10.0, t_max=300.0)
+    ctrl = SensorlessController(ControllerConfig.from_parameters(par))
+    plant = FlexibleDriveModel(DriveParameters(**rig))
+    h = ctrl.cfg.h
+    y, u, k, k_control, saved, th, us = plant.outputs, 0.0, 0, None, None, [], []
+    while k_control is None or k < k_control + round(10.0 / h):
+        o = ctrl.step(y.i_a, y.omega_m)
+        if k_control is None and o.phase in (4, 9):
+            k_control = k
+        y, u, k = plant.step(u, 0.0, h), o.i_ref, k + 1
+        th.append(y.theta[0])
+        us.append(u)
+        if saved is None and any("halved" in n for n in ctrl.notes):
+            saved = (k, json.loads(json.dumps((ctrl.get_state(), plant.get_state(), u))))
+        assert k * h < 300.0, ctrl.messages
     assert ctrl.phase == 4 and not ctrl.out.fault, ctrl.messages
-    assert any("halved" in n for n in ctrl.notes), ctrl.notes
-    assert abs(err) <= 0.1, err  # a count is 0.09 deg
-    assert pp <= PP, pp
+    assert saved is not None, ctrl.notes
+    last = np.degrees(th[-round(1.0 / h):])
+    assert abs(float(last.mean()) - 90.0) <= 0.1, last.mean()  # a count is 0.09 deg
+    assert float(np.ptp(last)) <= PP, np.ptp(last)
+    k0, (c_state, p_state, u) = saved
+    ctrl = SensorlessController(ControllerConfig.from_parameters(par))
+    ctrl.set_state(c_state)
+    plant = FlexibleDriveModel(DriveParameters(**rig))
+    plant.set_state(p_state)
+    again = []
+    for _ in range(round(0.5 / h)):
+        y = plant.outputs
+        u_next = ctrl.step(y.i_a, y.omega_m).i_ref
+        plant.step(u, 0.0, h)
+        u = u_next
+        again.append(u)
+    assert again == us[k0:k0 + len(again)]
