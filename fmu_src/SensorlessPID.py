@@ -56,8 +56,11 @@ _REALS = (
                     "counts) of a sinusoidal dither the feedback does not see, so the motor "
                     "slides instead of sticking and slipping; 0 off (and off with an ideal "
                     "encoder); -1 (default): 2 counts below 1415 counts/rev, 1.5 from there to "
-                    "2000, 2 at 4000, 1.5 from 8000 on, linear between, and 2 against a high "
-                    "friction"),
+                    "2000, 2 at 4000, 1.5 from 8000 on, linear between; against a high "
+                    "friction raised until its torque is 3x the identified Coulomb "
+                    "friction (at least 2 counts); at most 0.8 i_max. A dither that makes "
+                    "the command clip at the current limit in two periods in a row is "
+                    "halved, below half a count stopped (each step in the log)"),
     ("dither_freq", "Hz", "the dither's frequency, above twice the chain's highest mode; the "
                           "period is rounded to whole samples; -1 (default): 3.5 times the "
                           "identified highest mode (50 Hz on the paper's rig), at most a "
