@@ -31,7 +31,7 @@ import random_rigs
 
 #: parameters that only the control phase reads (the saved identification stands)
 CONTROL_PARAMETERS = ("dither", "dither_freq", "dither_trigger", "integral_hold", "kp", "ki",
-                      "kd", "trajectory_time", "fail_safe", "fault_reaction", "fault_hold_time")
+                      "kd", "trajectory_time", "fault_reaction", "fault_hold_time")
 SECONDS = 10.0
 
 
@@ -46,10 +46,10 @@ def _make(rig: dict, par: dict):
 def snapshot(job: tuple[int, dict, dict, str]) -> tuple[int, str]:
     """Identify draw ``i`` and save its state one step before control starts (two passes:
     the first finds the step, the second stops there); ``'fault'`` / ``'none'`` if the
-    identification faulted or never ended within 600 s."""
+    identification faulted or never ended within 600 s (kept in the cache as well)."""
     i, rig, par, path = job
     if Path(path).exists():
-        return i, "cached"
+        return i, json.loads(Path(path).read_text()).get("status", "saved")
     k_control = None
     for stop in (None, "here"):
         ctrl, plant = _make(rig, par)
@@ -59,11 +59,13 @@ def snapshot(job: tuple[int, dict, dict, str]) -> tuple[int, str]:
             o = ctrl.step(y.i_a, y.omega_m)
             if stop is None and o.phase in (4, 9):
                 if o.phase == 9:
+                    Path(path).write_text(json.dumps({"status": "fault"}))
                     return i, "fault"
                 k_control = k
                 break
             y, u, k = plant.step(u, 0.0, h), o.i_ref, k + 1
             if k * h > 600.0:
+                Path(path).write_text(json.dumps({"status": "none"}))
                 return i, "none"
     Path(path).write_text(json.dumps({"rig": rig, "par": par, "k": k, "u": u,
                                       "ctrl": ctrl.get_state(), "plant": plant.get_state()}))
@@ -76,6 +78,8 @@ def control(job: tuple[int, str, dict]) -> dict | None:
     if not Path(path).exists():
         return None
     d = json.loads(Path(path).read_text())
+    if "status" in d:  # identification faulted or never ended
+        return None
     ctrl, plant = _make(d["rig"], {**d["par"], **changes})
     ctrl.set_state(d["ctrl"])
     plant.set_state(d["plant"])
@@ -126,7 +130,7 @@ def main() -> None:
         made = list(ex.map(snapshot, jobs))
         base = list(ex.map(control, [(i, p, {}) for i, p in enumerate(paths)]))
         var = list(ex.map(control, [(i, p, changes) for i, p in enumerate(paths)])) if changes else base
-    n_id = sum(1 for _, s in made if s in ("saved", "cached"))
+    n_id = sum(1 for _, s in made if s == "saved")
     print(f"{kind} seed {a.seed}: {n_id} of {a.draws} draws reach control "
           f"({sum(1 for _, s in made if s == 'fault')} faulted in identification)")
     print(f"  without a change: {sum(r['still'] for r in base if r)} end still")
