@@ -13,7 +13,8 @@ meet the targets without the change and with it, and each rig that changes side.
     python benchmarks/control_variants.py [--widened] [--seed 4049] [--draws 100]
         [--cache DIR] [--set dither_trigger=1.5 ...] [--workers 2]
 
-A parameter the identification reads is refused (the saved identification would not be
+The cache holds the controller's own state, so it belongs to the version that saved it
+(delete it after a change to the controller).  A parameter the identification reads is refused (the saved identification would not be
 what it made).  The identification takes about as long as ``random_rigs.py``; a variant
 run about a tenth of it.
 """
@@ -21,13 +22,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 import random_rigs
+from plain_loops import rest_figures  # random_rigs put tests/ on the path
 
 #: parameters that only the control phase reads (the saved identification stands)
 CONTROL_PARAMETERS = ("dither", "dither_freq", "dither_trigger", "integral_hold", "kp", "ki",
@@ -81,21 +82,22 @@ def control(job: tuple[int, str, dict]) -> dict | None:
     if "status" in d:  # identification faulted or never ended
         return None
     ctrl, plant = _make(d["rig"], {**d["par"], **changes})
-    ctrl.set_state(d["ctrl"])
-    plant.set_state(d["plant"])
+    try:
+        ctrl.set_state(d["ctrl"])
+        plant.set_state(d["plant"])
+    except KeyError as e:
+        raise SystemExit(f"{path}: saved by another version of the controller (no {e}): "
+                         "delete the cache and identify again") from None
     y, u, k, h = plant.outputs, d["u"], d["k"], ctrl.cfg.h
     t_end, th = (k + round(SECONDS / h)) * h, []
     while k * h < t_end:
         o = ctrl.step(y.i_a, y.omega_m)
         y, u, k = plant.step(u, 0.0, h), o.i_ref, k + 1
         th.append(y.theta)
-    last = np.array(th[-int(round(1.0 / h)):])
-    j = ctrl.cfg.control.controlled_mass
-    err = math.degrees(float(last[:, j - 1].mean()) - ctrl.cfg.control.theta_ref)
-    p2p = math.degrees(float(np.ptp(last, axis=0).max()))
+    p2p, err = rest_figures(th, ctrl)
     cpr = d["rig"]["encoder_cpr"]
-    still = (not o.fault) and abs(err) <= random_rigs.final_error_target(cpr) and p2p <= 0.05
-    return dict(i=i, cpr=cpr, err=err, p2p=p2p, fault=bool(o.fault), still=still)
+    return dict(i=i, cpr=cpr, err=err, p2p=p2p, fault=bool(o.fault),
+                still=random_rigs.is_still(o.fault, err, p2p, cpr))
 
 
 def _value(text: str) -> tuple[str, float]:

@@ -99,6 +99,12 @@ def final_error_target(cpr: int) -> float:
     return 0.1 if 360.0 / cpr > 0.05 else 0.05
 
 
+def is_still(fault: bool, err: float, p2p: float, cpr: int) -> bool:
+    """The targets at rest: no fault, the final error (deg) within
+    :func:`final_error_target`, every load within 0.05 deg p-p."""
+    return not fault and abs(err) <= final_error_target(cpr) and p2p <= 0.05
+
+
 def run_one(args: tuple[int, dict, dict]) -> dict:
     """Identify and control one rig; metrics on the true angles."""
     from plant_models.flexible_drive_model import DriveParameters
@@ -111,8 +117,7 @@ def run_one(args: tuple[int, dict, dict]) -> dict:
     j = cfg.control.controlled_mass
     pl = DriveParameters(**plant)  # the plant's parameters, defaults filled in
     k_err = 100.0 * (c.out.k_hat / pl.k - 1.0) if c.out.k_hat else math.nan
-    final_max = final_error_target(plant["encoder_cpr"])
-    still = not c.out.fault and abs(err) <= final_max and p2p <= 0.05
+    still = is_still(c.out.fault, err, p2p, plant["encoder_cpr"])
     ok = still and abs(k_err) <= 0.5
     # what k_hat can reach with the inertias the controller is told (fits.told_stiffness);
     # nothing to compare where no chain was identified

@@ -469,10 +469,7 @@ class DampedPid:
                 "u_last": self.u_last, "v_last": self.v_last,
                 "tau_fric": self.tau_fric, "theta_ref_now": self.theta_ref_now,
                 "dithering": self.dithering,
-                "dither_start": self.dither.t_start if self.dither is not None else None,
-                "dither_scale": self.dither.scale if self.dither is not None else None,
-                "dither_clipped": ([self.dither._clipped_last, self.dither._clipped]
-                                   if self.dither is not None else None),
+                "dither": self.dither.get_state() if self.dither is not None else None,
                 "dither_stopped": self.dither_stopped,
                 "hunt": self.hunt.get_state() if self.hunt is not None else None,
                 "hold": self.hold.get_state() if self.hold is not None else None}
@@ -487,9 +484,7 @@ class DampedPid:
         if self.dither_stopped is not None:
             self.dither = None
         if self.dither is not None:
-            self.dither.start(float(st["dither_start"]))
-            self.dither.scale = float(st["dither_scale"])
-            self.dither._clipped_last, self.dither._clipped = (bool(v) for v in st["dither_clipped"])
+            self.dither.set_state(st["dither"])
         if self.hunt is not None:
             self.hunt.set_state(st["hunt"])
         if self.hold is not None:

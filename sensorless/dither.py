@@ -304,10 +304,21 @@ class RestDither:
         dither took 0.71 ``i_max``)."""
         self._clipped = self._clipped or clipped
         if (k + 1) % self.period == 0:
-            if self._clipped and self._clipped_last:
+            halve = self._clipped and self._clipped_last
+            if halve:
                 self.scale *= 0.5
-                self._clipped = False
-            self._clipped_last, self._clipped = self._clipped, False
+            self._clipped_last = self._clipped and not halve  # a halving starts afresh
+            self._clipped = False
+
+    def get_state(self) -> dict[str, Any]:
+        """Its start, its amplitude's share and its clip watch (JSON-able)."""
+        return {"t_start": self.t_start, "scale": self.scale,
+                "clipped": [self._clipped_last, self._clipped]}
+
+    def set_state(self, st: dict[str, Any]) -> None:
+        self.start(float(st["t_start"]))
+        self.scale = float(st["scale"])
+        self._clipped_last, self._clipped = (bool(v) for v in st["clipped"])
 
     @property
     def running(self) -> bool:

@@ -30,14 +30,13 @@ from typing import Any
 import numpy as np
 
 from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
-from flexdrive_common import fixed_math
 from flexdrive_common.chain import modal_frequencies
 from sensorless.config import MULTISINE_LINES, NOMINAL_J, DriveData, IdentificationConfig
 from sensorless.estimates import ActuatorEstimate
 from sensorless.excitation import (MOTOR_LOOP_KD_PER_SQRT_KJ, MULTISINE_MIN_STEPS, MotorLoop, MultiSine,
                                    VelocityProfile, ramp)
 from sensorless.measurement import Sample
-from sensorless.monitor import MonitorConfig
+from sensorless.monitor import LimitWatch, MonitorConfig
 from sensorless.scales import DriveScales
 
 #: The fundamental (rad/s) the chain experiment's times and amplitudes were measured at.
@@ -131,10 +130,9 @@ class _Experiment:
         self.h = h
         self.k = 0
         self.n_steps = 0
-        self.i_max = math.inf
-        #: the share of commands at the limit, averaged over ``t_watch`` s (first order)
-        self.duty = 0.0
-        self.t_watch, self._a_watch = math.inf, 1.0
+        #: the commands against the current limit (:meth:`_watch`)
+        self.limit = LimitWatch(math.inf, self.h, math.inf)
+        self.t_watch = math.inf
         self.i_a: list[float] = []
         self.omega_m: list[float] = []
         self.tau_hat: list[float] = []
@@ -161,15 +159,13 @@ class _Experiment:
 
     def _watch(self, i_max: float, t_window: float) -> None:
         """Watch the commands against ``i_max`` (A) over ``t_window`` (s): :attr:`oscillating`."""
-        self.i_max, self.t_watch = float(i_max), float(t_window)
-        self._a_watch = fixed_math.exp(-self.h / self.t_watch)
+        self.limit, self.t_watch = LimitWatch(i_max, self.h, t_window), float(t_window)
 
     def _command(self, u: float) -> float:
         """Record the command computed at the sample just recorded; returns it."""
         if len(self.i_ref) < self.n_steps:
             self.i_ref.append(u)
-        a = self._a_watch
-        self.duty = a * self.duty + (1.0 - a) * (1.0 if abs(u) >= self.i_max else 0.0)
+        self.limit.step(u)
         return u
 
     @property
@@ -177,13 +173,18 @@ class _Experiment:
         """The command at the current limit for more than ``DUTY_MAX`` of the last
         ``t_watch`` s: the motor loop oscillates (the experiments' references ask at most
         the rig's share of the peak torque), and the run is stopped."""
-        return self.k * self.h >= self.t_watch and self.duty > DUTY_MAX
+        return self.k * self.h >= self.t_watch and self.limit.duty > DUTY_MAX
+
+    @property
+    def duty(self) -> float:
+        """The share of the commands at the current limit over the last ``t_watch`` s."""
+        return self.limit.duty
 
     @property
     def saturated_share(self) -> float:
         """The share of the commands so far at the current limit (0 .. 1)."""
-        return (sum(abs(u) >= self.i_max for u in self.i_ref) / len(self.i_ref)
-                if self.i_ref else 0.0)
+        at = self.limit.at_limit
+        return sum(abs(u) >= at for u in self.i_ref) / len(self.i_ref) if self.i_ref else 0.0
 
     def records(self) -> Records:
         """The recorded arrays (after :attr:`done`)."""
@@ -193,14 +194,15 @@ class _Experiment:
                        np.asarray(self.tau_hat), self.theta_m0, np.asarray(self.i_ref))
 
     def get_state(self) -> dict[str, Any]:
-        return {"k": self.k, "loop": self.loop.get_state(), "duty": self.duty, "i_a": list(self.i_a),
+        return {"k": self.k, "loop": self.loop.get_state(), "limit": self.limit.get_state(),
+                "i_a": list(self.i_a),
                 "omega_m": list(self.omega_m), "tau_hat": list(self.tau_hat),
                 "i_ref": list(self.i_ref), "theta_m0": self.theta_m0, **self._extra_state()}
 
     def set_state(self, s: dict[str, Any]) -> None:
         self.k = int(s["k"])
         self.loop.set_state(s["loop"])
-        self.duty = float(s["duty"])
+        self.limit.set_state(s["limit"])
         self.i_a = [float(v) for v in s["i_a"]]
         self.omega_m = [float(v) for v in s["omega_m"]]
         self.tau_hat = [float(v) for v in s["tau_hat"]]

@@ -19,10 +19,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from flexdrive_common import fixed_math
 from sensorless.config import DriveData
 from sensorless.excitation import MotorLoop, ramp
-from sensorless.monitor import MonitorConfig
+from sensorless.monitor import LimitWatch, MonitorConfig
 from sensorless.scales import DriveScales
 
 REACTION_RELEASE, REACTION_HOLD = 0, 1
@@ -66,14 +65,10 @@ class FaultHold:
         self.h, self.i_max = drive.sample_time, drive.i_max
         self.current_bandwidth, self.slowdown = float(current_bandwidth), float(slowdown)
         self.loop = self._make_loop()
-        #: the share of commands at either limit, averaged over t_limit (first order)
-        self.duty = 0.0
-        self._a = fixed_math.exp(-self.h / self.t_limit)
+        #: the command against the limit: runs at one, the share at either over t_limit
+        self.limit = LimitWatch(self.i_max, self.h, self.t_limit)
         self.released = False
-        self.run = 0  # samples in a row at one limit
-        self.sign = 0.0
         self.u = self.u0
-        self._at_limit = self.i_max * (1.0 - 1e-9)
 
     def _make_loop(self) -> MotorLoop:
         d = self.drive
@@ -95,24 +90,22 @@ class FaultHold:
         u_hold = self.loop.step(theta_m, omega_m, (self.theta0, 0.0, 0.0), -self.tau_static)
         r = ramp(t - self.t0 + self.h, self.ramp_time)[0]
         u = (1.0 - r) * self.u0 + r * u_hold
-        s = (1.0 if u > 0.0 else -1.0) if abs(u) >= self._at_limit else 0.0
-        self.run = self.run + 1 if s != 0.0 and s == self.sign else (1 if s != 0.0 else 0)
-        self.sign = s
-        self.duty = self._a * self.duty + (1.0 - self._a) * (1.0 if s != 0.0 else 0.0)
+        lim = self.limit
+        s = lim.step(u)
         why = None
-        if self.run * self.h >= self.t_limit:
-            why = (f"the command sat at {s * self.i_max:+g} A for {self.run * self.h:.3f} s: the "
+        if lim.run * self.h >= self.t_limit:
+            why = (f"the command sat at {s * self.i_max:+g} A for {lim.run * self.h:.3f} s: the "
                    "motor cannot be held (a torque beyond the drive)")
-        elif (self.duty > HOLD_DUTY_MAX and t - self.t0 >= self.t_limit
-              and self.run * self.h < 0.5 * self.t_limit):  # short runs: it swings
+        elif (lim.duty > HOLD_DUTY_MAX and t - self.t0 >= self.t_limit
+              and lim.run * self.h < 0.5 * self.t_limit):  # short runs: it swings
             if self.slowdown < HOLD_SLOWDOWN_MAX:  # the loop oscillates: slower, once more
                 integ = self.loop.integ
                 self.slowdown *= 2.0
                 self.loop = self._make_loop()
                 self.loop.integ = integ
-                self.duty = 0.0
+                lim.duty = 0.0
             else:
-                why = (f"the command sat at the current limit for {100 * self.duty:.0f} % of the "
+                why = (f"the command sat at the current limit for {100 * lim.duty:.0f} % of the "
                        f"last {self.t_limit:g} s, the hold's loop {self.slowdown:g}x slowed: it "
                        "oscillates on this chain")
         elif self.hold_time > 0.0 and t - self.t0 >= self.hold_time:
@@ -131,8 +124,8 @@ class FaultHold:
                 "tau_static": self.tau_static, "ramp_time": self.ramp_time,
                 "hold_time": self.hold_time, "t_limit": self.t_limit,
                 "current_bandwidth": self.current_bandwidth, "slowdown": self.slowdown,
-                "loop": self.loop.get_state(), "released": self.released, "run": self.run,
-                "sign": self.sign, "u": self.u, "duty": self.duty}
+                "loop": self.loop.get_state(), "released": self.released, "u": self.u,
+                **self.limit.get_state()}
 
     @classmethod
     def from_state(cls, drive: DriveData, st: dict[str, Any]) -> "FaultHold":
@@ -141,7 +134,6 @@ class FaultHold:
                                                     "ramp_time", "hold_time", "t_limit",
                                                     "current_bandwidth", "slowdown")))
         hold.loop.set_state(st["loop"])
-        hold.duty = float(st["duty"])
-        hold.released, hold.run = bool(st["released"]), int(st["run"])
-        hold.sign, hold.u = float(st["sign"]), float(st["u"])
+        hold.limit.set_state(st)
+        hold.released, hold.u = bool(st["released"]), float(st["u"])
         return hold

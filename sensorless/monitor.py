@@ -121,6 +121,40 @@ def check_identification(chain: ChainEstimate, model: IdentifiedModel, top_line:
                             "rigid-motion experiment excited the resonances (lower f_init)")
 
 
+class LimitWatch:
+    """The command against the current limit ``i_max`` (A), one sample at a time: the
+    limit it is at (:attr:`sign`: +1, -1, 0 within), the samples in a row at that one
+    (:attr:`run`), and the share of samples at either limit averaged over ``t_window`` s
+    (:attr:`duty`, first order).  What the monitor, the experiments and the fault hold
+    judge a command stuck at, or chattering against, the limit by."""
+
+    def __init__(self, i_max: float, h: float, t_window: float) -> None:
+        self.at_limit = float(i_max) * (1.0 - 1e-9)  # a clipped command, rounding aside
+        self.a = fixed_math.exp(-h / t_window)
+        self.run = 0
+        self.sign = 0.0
+        self.duty = 0.0
+
+    def step(self, u: float) -> float:
+        """The command ``u`` (A) of one sample; returns :attr:`sign`."""
+        if abs(u) >= self.at_limit:
+            s = 1.0 if u > 0.0 else -1.0  # copysign for a non-zero u at the limit
+            self.run = self.run + 1 if s == self.sign else 1
+        else:
+            s = 0.0
+            self.run = 0
+        self.sign = s
+        a = self.a
+        self.duty = a * self.duty + (1.0 - a) * (1.0 if s != 0.0 else 0.0)
+        return s
+
+    def get_state(self) -> dict[str, Any]:
+        return {"run": self.run, "sign": self.sign, "duty": self.duty}
+
+    def set_state(self, st: dict[str, Any]) -> None:
+        self.run, self.sign, self.duty = int(st["run"]), float(st["sign"]), float(st["duty"])
+
+
 class CountPrediction:
     """The identified model's prediction of the motor's count angle ``N`` samples ahead
     and its error (rad): what the ``prediction`` check of :class:`Monitor` judges.
@@ -246,15 +280,12 @@ class Monitor:
         self.nu_max = cfg.innovation_counts * q if q > 0 else cfg.sigma
         self.at_rest_checks = at_rest_checks
         self.a = fixed_math.exp(-h / cfg.t_window)  # window as a first-order average
-        self.run = 0  # samples in a row at one limit
-        self.sign = 0.0
-        self.duty = 0.0  # averaged share of samples at a limit
+        self.limit = LimitWatch(i_max, h, cfg.t_window)
         self.nu = 0.0  # averaged |innovation|
         #: the command averaged over t_window (A): the static torque the loop held, for
         #: the fault reaction (sensorless.fault_reaction)
         self.u_mean = 0.0
         self.k = 0
-        self._at_limit = self.i_max * (1.0 - 1e-9)
         # the prediction check: a counting encoder's quantisation is its bound's scale
         self.pred: CountPrediction | None = None
         self.pred_W = 0  # its window (samples)
@@ -273,25 +304,18 @@ class Monitor:
         came (or comes) to rest (s), ``inf`` for a trajectory that does not."""
         c, a = self.cfg, self.a
         self.k = k = self.k + 1
-        at = abs(u) >= self._at_limit
-        if at:
-            s = 1.0 if u > 0.0 else -1.0  # copysign for a non-zero u at the limit
-            self.run = self.run + 1 if s == self.sign else 1
-        else:
-            s = 0.0
-            self.run = 0
-        self.sign = s
-        self.duty = a * self.duty + (1.0 - a) * (1.0 if at else 0.0)
+        lim = self.limit
+        s = lim.step(u)
         self.u_mean = a * self.u_mean + (1.0 - a) * u
         # the count angle's span over consecutive windows of t_window
         self.window.add(theta_m)
         self.nu = a * self.nu + (1.0 - a) * abs(innovation)
         warm = k * self.h >= c.t_window
-        if self.run * self.h >= c.t_limit:
+        if lim.run * self.h >= c.t_limit:
             raise FaultDetected("current limit", f"i_ref at {s * self.i_max:+g} A for "
-                                f"{self.run * self.h:.3f} s in a row (limit {c.t_limit:g} s)")
-        if warm and self.duty > c.duty_limit:
-            raise FaultDetected("current limit", f"i_ref at the limit for {100 * self.duty:.0f} % "
+                                f"{lim.run * self.h:.3f} s in a row (limit {c.t_limit:g} s)")
+        if warm and lim.duty > c.duty_limit:
+            raise FaultDetected("current limit", f"i_ref at the limit for {100 * lim.duty:.0f} % "
                                 f"of the last {c.t_window:g} s (limit {100 * c.duty_limit:.0f} %)")
         if warm and self.nu > self.nu_max:
             raise FaultDetected("innovation", f"the count angle departs from the observer's "
@@ -348,17 +372,16 @@ class Monitor:
                                 "the model does not fit and the law does not damp the misfit")
 
     def get_state(self) -> dict[str, Any]:
-        st = {**{k: getattr(self, k) for k in ("run", "sign", "duty", "nu", "k", "swinging",
-                                               "u_mean")},
-              **self.window.get_state()}
+        st = {**{k: getattr(self, k) for k in ("nu", "k", "swinging", "u_mean")},
+              **self.limit.get_state(), **self.window.get_state()}
         if self.pred is not None:
             st["prediction"] = {**self.pred.get_state(), "sum": self.pred_sum, "n": self.pred_n,
                                 "run": list(self.pred_run), "rms": self.pred_rms}
         return st
 
     def set_state(self, st: dict[str, Any]) -> None:
-        self.run, self.k, self.swinging = int(st["run"]), int(st["k"]), int(st["swinging"])
-        self.sign, self.duty, self.nu = (float(st[k]) for k in ("sign", "duty", "nu"))
+        self.k, self.swinging, self.nu = int(st["k"]), int(st["swinging"]), float(st["nu"])
+        self.limit.set_state(st)
         self.u_mean = float(st.get("u_mean", 0.0))
         self.window.set_state(st)
         p = st.get("prediction")

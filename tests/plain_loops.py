@@ -234,7 +234,14 @@ def supervised_rest(rig: dict, par: dict, seconds: float = 10.0,
         k += 1
         if (t_ctrl is not None and t >= t_ctrl + seconds) or t > t_max:
             break
-    last = np.array(th[-int(round(1.0 / h)):])
+    return (*rest_figures(th, ctrl), ctrl)
+
+
+def rest_figures(th: list, ctrl: SensorlessController) -> tuple[float, float]:
+    """What :func:`supervised_rest` judges, from the loads' true angles ``th`` (rad, one
+    sequence per sample) of a run ending now: the loads' p-p (deg, the worst load) and the
+    controlled load's error from its set-point (deg) over the last second."""
+    last = np.array(th[-int(round(1.0 / ctrl.cfg.h)):])
     j = ctrl.cfg.control.controlled_mass
     err = math.degrees(float(last[:, j - 1].mean()) - ctrl.cfg.control.theta_ref)
-    return math.degrees(float(np.ptp(last, axis=0).max())), err, ctrl
+    return math.degrees(float(np.ptp(last, axis=0).max())), err

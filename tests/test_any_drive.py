@@ -32,10 +32,9 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 
-from plain_loops import supervised_rest
+from plain_loops import rest_figures, supervised_rest
 from plant_models.flexible_drive_model import DEFAULT_J, DriveParameters, FlexibleDriveModel
 from sensorless.config import ControllerConfig
 from sensorless.supervisor import SensorlessController
@@ -108,16 +107,16 @@ def test_a_dither_that_clips_at_the_limit_is_halved_and_the_drive_ends_still() -
         if k_control is None and o.phase in (4, 9):
             k_control = k
         y, u, k = plant.step(u, 0.0, h), o.i_ref, k + 1
-        th.append(y.theta[0])
+        th.append(y.theta)
         us.append(u)
         if saved is None and any("halved" in n for n in ctrl.notes):
             saved = (k, json.loads(json.dumps((ctrl.get_state(), plant.get_state(), u))))
         assert k * h < 300.0, ctrl.messages
     assert ctrl.phase == 4 and not ctrl.out.fault, ctrl.messages
     assert saved is not None, ctrl.notes
-    last = np.degrees(th[-round(1.0 / h):])
-    assert abs(float(last.mean()) - 90.0) <= 0.1, last.mean()  # a count is 0.09 deg
-    assert float(np.ptp(last)) <= PP, np.ptp(last)
+    pp, err = rest_figures(th, ctrl)
+    assert abs(err) <= 0.1, err  # a count is 0.09 deg
+    assert pp <= PP, pp
     k0, (c_state, p_state, u) = saved
     ctrl = SensorlessController(ControllerConfig.from_parameters(par))
     ctrl.set_state(c_state)
