@@ -105,7 +105,7 @@ _INTEGERS = (
     ("fail_safe", "1: the controller checks that its model fits the plant and stops itself "
                   "(fault, fault_reaction) where it does not; 0: never (to measure a law as it "
                   "is)"),
-    ("fault_reaction", "on a fault: 1 (default) the command ramps into a hold of the motor at "
+    ("fault_reaction", "on a fault: 1 (default) a hold of the motor, from the next step, at "
                        "its angle at the fault (a collocated loop on the motor's count, the "
                        "static torque fed forward), released after fault_hold_time or when "
                        "the command sits 0.5 s at its limit; 0 release (i_ref 0 at once)"),

@@ -6,8 +6,10 @@ motor at its count angle at the fault with the collocated
 :class:`~sensorless.excitation.MotorLoop` the experiments use (motor angle and
 velocity: passive, hence stable for any chain, its gains the drive's scales'), the
 static torque the controller knew at the fault fed forward and the loop's integral
-absorbing the rest.  The chain's motion decays through the loop's damping.  The
-command ramps from its last value into the hold, and the hold releases (command 0)
+absorbing the rest.  The chain's motion decays through the loop's damping.  The hold
+commands from the first sample after the fault (no ramp from the last command: on a
+chain that swings, that is a swing's peak torque, not the static one, which is fed
+forward), and it releases (command 0)
 after ``fault_hold_time`` s (0: never) or when it cannot hold (the command at one
 current limit for ``t_limit`` s in a row: a torque beyond the drive; or at either limit
 for more than half of ``t_limit`` with its loop slowed up to :data:`HOLD_SLOWDOWN_MAX`:
@@ -20,7 +22,7 @@ import math
 from typing import Any
 
 from sensorless.config import DriveData
-from sensorless.excitation import MotorLoop, ramp
+from sensorless.excitation import MotorLoop
 from sensorless.monitor import LimitWatch, MonitorConfig
 from sensorless.scales import DriveScales
 
@@ -39,12 +41,8 @@ class FaultHold:
         drive: what the controller is told of the drive (``i_max``, inertias, step).
         k_t: the torque constant in use (N m/A: identified, or the nominal one).
         t0: time of the fault (s); theta0: the count angle then (rad), held.
-        u0: the command over the step before the fault (A), the ramp's start.
         tau_static: the static torque on the chain the controller knew at the fault
             (N m, +theta, like ``tau_ext``): fed forward as ``-tau_static``.
-        ramp_time: the ramp from ``u0`` into the hold (s): one period of the identified
-            first mode (a raised cosine over it puts little energy into that mode), or
-            the drive's time scale where no chain is identified yet.
         hold_time: release this long after the fault (s); 0: hold for ever.
         t_limit: release once the command sits at one limit this long (s): the
             monitor's own bound, so the motor is never at its limit for more than
@@ -55,20 +53,20 @@ class FaultHold:
             experiment that was slowed holds with its loop).
     """
 
-    def __init__(self, drive: DriveData, k_t: float, t0: float, theta0: float, u0: float,
-                 tau_static: float, ramp_time: float, hold_time: float,
+    def __init__(self, drive: DriveData, k_t: float, t0: float, theta0: float,
+                 tau_static: float, hold_time: float,
                  t_limit: float, current_bandwidth: float = 0.0, slowdown: float = 1.0) -> None:
         self.drive, self.k_t = drive, float(k_t)
-        self.t0, self.theta0, self.u0 = float(t0), float(theta0), float(u0)
+        self.t0, self.theta0 = float(t0), float(theta0)
         self.tau_static = float(tau_static)
-        self.ramp_time, self.hold_time, self.t_limit = float(ramp_time), float(hold_time), float(t_limit)
+        self.hold_time, self.t_limit = float(hold_time), float(t_limit)
         self.h, self.i_max = drive.sample_time, drive.i_max
         self.current_bandwidth, self.slowdown = float(current_bandwidth), float(slowdown)
         self.loop = self._make_loop()
         #: the command against the limit: runs at one, the share at either over t_limit
         self.limit = LimitWatch(self.i_max, self.h, self.t_limit)
         self.released = False
-        self.u = self.u0
+        self.u = 0.0
 
     def _make_loop(self) -> MotorLoop:
         d = self.drive
@@ -87,9 +85,7 @@ class FaultHold:
         """One sample: the command (A) and, when the hold releases now, what to log."""
         if self.released:
             return 0.0, None
-        u_hold = self.loop.step(theta_m, omega_m, (self.theta0, 0.0, 0.0), -self.tau_static)
-        r = ramp(t - self.t0 + self.h, self.ramp_time)[0]
-        u = (1.0 - r) * self.u0 + r * u_hold
+        u = self.loop.step(theta_m, omega_m, (self.theta0, 0.0, 0.0), -self.tau_static)
         lim = self.limit
         s = lim.step(u)
         why = None
@@ -120,9 +116,8 @@ class FaultHold:
         return 0.0, msg
 
     def get_state(self) -> dict[str, Any]:
-        return {"k_t": self.k_t, "t0": self.t0, "theta0": self.theta0, "u0": self.u0,
-                "tau_static": self.tau_static, "ramp_time": self.ramp_time,
-                "hold_time": self.hold_time, "t_limit": self.t_limit,
+        return {"k_t": self.k_t, "t0": self.t0, "theta0": self.theta0,
+                "tau_static": self.tau_static, "hold_time": self.hold_time, "t_limit": self.t_limit,
                 "current_bandwidth": self.current_bandwidth, "slowdown": self.slowdown,
                 "loop": self.loop.get_state(), "released": self.released, "u": self.u,
                 **self.limit.get_state()}
@@ -130,8 +125,8 @@ class FaultHold:
     @classmethod
     def from_state(cls, drive: DriveData, st: dict[str, Any]) -> "FaultHold":
         """The hold :meth:`get_state` saved, continued bit for bit."""
-        hold = cls(drive, *(float(st[k]) for k in ("k_t", "t0", "theta0", "u0", "tau_static",
-                                                    "ramp_time", "hold_time", "t_limit",
+        hold = cls(drive, *(float(st[k]) for k in ("k_t", "t0", "theta0", "tau_static",
+                                                    "hold_time", "t_limit",
                                                     "current_bandwidth", "slowdown")))
         hold.loop.set_state(st["loop"])
         hold.limit.set_state(st)

@@ -463,23 +463,20 @@ class SensorlessController:
         static torque the loop held in control (the command's mean over the monitor's
         window: on a chain that swings, the observer's disturbance estimates at one
         instant are off by several times it) or, before control, the identified load
-        torque; the torque constant and first mode of the model, else of experiment 1
-        and the data sheet."""
+        torque; the torque constant of the model, else of experiment 1 and the data
+        sheet."""
         cfg, model, act = self.cfg, self.model, self.actuator
         k_t = model.k_t if model else (act.k_t if act else cfg.drive.k_t_nom)
         if self.monitor is not None and self.monitor.k > 0:
             tau_static = -k_t * self.monitor.u_mean
         else:
             tau_static = model.tau_load if model else (act.tau_load if act else 0.0)
-        ramp_time = self.scales.time
-        if model is not None:
-            ramp_time = 2.0 * math.pi / float(modal_frequencies(model.J_m, model.J, model.k)[0])
         bw = model.current_bandwidth if model else (act.current_bandwidth if act else 0.0)
         # during the experiments, the loop they last ran (slowed where one oscillated)
         slow = (self.exp1_slowdown if self.phase == P_EXP1 else
                 self.loop_slowdown if self.phase == P_EXP2 else 1.0)
-        return FaultHold(cfg.drive, k_t, self.t_now, self.measure.angle.value, self.u_last,
-                         tau_static, ramp_time, cfg.control.fault_hold_time,
+        return FaultHold(cfg.drive, k_t, self.t_now, self.measure.angle.value,
+                         tau_static, cfg.control.fault_hold_time,
                          MonitorConfig().scaled(self.scales).t_limit, bw, slow)
 
     def _step_fault(self, s: Sample) -> float:

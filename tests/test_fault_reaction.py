@@ -51,10 +51,16 @@ def swing_before(th: np.ndarray, k: int, plant: dict) -> float:
     return math.degrees(float(np.ptp(th[k - n:k, 1:], axis=0).max()))
 
 
-#: per plant: the check that stops it, when (s), and the bound (deg) of the motor's and
-#: every load's deviation from their angles at the fault over the 10 s after it, held
-#: (measured: HEAVY 17.1 deg, the chain swinging 17 deg p-p at the fault; SOFT 7.8 deg)
-STOPPED = {"heavy": ("not still", 8.0, 10.5, 21.0), "soft": ("prediction", 5.0, 6.5, 10.0)}
+#: per plant: the check that stops it and when (s)
+STOPPED = {"heavy": ("not still", 8.0, 10.5), "soft": ("prediction", 5.0, 6.5)}
+#: Held, the motor and every load stay within the loads' p-p swing at the fault (over the
+#: plant's first-mode period before it) plus this (deg) of their angles at the fault, over
+#: the 10 s after it: the goal of issue #25, the decaying swing plus the static deflection
+#: (1 mN m on each of three joints of 0.16 N m/rad: 1.1 deg) and the soft hold's give.
+#: Measured: 2.2 deg above the swing (the heavy load, 18 deg p-p at the fault, held within
+#: 20.3 deg); a ramp from the last command into the hold, the swing's peak torque held for
+#: a period, made it 139 deg on the stiff chain (k 0.22, 24 deg p-p: 163 deg).
+HELD_ABOVE_SWING = 3.0
 
 
 def twin_follows(ctrl: SensorlessController, p: FlexibleDriveModel, y, u: float,
@@ -74,14 +80,12 @@ def twin_follows(ctrl: SensorlessController, p: FlexibleDriveModel, y, u: float,
 
 @pytest.mark.parametrize("name, plant, tau", [("heavy", HEAVY, 1e-3), ("soft", SOFT, -1e-3)])
 def test_hold_keeps_the_chain_release_lets_it_run_away(name: str, plant: dict, tau: float) -> None:
-    """Held: in the 10 s after the fault the motor and every load stay within the
-    bound of :data:`STOPPED` of where they were (21 deg for the heavy load, which swings
-    at the fault, and the motor loop is soft, 2 rad/s on the rig; 10 deg on the softer
-    joints, stopped by the ``prediction`` check before the loads swing 5 deg: both fail
-    if the fault comes later or the hold lets the chain go), end within 8 deg of it and
+    """Held: in the 10 s after the fault the motor and every load stay within the swing at
+    the fault plus :data:`HELD_ABOVE_SWING` of where they were (the softer joints are
+    stopped by the ``prediction`` check before the loads swing 5 deg), end within 8 deg of it and
     still (0.2 deg p-p over the last second); released: more than 300 deg away
     (measured about 1000 deg)."""
-    check, t_lo, t_hi, dev_max = STOPPED[name]
+    check, t_lo, t_hi = STOPPED[name]
     plant = {**plant, "tau_load": (0.0, 0.0, tau)}
     held = loop(plant, 20.5)
     gone = loop(plant, 20.5, fault_reaction=0)
@@ -97,7 +101,7 @@ def test_hold_keeps_the_chain_release_lets_it_run_away(name: str, plant: dict, t
         post = th[kf:kf + 10000] - th[kf]
         dev = np.degrees(np.abs(post).max(axis=0))
         if reaction == 1:
-            assert dev.max() <= dev_max, dev
+            assert dev.max() <= swing_before(th, kf, plant) + HELD_ABOVE_SWING, dev
             assert np.degrees(np.abs(post[-1]).max()) <= 8.0, np.degrees(post[-1])
             assert np.degrees(np.ptp(post[-1000:], axis=0).max()) <= 0.2
             # the hold holds the static torque: the command's end is the load torque's
@@ -116,6 +120,23 @@ def test_a_wrong_model_without_load_torque_is_held_and_its_swing_decays() -> Non
     before = np.ptp(th[kf - 1000:kf, 1:], axis=0).max()
     after = np.ptp(th[kf + 9000:kf + 10000, 1:], axis=0).max()
     assert after <= 0.05 * before, (math.degrees(before), math.degrees(after))
+    assert longest_at_limit(u) <= 1.0
+
+
+def test_a_chain_cycling_at_the_limit_is_held_within_its_swing() -> None:
+    """The stiffer chain (k 0.22 told 0.16) cycles with the command at the current limit
+    when the ``prediction`` check stops it: held at once, the motor and the loads stay
+    within the swing at the fault plus :data:`HELD_ABOVE_SWING`, and the motor ends
+    within a degree of its angle at the fault (its chain has no static torque)."""
+    plant = dict(k=0.22)
+    u, th, ph, log, ctrl = loop(plant, 15.0)
+    kf = int(np.argmax(ph == P_FAULT))
+    assert ctrl.out.fault and ": prediction: " in log[0] and "holds the motor" in log[0], log
+    assert abs(u[kf - 1]) >= 2.0 * (1 - 1e-9), u[kf - 1]  # at the limit at the fault
+    swing = swing_before(th, kf, plant)
+    dev = np.degrees(np.abs(th[kf:kf + 10000] - th[kf]).max(axis=0))
+    assert dev.max() <= swing + HELD_ABOVE_SWING, (swing, dev)
+    assert math.degrees(abs(th[-1, 0] - th[kf, 0])) <= 1.0
     assert longest_at_limit(u) <= 1.0
 
 
