@@ -31,9 +31,11 @@ _REALS = (
                         "(default): placed by the chain, experiment 2 running again on the "
                         "third-octave band whose top line sits at 0.3 of the identified first "
                         "mode (1 rad/s on the paper's rig)"),
-    ("travel_limit", "rad", "the farthest the motor may turn from its start in the experiments; "
-                            "0 (default): it turns freely; an experiment needing more is "
-                            "refused before it starts (the log names what each needs)"),
+    ("travel_limit", "rad", "the farthest the motor's reference may turn from its start in the "
+                            "experiments; 0 (default): it turns freely; within a limit both "
+                            "oscillate about the start (the motor passes it by its loop's lag, "
+                            "up to 4 %); a limit they cannot fit is refused at instantiation, "
+                            "naming the travel needed (the log names what each needs)"),
     ("k_hat_start", "N.m/rad", "joint stiffness to control with in mode 2"),
     ("B_hat_start", "N.m.s/rad", "joint damping to control with in mode 2"),
     ("tau_coulomb_start", "N.m", "motor Coulomb friction to control with in mode 2"),

@@ -153,9 +153,11 @@ class IdentificationConfig:
             ``f_init .. MULTISINE_LINES f_init``.
         k_source: the stiffness the controller uses: 0 the impedance fit, 1 Eq. 15
             corrected for n loads, 2 Eq. 15 as printed (both on the band below 4 rad/s).
-        travel_limit: the farthest the motor may turn from its start in the experiments
-            (rad; 0: it turns freely); an experiment that needs more is refused before it
-            starts (:func:`sensorless.plan.check_travel`).  The user's choice.
+        travel_limit: the farthest the motor's reference may turn from its start in the
+            experiments (rad; 0: it turns freely); within it both oscillate about the start
+            (:class:`~sensorless.experiments.ActuatorExperiment`,
+            :class:`~sensorless.experiments.ChainExperiment`), and one that cannot fit is
+            refused before it starts (:func:`sensorless.plan.check_travel`).  The user's choice.
     """
 
     f_init: float = -1.0

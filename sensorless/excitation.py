@@ -52,6 +52,15 @@ class VelocityProfile:
             p += 0.5 * (u + w) * T  # both blends are odd about their middle
         self.duration = t
 
+    def excursion(self, h: float) -> tuple[float, float]:
+        """The lowest and highest position (rad) on the grid of ``h`` s, and 0: at a
+        segment's end, or inside one that reverses (a ramp from ``+v`` to ``-v``)."""
+        ps = [0.0]
+        for (T, u, w), t0 in zip(self.segments, self.starts):
+            n = int(math.ceil(T / h)) if u * w < 0.0 else 1
+            ps += [self.at(min(t0 + j * h, t0 + T))[0] for j in range(1, n + 1)]
+        return min(ps), max(ps)
+
     def at(self, t: float) -> tuple[float, float, float]:
         """Position (rad), velocity (rad/s), acceleration (rad/s^2) at ``t``."""
         if t >= self.duration:
@@ -103,6 +112,10 @@ class MultiSine:
         vel = (self.amp[:, None] * self.w[:, None]
                * fixed_math.sincos_array(self.w[:, None] * tt + self.phase[:, None])[1]).sum(axis=0)
         self.peak_speed = float(np.max(np.abs(vel)))
+        ang = (self.amp[:, None]
+               * fixed_math.sincos_array(self.w[:, None] * tt + self.phase[:, None])[0]).sum(axis=0)
+        #: the largest angle over a period (rad, from the mean)
+        self.peak_angle = float(np.max(np.abs(ang)))
         # per step in Python floats (a handful of lines: numpy's per-call cost dominates)
         self._lines = list(zip(self.w.tolist(), self.phase.tolist(), self.amp.tolist()))
 

@@ -17,12 +17,15 @@ Experiment 2, :class:`ChainExperiment` (stiffness and damping, Eq. 10-15).
     a multi-sine on ``l f0``, ``l = 1..5`` (``excitation`` 1), or the paper's single sine
     at ``f0`` (``excitation`` 0); ``f0`` is ``f_init`` rounded to whole samples per
     period.  The drift keeps the motor from reversing, so Coulomb friction is a constant
-    torque, off the lines.  One whole period per direction is analysed
+    torque, off the lines (within a ``travel_limit`` the drift cannot take, the
+    excitation runs about the start and the identified friction is taken off the
+    current, :meth:`ChainExperiment.records`).  One whole period per direction is analysed
     (:attr:`ChainExperiment.windows`).  Its fits are
     :func:`sensorless.fits.fit_impedance` and :func:`sensorless.fits.fit_paper_regression`.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -60,6 +63,9 @@ SATURATION_SHARE_MAX = 0.01
 #: The most analysis periods a rerun of experiment 2 takes, per the first run's: k's
 #: interval falls as one over the root of the data (4x: half the interval).
 PERIODS_FACTOR_MAX = 4
+#: Samples either side over which experiment 1's fit reads the direction of motion from
+#: the count angle (:func:`sensorless.fits.fit_actuator`).
+DIRECTION_PAD_STEPS = 25
 #: Most runs of experiment 1 (the first, and one slowed after a saturated one).
 EXP1_RUNS = 2
 #: A run whose command sits at the current limit for more than this share of the
@@ -113,6 +119,10 @@ class Records:
         theta_m0: the count angle before the first sample (rad).
         i_ref: the command computed at each sample (A), applied over the step after it
             (the current-loop fit, :func:`sensorless.current.fit_current_loop`).
+        i_coulomb: the identified Coulomb friction as current at each sample (A), at the
+            reference's direction, taken off ``i_a`` before the line spectra; empty where
+            the motor does not reverse in the analysis (the friction is then constant, off
+            the lines).
     """
 
     h: float
@@ -121,6 +131,7 @@ class Records:
     tau_hat: np.ndarray
     theta_m0: float = 0.0
     i_ref: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    i_coulomb: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 class _Experiment:
@@ -230,6 +241,11 @@ class ActuatorExperiment(_Experiment):
         slowdown: the motor loop's (:class:`~sensorless.excitation.MotorLoop`): a rerun's,
             after a run whose command sat at the current limit.
         theta_m0: the count angle at the start (rad): the profile runs from it.
+        travel_limit: the farthest the reference may go from the start (rad; 0: free);
+            beyond it the profile is centred on the start and its speeds scaled by
+            :attr:`speed_factor` (docs/design.md, section 3.3); refused (ParameterError)
+            where the slower plateau would cross a count in more than
+            :data:`DIRECTION_PAD_STEPS` samples.
 
     The speeds and times are the rig's (:data:`sensorless.scales.RIG`), carried to the
     drive by its experiments' time (:meth:`~sensorless.scales.DriveScales.for_experiments`):
@@ -240,8 +256,9 @@ class ActuatorExperiment(_Experiment):
     def __init__(self, drive: DriveData, speeds: tuple[float, float] = (2.0, 6.0),
                  t_ramp: float = 0.8, t_plateau: float = 1.1, t_window: float = 0.75,
                  t_rest: float = 0.3, t_final: float = 1.2, cycloidal: bool = True,
-                 slowdown: float = 1.0, theta_m0: float = 0.0) -> None:
+                 slowdown: float = 1.0, theta_m0: float = 0.0, travel_limit: float = 0.0) -> None:
         super().__init__(drive.sample_time)
+        require_non_negative("travel_limit", travel_limit)
         for name, val in (("t_ramp", t_ramp), ("t_plateau", t_plateau), ("t_window", t_window)):
             require_positive(name, val)
         if not (len(speeds) == 2 and 0.0 < speeds[0] < speeds[1]):
@@ -253,22 +270,25 @@ class ActuatorExperiment(_Experiment):
         scales = DriveScales.for_experiments(drive)
         ft = scales.factor(time=1)
         v1, v2 = float(speeds[0]) * scales.factor(time=-1), float(speeds[1]) * scales.factor(time=-1)
-        t_ramp, t_plateau, t_window = t_ramp * ft, t_plateau * ft, t_window * ft
-        t_rest, t_final = t_rest * ft, t_final * ft
-        seg = [(t_rest, 0.0, 0.0), (t_ramp, 0.0, v1)]
-        #: (first sample, last+1 sample, speed) of each plateau's averaging window
-        self.plateaus: list[tuple[int, int, float]] = []
-        levels = [v1, -v1, v2, -v2]
-        t = t_rest + t_ramp
-        for i, v in enumerate(levels):
-            seg.append((t_plateau, v, v))
-            k1 = int(round((t + t_plateau) / self.h))
-            self.plateaus.append((k1 - int(round(t_window / self.h)), k1, v))
-            t += t_plateau
-            nxt = levels[i + 1] if i + 1 < len(levels) else 0.0
-            seg.append((t_ramp, v, nxt))
-            t += t_ramp
-        seg.append((t_final, 0.0, 0.0))
+        times = (t_rest * ft, t_ramp * ft, t_plateau * ft, t_window * ft, t_final * ft)
+        seg, self.plateaus = self._segments(v1, v2, 0.0, *times)
+        #: the speeds' factor that fits ``travel_limit`` (1: the free profile)
+        self.speed_factor = 1.0
+        lo, hi = VelocityProfile(seg, cycloidal=cycloidal).excursion(self.h)
+        limit = float(travel_limit)
+        if limit > 0.0 and max(-lo, hi) > limit:
+            # about the start: centred by a slow move before and after, and every speed
+            # (and so every position) scaled to fit the limit
+            self.speed_factor = f = min(1.0, limit / (0.5 * (hi - lo)))
+            v_min = drive.count / (DIRECTION_PAD_STEPS * self.h)
+            if f * v1 < v_min:
+                raise ParameterError(
+                    "travel_limit", limit,
+                    f"experiment 1 needs at least {v_min / v1 * 0.5 * (hi - lo):.3g} rad either side "
+                    f"of its start: its slower plateau, {v1:.3g} rad/s on a free drive, must cross a "
+                    f"count in {DIRECTION_PAD_STEPS} samples ({v_min:.3g} rad/s) for the fit to read "
+                    "its direction")
+            seg, self.plateaus = self._segments(f * v1, f * v2, -0.5 * f * (hi + lo), *times)
         self.profile = VelocityProfile(seg, cycloidal=cycloidal)
         self.n_steps = int(round(self.profile.duration / self.h))
         self.J_total = drive.J_m_nom + float(sum(drive.J))
@@ -276,6 +296,35 @@ class ActuatorExperiment(_Experiment):
                               drive.J_m_nom, slowdown=slowdown)
         self._watch(drive.i_max, MonitorConfig().scaled(scales).t_window)
         self.theta_m0 = float(theta_m0)
+
+    def _segments(self, v1: float, v2: float, centre: float, t_rest: float, t_ramp: float,
+                  t_plateau: float, t_window: float, t_final: float
+                  ) -> tuple[list[tuple[float, float, float]], list[tuple[int, int, float]]]:
+        """The profile's segments and plateau windows (module docstring), moved by
+        ``centre`` (rad) before the first plateau and back after the last, each move a
+        ramp up and down over ``t_ramp`` each (at most 0.56 of the profile's largest
+        acceleration, the ramp from ``+v2`` to ``-v2``)."""
+        t_move = t_ramp
+        v_c = centre / t_move  # two ramps of t_move move by v_c t_move / 2 each
+        seg = [(t_rest, 0.0, 0.0)]
+        if centre != 0.0:
+            seg += [(t_move, 0.0, v_c), (t_move, v_c, 0.0)]
+        seg.append((t_ramp, 0.0, v1))
+        plateaus: list[tuple[int, int, float]] = []
+        levels = [v1, -v1, v2, -v2]
+        t = sum(T for T, _, _ in seg)
+        for i, v in enumerate(levels):
+            seg.append((t_plateau, v, v))
+            k1 = int(round((t + t_plateau) / self.h))
+            plateaus.append((k1 - int(round(t_window / self.h)), k1, v))
+            t += t_plateau
+            nxt = levels[i + 1] if i + 1 < len(levels) else 0.0
+            seg.append((t_ramp, v, nxt))
+            t += t_ramp
+        if centre != 0.0:
+            seg += [(t_move, 0.0, -v_c), (t_move, -v_c, 0.0)]
+        seg.append((t_final, 0.0, 0.0))
+        return seg, plateaus
 
     def reference(self, k: int) -> tuple[float, float, float]:
         """The motor reference at step ``k`` (rad, rad/s, rad/s^2)."""
@@ -293,7 +342,8 @@ class ChainExperiment(_Experiment):
 
     Args:
         drive: the known drive data.
-        ident: ``f_init`` and ``excitation``.
+        ident: ``f_init``, ``excitation`` and ``travel_limit`` (beyond it: no drift, the
+            excitation about the start, :attr:`oscillates`).
         k_est: a stiffness estimate (N m/rad) from an earlier run: the motor loop's
             damping is then made for it (:data:`~sensorless.excitation.MOTOR_LOOP_KD_PER_SQRT_KJ`).
         f_init: the fundamental of this run (rad/s); None: ``ident``'s, or with
@@ -362,16 +412,33 @@ class ChainExperiment(_Experiment):
         self.sine = (MultiSine(self.f_init, h, n_lines, amplitude) if self.multisine
                      else MultiSine(self.f_init, h, 1, sine_amplitude))
         self.N0, self.lines_w = self.sine.N0, self.sine.w
+        lines_n = n_lines if self.multisine else 1
         # whole periods analysed per direction: as many as take the rig's one period in
         # this drive's time (a band above the rig's gets more periods: the same data)
         rig_period = 2.0 * math.pi / F_INIT_RIG * DriveScales.for_experiments(drive).factor(time=1)
         self.periods = max(1, int(round(rig_period / (self.N0 * h)))) * int(periods_factor)
         n_win = self.periods * self.N0
-        v_d = drift * self.sine.peak_speed
         T1 = t_settle + n_win * h
-        seg = [(t_ramp, 0.0, v_d), (T1, v_d, v_d), (t_ramp, v_d, -v_d), (T1, -v_d, -v_d),
-               (t_ramp, -v_d, 0.0), (t_final, 0.0, 0.0)]
-        self.drift_profile = VelocityProfile(seg)
+
+        def drift_profile(v_d: float) -> VelocityProfile:
+            return VelocityProfile([(t_ramp, 0.0, v_d), (T1, v_d, v_d), (t_ramp, v_d, -v_d),
+                                    (T1, -v_d, -v_d), (t_ramp, -v_d, 0.0), (t_final, 0.0, 0.0)])
+
+        self.drift_profile = drift_profile(drift * self.sine.peak_speed)
+        lo, hi = self.drift_profile.excursion(h)
+        limit = ident.travel_limit
+        #: about the start, without the drift: the travel the drift needs is beyond
+        #: ``travel_limit``; the excitation's amplitude is then scaled to fit it too
+        #: (:attr:`amplitude_factor`), and the Coulomb friction, which now flips on the
+        #: lines, is taken off the current before the fit (:attr:`Records.i_coulomb`)
+        self.oscillates = limit > 0.0 and max(-lo, hi) + self.sine.peak_angle > limit
+        #: the excitation's amplitude factor that fits ``travel_limit`` (1: the free one)
+        self.amplitude_factor = 1.0
+        if self.oscillates:
+            self.amplitude_factor = min(1.0, limit / self.sine.peak_angle)
+            self.sine = MultiSine(self.f_init, h, lines_n,
+                                  self.amplitude_factor * (amplitude if self.multisine else sine_amplitude))
+            self.drift_profile = drift_profile(0.0)
         self.t_ramp = t_ramp
         self.t_env_off = t_ramp + 2 * T1 + t_ramp  # the envelope ramps down with the drift
         k_end1 = int(round((t_ramp + T1) / h))
@@ -410,6 +477,21 @@ class ChainExperiment(_Experiment):
         # friction, and holding experiment 1's load torque
         ff = self.act.k_t * self.act.friction_current(ref[1]) - self.act.tau_load
         return self._command(self.loop.step(s.theta_m, s.omega_m, ref, ff))
+
+    def records(self) -> Records:
+        """The recorded arrays (after :attr:`done`), with the Coulomb friction's current
+        where the run :attr:`oscillates`: at the direction the counts moved in over the
+        samples either side (the centred count difference; 0 where none was crossed), which
+        dates a reversal within a sample.  Read from the reference's direction instead, the
+        loop's lag at each reversal left k 0.3 % / 1.1 % off (interval 1.3 / 2.8 %) on the rig
+        at 0.5 / 2 rad (Coulomb 0.2 / 1 mN m), against 0.0 / 0.3 % (0.3 / 0.7 %)
+        (docs/design.md, section 3.2)."""
+        rec = super().records()
+        if not self.oscillates:
+            return rec
+        w = rec.omega_m
+        moved = w + np.append(w[1:], 0.0)  # (theta[k+1] - theta[k-1]) / h
+        return dataclasses.replace(rec, i_coulomb=self.act.i_coulomb * np.sign(moved))
 
     def _extra_state(self) -> dict[str, Any]:
         return {"w_hat": self.w_hat, "theta_hat_rigid": self.theta_hat_rigid}

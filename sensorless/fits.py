@@ -36,7 +36,7 @@ from flexdrive_common.errors import require_identified
 from sensorless.config import DriveData
 from sensorless.estimates import ActuatorEstimate, ChainEstimate
 from sensorless.current import fit_current_loop
-from sensorless.experiments import Records
+from sensorless.experiments import DIRECTION_PAD_STEPS, Records
 from sensorless.scales import DriveScales
 
 Window = tuple[int, int]
@@ -125,7 +125,7 @@ def fit_actuator(rec: Records, plateaus: Sequence[tuple[int, int, float]],
     # step's count difference: with a coarse encoder a slow motor crosses no count in
     # most steps (2 rad/s at 2000 counts: 0.6 counts per step), and sign(omega_m) = 0
     # there read as standing still (Coulomb friction came out 2.4x too high).
-    pad = 25
+    pad = DIRECTION_PAD_STEPS
     theta = np.concatenate((np.full(pad, Cw[0]), Cw, np.full(pad, Cw[-1])))
     Cs = np.cumsum(np.sign(theta[2 * pad:] - theta[:-2 * pad])) * h
     t = np.arange(1, len(i) + 1) * h
@@ -173,11 +173,13 @@ def _line_spectra_parts(rec: Records, windows: Sequence[Window], lines: np.ndarr
     den = (1.0 - c1, s1)  # 1 - exp(-j w h)
     T: list[Parts] = []
     Th: list[Parts] = []
+    # the current that moves the chain: without a Coulomb friction that flips on the lines
+    i_chain = rec.i_a - rec.i_coulomb if rec.i_coulomb.size else rec.i_a
     for a, b in windows:
         arg = np.outer(lines, np.arange(a, b) * h)
         s, c = fixed_math.sincos_array(arg)  # exp(-j arg) = c - j s
         # sums of elementwise products (E @ x would be a BLAS product)
-        i_a, w_m = rec.i_a[None, a:b], rec.omega_m[None, a:b]
+        i_a, w_m = i_chain[None, a:b], rec.omega_m[None, a:b]
         Ti = _cmul((k_t * np.sum(c * i_a, axis=1), -(k_t * np.sum(s * i_a, axis=1))), zoh)
         Tw = _cdiv((np.sum(c * w_m, axis=1) * h, -np.sum(s * w_m, axis=1) * h), den)
         T.append(Ti)

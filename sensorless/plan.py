@@ -60,7 +60,7 @@ def experiment_needs(cfg: ControllerConfig, e1: ActuatorExperiment | None = None
     that will run; None: made here), experiment 2 on its first band, with the data
     sheet's ``k_t`` and no friction."""
     d = cfg.drive
-    e1 = e1 if e1 is not None else ActuatorExperiment(d)
+    e1 = e1 if e1 is not None else ActuatorExperiment(d, travel_limit=cfg.identification.travel_limit)
     e2 = ChainExperiment(d, cfg.identification, ActuatorEstimate.nominal(d))
     return [needs_of(e1, "experiment 1 (actuator)", e1.J_total, d.k_t_nom),
             chain_needs(cfg, e2)]
@@ -77,7 +77,7 @@ def check_travel(cfg: ControllerConfig, needs: ExperimentNeeds) -> None:
     """Refuse an experiment that needs more travel than ``travel_limit`` allows (0: the
     motor turns freely), naming the bound."""
     limit = cfg.identification.travel_limit
-    if limit > 0.0 and needs.span > limit:
+    if limit > 0.0 and needs.span > limit * (1.0 + 1e-9):  # a profile fitted to it, rounded
         raise ParameterError("travel_limit", limit,
                              f"{needs.name} needs the motor to turn up to {needs.span:.3g} rad "
                              f"from its start; raise travel_limit or free the drive")

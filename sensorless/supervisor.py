@@ -240,7 +240,8 @@ class SensorlessController:
                                 "lies beyond what the motor loop can damp at this sample time")
 
     def _start_actuator_experiment(self, theta_m0: float) -> None:
-        self.exp = ActuatorExperiment(self.cfg.drive, slowdown=self.exp1_slowdown, theta_m0=theta_m0)
+        self.exp = ActuatorExperiment(self.cfg.drive, slowdown=self.exp1_slowdown, theta_m0=theta_m0,
+                                      travel_limit=self.cfg.identification.travel_limit)
 
     def _loop_slows(self, chain: ChainEstimate) -> bool:
         """Whether the run's command sat at the current limit for more than
@@ -431,7 +432,16 @@ class SensorlessController:
             self.chain, top = self.best_chain, self.best_top
         model = identify(self.actuator, self.chain, cfg.drive, cfg.identification.k_source)
         if cfg.control.fail_safe:
-            check_identification(self.chain, model, top)
+            try:
+                check_identification(self.chain, model, top)
+            except FaultDetected as err:
+                if not exp.oscillates:
+                    raise
+                raise FaultDetected(err.check, (
+                    f"{err.detail} (travel_limit = {cfg.identification.travel_limit:g} rad: experiment 2 "
+                    f"oscillated about the start at {exp.amplitude_factor:.2g} of its free amplitude, "
+                    "its Coulomb friction flipping on the lines; a larger travel_limit, or 0, "
+                    "lets it drift)")) from err
         out = self.out
         out.k_hat_ci, out.B_hat_ci = self.chain.k_ci, self.chain.B_ci
         out.k_hat_paper = self.chain.k_hat_paper
