@@ -75,7 +75,9 @@ _REALS = (
     ("integral_hold", "s", "law 0: the integrator holds its value from this long after arriving "
                            "(the integral and the motor's friction make a stick-slip limit "
                            "cycle at rest), and integrates again for 3 s when the torque the "
-                           "observer holds moves by 0.3 mN m; 0: it always integrates"),
+                           "observer holds moves by 0.3 mN m (both on the paper's rig); 0: it "
+                           "always integrates; -1 (default): 2 s on the rig, in the time of "
+                           "the identified first mode elsewhere"),
     ("fault_hold_time", "s", "fault_reaction 1: the hold of the motor after a fault releases "
                              "(i_ref 0) this long after the fault; 0 (default): never"),
     ("tau_load_start", "N.m", "static load-side torque to control with in mode 2 (tau_load_hat "

@@ -81,7 +81,7 @@ RANGES: dict[str, dict[str, Range]] = {
         "encoder_cpr": NON_NEGATIVE, "seed": NON_NEGATIVE, "model_current": Range(0, 1),
         "k_source": Range(0, 2), "fail_safe": Range(0, 1),
         "dither": Range(-1.0), "dither_freq": Range(-1.0), "dither_trigger": Range(-1.0),
-        "integral_hold": NON_NEGATIVE,
+        "integral_hold": Range(-1.0),
     },
 }
 

@@ -31,6 +31,8 @@ F_INIT_AUTO = -1.0
 #: ``dither`` and ``dither_trigger`` value that asks for the encoder's default
 #: (:func:`auto_dither_counts`, :func:`auto_dither_trigger`).
 DITHER_AUTO = -1.0
+#: ``integral_hold``'s default: derived (:attr:`ControlConfig.integral_hold`).
+INTEGRAL_HOLD_AUTO = -1.0
 
 #: The resolutions (counts/rev: from, below) where the default dither runs from the
 #: moment of rest (:func:`auto_dither_trigger`): around 2000 and 4000 counts/rev, bounded
@@ -266,7 +268,10 @@ class ControlConfig:
             the reference came to rest, and integrates again for a while when the torque
             the observer holds changes (:mod:`sensorless.integral`: at rest the integral
             and the motor's friction make a stick-slip limit cycle); 0: it always
-            integrates.
+            integrates; -1 (:data:`INTEGRAL_HOLD_AUTO`, the default): the rig's 2 s in the
+            law's time, which follows the identified first mode
+            (:attr:`sensorless.damped_pid.ControlOptions.integral_hold`): a softer chain
+            settles its integral more slowly.
         fault_reaction: on a fault (phase 9): 1 hold the motor at its angle at the fault
             (:mod:`sensorless.fault_reaction`), 0 release it (command 0 at once).
         fault_hold_time: the hold releases this long after the fault (s); 0: never.
@@ -288,7 +293,7 @@ class ControlConfig:
     dither: float = DITHER_AUTO
     dither_freq: float = DITHER_AUTO
     dither_trigger: float = DITHER_AUTO
-    integral_hold: float = 2.0
+    integral_hold: float = -1.0
     fault_reaction: int = 1
     fault_hold_time: float = 0.0
     tau_load_start: float = 0.0
@@ -299,7 +304,8 @@ class ControlConfig:
         require_non_negative("fault_hold_time", self.fault_hold_time)
         if not math.isfinite(self.tau_load_start):
             raise ParameterError("tau_load_start", self.tau_load_start, "must be finite")
-        require_non_negative("integral_hold", self.integral_hold)
+        if self.integral_hold != INTEGRAL_HOLD_AUTO:
+            require_non_negative("integral_hold", self.integral_hold)
         if self.dither != DITHER_AUTO:
             require_non_negative("dither", self.dither)
         if self.dither_freq != DITHER_AUTO:

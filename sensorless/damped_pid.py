@@ -45,7 +45,7 @@ from flexdrive_common import fixed_math
 from flexdrive_common import fixed_linalg
 from flexdrive_common.chain import chain_matrices
 from flexdrive_common.errors import ParameterError
-from sensorless.config import ControllerConfig
+from sensorless.config import INTEGRAL_HOLD_AUTO, ControllerConfig
 from sensorless.dither import (HuntDetector, RestDither, current_pole, dither_counts,
                                dither_frequency, dither_trigger)
 from sensorless.feedforward import ChainFeedForward
@@ -122,6 +122,11 @@ class ControlOptions:
             command is held (:meth:`~sensorless.dither.RestDither.motor_velocity`), which
             carries no count noise; False: the observer's predicted velocity, which does.
         dither_ramp: the dither's ramp-in time (s).
+        integral_hold: the default ``integral_hold`` (s; -1 there): when the integrator
+            first holds after the reference came to rest, once the arrival's transient
+            is over: the rig's 2 s, longer in the time of a slower law (a softer chain
+            settles its integral more slowly), never shorter (on a stiffer one the
+            arrival's swing outlasts the law's time; docs/design.md, section 3.8).
     """
 
     weights: LqrWeights = field(default_factory=LqrWeights)
@@ -138,6 +143,7 @@ class ControlOptions:
     hold_again: float = 3.0
     dither_friction: bool = True
     dither_ramp: float = 0.3
+    integral_hold: float = 2.0
 
     def scaled(self, scales: DriveScales) -> "ControlOptions":
         """These options (the rig's values, :data:`sensorless.scales.RIG`) carried to a
@@ -148,7 +154,8 @@ class ControlOptions:
                        hunt_after=self.hunt_after * ft, hunt_window=self.hunt_window * ft,
                        hold_torque=self.hold_torque * scales.factor(torque=1),
                        hold_tau=self.hold_tau * ft, hold_again=self.hold_again * ft,
-                       dither_ramp=self.dither_ramp * ft)
+                       dither_ramp=self.dither_ramp * ft,
+                       integral_hold=self.integral_hold * max(1.0, ft))
 
 
 def _augmented(dm: DiscreteModel, j: int) -> tuple[np.ndarray, np.ndarray]:
@@ -279,9 +286,10 @@ class DampedPid:
         #: what the law has to say for the log (the supervisor takes them as notes)
         self.events: list[str] = []
         # ... and the integrator held once arrived (sensorless.integral)
-        self.hold = (IntegralHold(self.traj.t_end + c.integral_hold, self.opt.hold_torque,
+        t_int = self.opt.integral_hold if c.integral_hold == INTEGRAL_HOLD_AUTO else c.integral_hold
+        self.hold = (IntegralHold(self.traj.t_end + t_int, self.opt.hold_torque,
                                   self.opt.hold_tau, self.opt.hold_again, cfg.h)
-                     if c.integral_hold > 0.0 and math.isfinite(self.traj.t_end) else None)
+                     if t_int > 0.0 and math.isfinite(self.traj.t_end) else None)
         # [K dx, K_pid dx] with dx = x_next - (x_ref + defl) (module docstring), one
         # fixed-order sum per row over (x_next, x_ref, defl), and with the dither
         # running over (x_next, x_ref, defl, x_d)

@@ -27,6 +27,10 @@ so ``sensorless.fits.told_stiffness`` is the plant's ``k``) and its true angles.
   where the velocity path with the current loop lags 90 deg; experiment 1's loop
   oscillated (88 % of its commands at the limit) and identification faulted.  Experiment
   1 is now stopped and runs again once, slower and with no velocity filter.
+* Joints 4x and 5x softer (the first mode 2x lower, the law's time 2x the rig's): the
+  integrator held from the rig's 2 s after arriving, before the slower loop had settled
+  it, and the load stayed 0.078 / 0.081 deg off.  ``integral_hold``'s default is now the
+  rig's 2 s in the law's time.
 """
 from __future__ import annotations
 
@@ -62,9 +66,10 @@ def _drive(stiffness: float = 1.0, motor: float = 1.0, cpr: int = 8000,
 @pytest.mark.slow
 @pytest.mark.parametrize("stiffness, motor, cpr, bw_h", [
     (16.0, 1.0, 8000, 0.0), (1.0, 0.125, 8000, 0.0), (16.0, 1.0, 4000, 0.0),
-    (8.0, 1.0, 8000, 0.8), (16.0, 1.0, 8000, 0.8)],
+    (8.0, 1.0, 8000, 0.8), (16.0, 1.0, 8000, 0.8), (0.25, 1.0, 8000, 0.0), (0.2, 1.0, 8000, 0.0)],
     ids=["joints_16x_stiffer", "motor_8x_lighter", "joints_16x_stiffer_4000_counts",
-         "joints_8x_stiffer_current_loop_0.8_per_h", "joints_16x_stiffer_current_loop_0.8_per_h"])
+         "joints_8x_stiffer_current_loop_0.8_per_h", "joints_16x_stiffer_current_loop_0.8_per_h",
+         "joints_4x_softer", "joints_5x_softer"])
 def test_the_drive_reaches_the_targets(stiffness: float, motor: float, cpr: int,
                                        bw_h: float) -> None:
     rig, par = _drive(stiffness, motor, cpr, bw_h)

@@ -66,7 +66,7 @@ def test_state_round_trip() -> None:
 
 def test_a_negative_hold_time_is_refused() -> None:
     with pytest.raises(ParameterError, match="integral_hold"):
-        ControllerConfig.from_parameters({"integral_hold": -1.0})
+        ControllerConfig.from_parameters({"integral_hold": -0.5})
 
 
 # A rig drawn by benchmarks/random_rigs.py (seed 3, draw 171): 2000 counts, 2.3x the rig's

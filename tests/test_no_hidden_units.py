@@ -58,7 +58,7 @@ KIND = {
     **{f"damped_pid.LqrWeights.{f}": CARRIED for f in ("w_energy", "w_pos", "w_int")},
     **{f"damped_pid.ControlOptions.{f}": CARRIED for f in (
         "friction_eps", "hunt_after", "hunt_window", "hold_torque", "hold_tau", "hold_again",
-        "dither_ramp")},
+        "dither_ramp", "integral_hold")},
     **{f"kalman.KalmanTuning.{f}": CARRIED for f in ("w_motor", "w_load", "w_dm", "t_leak", "t_bias")},
     **{f"monitor.MonitorConfig.{f}": CARRIED for f in ("t_limit", "t_window", "t_settle")},
 }
@@ -148,6 +148,8 @@ def test_the_carried_defaults_scale_with_their_dimension(S: float, F: float) -> 
     check(o.friction_eps, o0.friction_eps, time=-1)
     for name in ("hunt_after", "hunt_window", "hold_tau", "hold_again", "dither_ramp"):
         check(getattr(o, name), getattr(o0, name), time=1)
+    # a time, never shorter than the rig's (ControlOptions.integral_hold)
+    assert o.integral_hold == pytest.approx(o0.integral_hold * max(1.0, 1.0 / F), rel=1e-12)
     check(o.hold_torque, o0.hold_torque, torque=1)
     k, k0 = KalmanTuning().scaled(sc), KalmanTuning()
     check(k.w_motor, k0.w_motor, torque=1, time=0.5)
