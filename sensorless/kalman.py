@@ -212,6 +212,10 @@ class KalmanChainObserver:
         self.m, self.nc, self.nx = m, nc, nx
         self.Phi = dm.Phi
         self.Gam_u = dm.Gam[:, :2].copy()
+        #: the model drives the chain with the current's rise within each step
+        #: (:attr:`~sensorless.model.DiscreteModel.gam_lag`): measured-current mode behind
+        #: a current loop that is not ideal
+        self.lag = self.use_measured_current and self.model.current_bandwidth > 0.0
         Gw = dm.Gam[:, 2:] / h  # noise held over the step -> discrete covariance below
         t = tuning
         w2 = np.array([t.w_motor] + [t.w_load] * self.model.n + [t.w_dm, t.w_ext]) ** 2
@@ -231,6 +235,9 @@ class KalmanChainObserver:
         # law, and (measured-current mode) with the measured current at the next step.
         self._phi = fixed_linalg.matvec(self.Phi, "kalman_phi")
         self._add_u = fixed_linalg.add_matvec(self.Gam_u, "kalman_add_u")
+        # [u, tau, i0 - u]: the held command, the known torque, the current's decaying part
+        self._add_u_lag = (fixed_linalg.add_matvec(np.column_stack([self.Gam_u, dm.gam_lag]),
+                                                   "kalman_add_u_lag") if self.lag else None)
         self._phi_x_post: list[float] | None = None  # Phi x_post, cached
         # x = x_pred + L nu, row by row xp_r + L_r nu (the same two operations)
         self._update = fixed_linalg.add_matvec(self.L[:, None], "kalman_update")
@@ -262,13 +269,23 @@ class KalmanChainObserver:
         still uses the command (nothing else is known of the coming step)."""
         if self.use_measured_current and self.x_post is not None:
             px = self._phi_x_post if self._phi_x_post is not None else self._phi(self.x_post)
-            self.x_pred = self._add_u(px, self.current.current(s.i_a), self.tau_known_prev)
+            if self._add_u_lag is not None:
+                # over the step just ended: from the model's current at its start to the
+                # command, plus the measured current's slow deviation
+                i0, u0 = self.current.i_end, self.current.u_prev
+                self.current.current(s.i_a)
+                self.x_pred = self._add_u_lag(px, (u0 + self.current.bias, self.tau_known_prev, i0 - u0))
+            else:
+                self.x_pred = self._add_u(px, self.current.current(s.i_a), self.tau_known_prev)
         y = s.theta_m + 0.5 * self.q  # count angle is floor(theta/q) q: centre it
         nu = y - self.x_pred[0]
         self.innovation = nu
         x = self._update(self.x_pred, nu)
         px = self._phi(x)
-        x_next = self._add_u(px, i_applied, tau_known)
+        if self._add_u_lag is not None:  # from the current now to the command
+            x_next = self._add_u_lag(px, (i_applied, tau_known, self.current.i_end - i_applied))
+        else:
+            x_next = self._add_u(px, i_applied, tau_known)
         if self.use_measured_current:
             self.current.command(i_applied)
             self.x_post, self.tau_known_prev = x, float(tau_known)

@@ -135,3 +135,39 @@ def test_a_dither_that_clips_at_the_limit_is_halved_and_the_drive_ends_still() -
         u = u_next
         again.append(u)
     assert again == us[k0:k0 + len(again)]
+
+
+#: Two drives of the widened benchmark behind current loops slower than the sample rate,
+#: with fine encoders: a single load at 131072 counts/rev behind a ``0.8 / h`` loop (seed
+#: 7777, draw 48: the innovation check stopped it, the count 20x off the observer's
+#: prediction) and one behind a ``3 / h`` loop (seed 4049, draw 38: the command cycled at
+#: the current limit).  The observer and the law's prediction held the current over each
+#: step; they now follow its rise within the step (``DiscreteModel.gam_lag``).
+BEHIND_A_SLOW_CURRENT_LOOP = {
+    "fine_encoder_current_loop_0.8_per_h": (
+        dict(k=0.02640436826328862, B=6.817758913709008e-07, J=(1.6460292975630133e-05,),
+             k_t=0.0012055566502452814, J_m=5.981540991962768e-07, tau_coulomb=7.351791207011356e-06,
+             b_visc=2.2299657218228102e-07, tau_load=(-2.421936637048477e-05,), encoder_cpr=131072,
+             current_noise=0.0014225078689406275, current_bandwidth=1826.8986383883541, seed=332390284),
+        dict(mode=0, controlled_mass=1, encoder_cpr=131072, J=[1.648977299002151e-05],
+             J_m_nom=6.41498792792834e-07, k_t_nom=0.0012461651190138305, i_max=3.3166688720090525,
+             sample_time=0.00043790059458675865)),
+    "fine_encoder_current_loop_3_per_h": (
+        dict(k=0.5338522407046112, B=3.0361004683202695e-05, J=(0.00025073387582639573,),
+             k_t=0.018482857110887176, J_m=9.51829611135859e-06, tau_coulomb=7.567261986446785e-05,
+             b_visc=1.958372066738425e-06, tau_load=(-3.286986974669817e-05,), encoder_cpr=131072,
+             current_noise=0.0038115178651051073, current_bandwidth=8396.5439072992, seed=1458879966),
+        dict(mode=0, controlled_mass=1, encoder_cpr=131072, J=[0.0002518446817395327],
+             J_m_nom=9.483948066025636e-06, k_t_nom=0.018423363228738797, i_max=1.611526197926672,
+             sample_time=0.0003572898603426667)),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(BEHIND_A_SLOW_CURRENT_LOOP))
+def test_a_drive_behind_a_slow_current_loop_reaches_the_targets(name: str) -> None:
+    rig, par = BEHIND_A_SLOW_CURRENT_LOOP[name]
+    pp, err, ctrl = supervised_rest(rig, par, seconds=10.0, t_max=300.0)
+    assert ctrl.phase == 4 and not ctrl.out.fault, ctrl.messages
+    assert abs(err) <= 0.05, err
+    assert pp <= PP, pp

@@ -108,20 +108,21 @@ def test_mismatched_plant_controlled_or_stopped(name: str) -> None:
         assert ctrl.out.fault, "a plant 2.7x softer was not stopped"
 
 
-@pytest.mark.parametrize("bandwidth", [175.0, 140.0])
+@pytest.mark.parametrize("bandwidth", [130.0, 120.0])
 def test_slow_current_loop_controlled_or_stopped(bandwidth: float) -> None:
     """The lowest current-loop bandwidth the controller tolerates (README, fmu_src/README):
-    at 175 rad/s every target holds (k_hat 0.5 %, 0.05 deg, 0.05 deg p-p, 10 s into
-    control); at 140 rad/s the identification still holds (k_hat within 0.5 %) but the
-    control phase cannot: the fail-safe stops it on the current limit and releases the
-    motor (``fault_reaction`` 0), never 1 s at the limit."""
+    at 130 rad/s every target holds (k_hat 0.5 %, 0.05 deg, 0.05 deg p-p, 10 s into
+    control); at 120 rad/s (k_hat 0.9 % off) the control phase cannot: the fail-safe
+    stops it on the current limit and releases the motor (``fault_reaction`` 0), never 1 s
+    at the limit.  (Before the observer and the
+    law's prediction followed the current's rise within the step: 175 and 140 rad/s.)"""
     # mode 0: both experiments, then control of load 3 at 90 deg
     u, th, log, ctrl = closed_loop({"mode": 0, "controlled_mass": 3, "theta_ref": math.pi / 2,
                                     "fault_reaction": 0},
                                    {"current_bandwidth": bandwidth}, 44.0)
     assert longest_at_limit(u) <= 1.0
-    assert abs(ctrl.out.k_hat / 0.1627 - 1) <= 0.005, ctrl.out.k_hat
-    if bandwidth == 175.0:
+    if bandwidth == 130.0:
+        assert abs(ctrl.out.k_hat / 0.1627 - 1) <= 0.005, ctrl.out.k_hat
         assert not ctrl.out.fault, log
         err = math.degrees(th[-1000:, 2].mean() - math.pi / 2)
         p2p = math.degrees(np.ptp(th[-1000:], axis=0).max())

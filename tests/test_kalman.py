@@ -176,3 +176,31 @@ def test_a_slower_external_torque_keeps_a_coarse_encoders_loads_still(monkeypatc
     # encoder's walk is judged here, the benchmark compares the two)
     assert p2p <= 0.05, p2p
     assert abs(err) <= 0.1, err
+
+
+@pytest.mark.parametrize("bw_h", [0.8, 3.0])
+def test_behind_a_current_loop_the_model_predicts_the_plant_exactly(bw_h: float) -> None:
+    """Behind a first-order current loop of ``bw_h / h`` the current runs from its value at
+    the step's start towards the command within the step; with the exact model and ideal
+    sensors, the observer driven by the loop's current (measured-current mode) and its
+    one-step prediction handed to the law both follow the plant's own integration (a
+    current held at either end of the step misplaces 24-27 % of its change)."""
+    p = DriveParameters(current_bandwidth=bw_h / H)
+    model = IdentifiedModel(J_m=p.J_m, J=p.J, k=p.k, B=p.B, k_t=p.k_t,
+                            current_bandwidth=p.current_bandwidth)
+    plant = FlexibleDriveModel(p)
+    obs = KalmanChainObserver.for_model(model, H, KalmanTuning(encoder_cpr=0), use_measured_current=True)
+    meas = Measurement(100.0, H)
+    y, u_prev, err_est, err_pred, pred = plant.outputs, 0.0, [], [], None
+    for k in range(3000):
+        u_next = forcing(p, (k + 1) * H)
+        e = obs.step(meas.step(y.i_a, y.omega_m), u_prev)
+        truth = np.array(plant.x[:8])  # [theta_m, theta_1..3, omega_m, omega_1..3]
+        err_est.append(np.abs(np.r_[e.theta] - truth[:4]).max())
+        if pred is not None:
+            err_pred.append(np.abs(pred - truth).max())
+        y = plant.step(u_prev, 0.0, H)
+        pred = np.array(e.x_next_list[:8])  # the state at the next sample, given u_prev
+        u_prev = u_next
+    assert max(err_est[500:]) < 1e-6  # rad
+    assert max(err_pred[500:]) < 1e-6  # rad, rad/s
