@@ -241,6 +241,9 @@ class ActuatorExperiment(_Experiment):
         slowdown: the motor loop's (:class:`~sensorless.excitation.MotorLoop`): a rerun's,
             after a run whose command sat at the current limit.
         theta_m0: the count angle at the start (rad): the profile runs from it.
+        time_factor: the run's times (and its motor loop's, as ``slowdown``) this many
+            times the drive's: a rerun on a chain whose first mode is this much slower than
+            the rig's (the speeds kept, so the travel grows with it).
         travel_limit: the farthest the reference may go from the start (rad; 0: free);
             beyond it the profile is centred on the start and its speeds scaled by
             :attr:`speed_factor` (docs/design.md, section 3.3); refused (ParameterError)
@@ -256,9 +259,12 @@ class ActuatorExperiment(_Experiment):
     def __init__(self, drive: DriveData, speeds: tuple[float, float] = (2.0, 6.0),
                  t_ramp: float = 0.8, t_plateau: float = 1.1, t_window: float = 0.75,
                  t_rest: float = 0.3, t_final: float = 1.2, cycloidal: bool = True,
-                 slowdown: float = 1.0, theta_m0: float = 0.0, travel_limit: float = 0.0) -> None:
+                 slowdown: float = 1.0, theta_m0: float = 0.0, travel_limit: float = 0.0,
+                 time_factor: float = 1.0) -> None:
         super().__init__(drive.sample_time)
         require_non_negative("travel_limit", travel_limit)
+        if not time_factor >= 1.0:
+            raise ParameterError("time_factor", time_factor, "must be >= 1")
         for name, val in (("t_ramp", t_ramp), ("t_plateau", t_plateau), ("t_window", t_window)):
             require_positive(name, val)
         if not (len(speeds) == 2 and 0.0 < speeds[0] < speeds[1]):
@@ -268,7 +274,7 @@ class ActuatorExperiment(_Experiment):
         # the rig's speeds and times carried to this drive (sensorless.scales): the same
         # share of the peak torque on the ramps, the same travel
         scales = DriveScales.for_experiments(drive)
-        ft = scales.factor(time=1)
+        ft = scales.factor(time=1) * float(time_factor)
         v1, v2 = float(speeds[0]) * scales.factor(time=-1), float(speeds[1]) * scales.factor(time=-1)
         times = (t_rest * ft, t_ramp * ft, t_plateau * ft, t_window * ft, t_final * ft)
         seg, self.plateaus = self._segments(v1, v2, 0.0, *times)
@@ -293,8 +299,8 @@ class ActuatorExperiment(_Experiment):
         self.n_steps = int(round(self.profile.duration / self.h))
         self.J_total = drive.J_m_nom + float(sum(drive.J))
         self.loop = MotorLoop(self.J_total, drive.k_t_nom, self.h, drive.i_max, scales,
-                              drive.J_m_nom, slowdown=slowdown)
-        self._watch(drive.i_max, MonitorConfig().scaled(scales).t_window)
+                              drive.J_m_nom, slowdown=slowdown * float(time_factor))
+        self._watch(drive.i_max, MonitorConfig().scaled(scales).t_window * float(time_factor))
         self.theta_m0 = float(theta_m0)
 
     def _segments(self, v1: float, v2: float, centre: float, t_rest: float, t_ramp: float,
@@ -449,9 +455,12 @@ class ChainExperiment(_Experiment):
         self.S_total = float(sum(drive.J))
         chain_kd = (None if k_est is None
                     else MOTOR_LOOP_KD_PER_SQRT_KJ * math.sqrt(k_est * drive.J[0]))
+        # in the band's time where it is slower than the drive's (as the times above):
+        # against a chain that much softer than the rig's, a loop in the drive's time pins
+        # the motor and leaves the chain undamped by it (docs/design.md, section 3.3)
         self.loop = MotorLoop(drive.J_m_nom + self.S_total, actuator.k_t, h, drive.i_max,
                               DriveScales.for_experiments(drive), drive.J_m_nom, chain_kd,
-                              slowdown)
+                              slowdown * max(1.0, per / ft))
         self.theta_m0 = float(theta_m0)
         self.w_hat = 0.0  # rigid-motion velocity (Eq. 10, c1 = c2 = 0), end of step
         self.theta_hat_rigid = 0.0

@@ -29,7 +29,7 @@ from sensorless.config import MODE_CONTROL, MODE_IDENTIFY, LAW_PAPER, LAW_PRODUC
 from sensorless.damped_pid import DampedPid
 from sensorless.dither import PeriodMean, dither_counts
 from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
-from sensorless.experiments import (BAND_RUNS, EXP1_RUNS, F_INIT_RIG, PERIODS_FACTOR_MAX,
+from sensorless.experiments import (BAND_RUNS, BAND_TOLERANCE_OCTAVES, EXP1_RUNS, F_INIT_RIG, PERIODS_FACTOR_MAX,
                                     SATURATION_SHARE_MAX,
                                     ActuatorExperiment, ChainExperiment, band_for, band_stands,
                                     highest_band)
@@ -114,6 +114,8 @@ class SensorlessController:
         #: that oscillated; experiment 2 starts from experiment 1's) and the runs of
         #: experiment 1 so far
         self.exp1_slowdown = self.loop_slowdown = 1.0
+        #: experiment 1's times per the drive's: more where the chain is slower than the rig's
+        self.exp1_time = 1.0
         self.exp1_runs = 1
         self.periods_factor = 1  # experiment 2's analysis periods per its rule's
         #: the best earlier run of experiment 2 the identification check accepts, and
@@ -241,7 +243,8 @@ class SensorlessController:
 
     def _start_actuator_experiment(self, theta_m0: float) -> None:
         self.exp = ActuatorExperiment(self.cfg.drive, slowdown=self.exp1_slowdown, theta_m0=theta_m0,
-                                      travel_limit=self.cfg.identification.travel_limit)
+                                      travel_limit=self.cfg.identification.travel_limit,
+                                      time_factor=self.exp1_time)
 
     def _loop_slows(self, chain: ChainEstimate) -> bool:
         """Whether the run's command sat at the current limit for more than
@@ -345,6 +348,20 @@ class SensorlessController:
         self.band_runs += 1
         self.f_init = f_new
         self.k_est = k_hat if math.isfinite(k_hat) and k_hat > 0.0 else None
+        t_band = F_INIT_RIG / f_new / DriveScales.for_experiments(d).factor(time=1)
+        if t_band > self.exp1_time * 2.0 ** BAND_TOLERANCE_OCTAVES:
+            # experiment 1's momentum balance between its plateaus takes the chain as
+            # rigid: on a chain this much slower its loads still swing from the ramps
+            # within the windows (k_t 33 % off, a phantom Coulomb friction, on joints 10x
+            # softer); again in the chain's time, then experiment 2 on the new band
+            self.exp1_time = t_band
+            self._start_actuator_experiment(self.measure.angle.value)
+            for needs in experiment_needs(self.cfg, self.exp)[:1]:
+                check_travel(self.cfg, needs)
+                self.notes.append(f"experiment 1 again in the chain's time ({t_band:.3g}x): "
+                                  + needs.line(d.i_max))
+            self._set_phase(P_EXP1)
+            return True
         self._start_chain_experiment(self.actuator, self.measure.angle.value)
         return True
 
@@ -610,6 +627,7 @@ class SensorlessController:
             "out": asdict(self.out), "f_init": self.f_init, "band_runs": self.band_runs,
             "k_est": self.k_est, "loop_slowdown": self.loop_slowdown,
             "exp1_runs": self.exp1_runs, "exp1_slowdown": self.exp1_slowdown,
+            "exp1_time": self.exp1_time,
             "periods_factor": self.periods_factor, "best_top": self.best_top,
             "best_chain": self.best_chain.to_dict() if self.best_chain else None,
             "t_now": self.t_now, "t_phase": self.t_phase, "theta_hold": self.theta_hold,
@@ -640,6 +658,7 @@ class SensorlessController:
         self.f_init, self.band_runs, self.k_est = st["f_init"], int(st["band_runs"]), st["k_est"]
         self.loop_slowdown = float(st["loop_slowdown"])
         self.exp1_runs, self.exp1_slowdown = int(st["exp1_runs"]), float(st["exp1_slowdown"])
+        self.exp1_time = float(st["exp1_time"])
         self.periods_factor = int(st["periods_factor"])
         self.best_chain = ChainEstimate.from_dict(st["best_chain"]) if st["best_chain"] else None
         self.best_top = float(st["best_top"])

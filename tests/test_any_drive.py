@@ -31,6 +31,14 @@ so ``sensorless.fits.told_stiffness`` is the plant's ``k``) and its true angles.
   integrator held from the rig's 2 s after arriving, before the slower loop had settled
   it, and the load stayed 0.078 / 0.081 deg off.  ``integral_hold``'s default is now the
   rig's 2 s in the law's time.
+* Joints 10x softer (the first mode 5.5 rad/s, its period 1.1 s against experiment 1's
+  0.75 s plateau windows): experiment 1's rigid momentum balance read the swinging loads
+  as k_t 33 % low and a 2.6 mN m Coulomb friction that is not there, and experiment 2's
+  loop, in the drive's time, pinned the motor against the soft chain: k 38 % low and an
+  interval of 13.6 %, a fault.  Experiment 1 now runs again in the chain's time once the
+  band moves below the rig's, and experiment 2's loop is in its band's time: k within
+  0.06 %.  At rest its loads still wander 0.02-0.06 deg (the friction's dead band at the
+  loads, tau_c / k, is 10x the rig's), so it is not among the drives tested here.
 """
 from __future__ import annotations
 
@@ -38,9 +46,11 @@ import json
 
 import pytest
 
+from flexdrive_common.chain import modal_frequencies
 from plain_loops import rest_figures, supervised_rest
 from plant_models.flexible_drive_model import DEFAULT_J, DriveParameters, FlexibleDriveModel
 from sensorless.config import ControllerConfig
+from sensorless.experiments import F_INIT_RIG, band_for
 from sensorless.supervisor import SensorlessController
 
 #: the p-p target (deg); the final error's is the README's for the encoder (0.1 deg where
@@ -72,8 +82,13 @@ def _drive(stiffness: float = 1.0, motor: float = 1.0, cpr: int = 8000,
          "joints_4x_softer", "joints_5x_softer"])
 def test_the_drive_reaches_the_targets(stiffness: float, motor: float, cpr: int,
                                        bw_h: float) -> None:
+    """Judged 10 s into control in the law's time: a chain whose first mode sits on a
+    slower band than the rig's is controlled that much slower (the invariance in time,
+    tests/test_invariance.py): 20 s for joints 4x and 5x softer."""
     rig, par = _drive(stiffness, motor, cpr, bw_h)
-    pp, err, ctrl = supervised_rest(rig, par, seconds=10.0, t_max=300.0)
+    w1 = float(modal_frequencies(rig["J_m"], rig["J"], rig["k"])[0])
+    t_law = max(1.0, F_INIT_RIG / band_for(w1))
+    pp, err, ctrl = supervised_rest(rig, par, seconds=10.0 * t_law, t_max=400.0)
     assert ctrl.phase == 4 and not ctrl.out.fault, ctrl.messages
     assert abs(ctrl.out.k_hat / rig["k"] - 1.0) <= K_TOL, (ctrl.out.k_hat, rig["k"])
     assert abs(err) <= (0.1 if 360.0 / cpr > 0.05 else 0.05), err
