@@ -17,8 +17,10 @@ measures and commands (never on the plant's truth).  Each check has a physical b
   swings once; the angle, not the measured velocity: at 2000 counts one count per
   step reads as 3.1 rad/s, and a motor toggling one count is still);
 * ``innovation``: the observer's innovation (count angle minus its prediction),
-  low-passed over ``t_window``, above ``innovation_counts`` counts (or ``sigma`` rad
-  for an ideal encoder): the model no longer explains the motor's motion;
+  low-passed over ``t_window``, above ``innovation_counts`` counts, and never below
+  ``sigma`` rad, the bound of an ideal encoder (a finer count is no reason for a tighter
+  bound: at 2^20 counts/rev 20 counts are 1.2e-4 rad, which models good enough to
+  control exceeded): the model no longer explains the motor's motion;
 * ``prediction`` (a counting encoder, at rest): the model's prediction of the motor's
   count ``prediction_horizon`` first-mode periods ahead (:class:`CountPrediction`)
   errs, in rms over each window of ``prediction_window`` periods, by more than the
@@ -277,7 +279,7 @@ class Monitor:
         self.n_window = max(1, int(round(cfg.t_window / h)))
         self.window = CountSpan()  # the count angle's range in the current window
         self.swinging = 0  # windows in a row whose span exceeded span_max
-        self.nu_max = cfg.innovation_counts * q if q > 0 else cfg.sigma
+        self.nu_max = max(cfg.innovation_counts * q, cfg.sigma) if q > 0 else cfg.sigma
         self.at_rest_checks = at_rest_checks
         self.a = fixed_math.exp(-h / cfg.t_window)  # window as a first-order average
         self.limit = LimitWatch(i_max, h, cfg.t_window)

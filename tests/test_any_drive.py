@@ -186,3 +186,26 @@ def test_a_drive_behind_a_slow_current_loop_reaches_the_targets(name: str) -> No
     assert ctrl.phase == 4 and not ctrl.out.fault, ctrl.messages
     assert abs(err) <= 0.05, err
     assert pp <= PP, pp
+
+
+#: A drive with a 20-bit encoder (widened benchmark, seed 9191, draw 85: two loads, a
+#: 0.8 / h current loop, the controller told J_m 13 % light).  The innovation check's
+#: 20 counts are 1.2e-4 rad here: the check stopped it 108 s in, though it controls it
+#: within 0.0001 deg without the check.  Its bound now never falls below an ideal
+#: encoder's (``MonitorConfig.sigma``).
+TWENTY_BIT = (
+    dict(k=20.0334738104738, B=0.0005057794150266732, J=(0.0032271026757038353, 0.0029161996292622378),
+         k_t=0.2642077864817317, J_m=0.0001580234350162873, tau_coulomb=0.00012079569400198016,
+         b_visc=1.0478872165985016e-05, tau_load=(0.0, -0.003924894110443012), encoder_cpr=1048576,
+         current_noise=0.0015695471761310235, current_bandwidth=2378.152606111796, seed=1780861563),
+    dict(mode=0, controlled_mass=1, encoder_cpr=1048576, J=[0.003190825711468827, 0.002924749412390025],
+         J_m_nom=0.00013811138873341542, k_t_nom=0.26829293696539075, i_max=0.7263422789364613,
+         sample_time=0.00033639556937768375))
+
+
+@pytest.mark.slow
+def test_a_twenty_bit_encoder_is_not_held_to_a_tighter_bound_than_an_ideal_one() -> None:
+    pp, err, ctrl = supervised_rest(*TWENTY_BIT, seconds=10.0, t_max=300.0)
+    assert ctrl.phase == 4 and not ctrl.out.fault, ctrl.messages
+    assert abs(err) <= 0.05, err
+    assert pp <= PP, pp
