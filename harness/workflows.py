@@ -239,12 +239,13 @@ def identify(sets: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice()) 
         f"controller.{n}" for n in IDENTIFIED if f"controller.{n}" not in scn.record)))
     scn = scn.with_overrides(parse_set(sets)).on_fmus(fmus.plant, fmus.controller)
     (run,) = run_points(scn, out_dir, fmus)
-    # a drive unlike the rig may run experiment 2 again on its own band (f_init -1): give
-    # it the time, up to four times the scenario's
-    for _ in range(2):
-        if _STILL_IN_EXPERIMENT_2 not in run.fault:
+    # a drive unlike the rig may run experiment 2 again on its own band (f_init -1), and
+    # on a chain slower than the rig's experiment 1 again in its time: give it the time,
+    # up to eight times the scenario's
+    for _ in range(3):
+        if not any(s in run.fault for s in _STILL_IDENTIFYING):
             break
-        log.info("identify: experiment 2 runs again on another band; %g s more", scn.duration)
+        log.info("identify: the experiments run again for this drive; %g s more", scn.duration)
         scn = replace(scn, duration=2 * scn.duration)
         (run,) = run_points(scn, out_dir, fmus)
     tr = run.traces
@@ -254,8 +255,8 @@ def identify(sets: Sequence[str], out_dir: Path, fmus: FmuChoice = FmuChoice()) 
     return Identification(scn, values, run.path, run.fault, notes)
 
 
-#: how a run that ended inside experiment 2 reads (harness.runner.controller_verdict)
-_STILL_IN_EXPERIMENT_2 = "its last phase was 2 "
+#: how a run that ended inside experiment 1 or 2 reads (harness.runner.controller_verdict)
+_STILL_IDENTIFYING = ("its last phase was 1 ", "its last phase was 2 ")
 
 #: The controller's outputs ``identify`` prints (mode 1 sets them in experiments 1, 2).
 IDENTIFIED = ("k_hat", "k_hat_ci", "B_hat", "B_hat_ci", "k_t_hat", "tau_coulomb_hat",
