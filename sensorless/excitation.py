@@ -109,13 +109,10 @@ class MultiSine:
         self.phase = -math.pi * ls * (ls - 1) / n_lines if schroeder else np.zeros(n_lines)
         self.amp = np.full(n_lines, float(amplitude))
         tt = np.arange(self.N0) * h
-        vel = (self.amp[:, None] * self.w[:, None]
-               * fixed_math.sincos_array(self.w[:, None] * tt + self.phase[:, None])[1]).sum(axis=0)
-        self.peak_speed = float(np.max(np.abs(vel)))
-        ang = (self.amp[:, None]
-               * fixed_math.sincos_array(self.w[:, None] * tt + self.phase[:, None])[0]).sum(axis=0)
+        s, c = fixed_math.sincos_array(self.w[:, None] * tt + self.phase[:, None])
+        self.peak_speed = float(np.max(np.abs((self.amp[:, None] * self.w[:, None] * c).sum(axis=0))))
         #: the largest angle over a period (rad, from the mean)
-        self.peak_angle = float(np.max(np.abs(ang)))
+        self.peak_angle = float(np.max(np.abs((self.amp[:, None] * s).sum(axis=0))))
         # per step in Python floats (a handful of lines: numpy's per-call cost dominates)
         self._lines = list(zip(self.w.tolist(), self.phase.tolist(), self.amp.tolist()))
 

@@ -120,9 +120,9 @@ class Records:
         i_ref: the command computed at each sample (A), applied over the step after it
             (the current-loop fit, :func:`sensorless.current.fit_current_loop`).
         i_coulomb: the identified Coulomb friction as current at each sample (A), at the
-            reference's direction, taken off ``i_a`` before the line spectra; empty where
-            the motor does not reverse in the analysis (the friction is then constant, off
-            the lines).
+            direction the counts moved (:meth:`ChainExperiment.records`), taken off ``i_a``
+            before the line spectra; empty where the motor does not reverse in the analysis
+            (the friction is then constant, off the lines).
     """
 
     h: float

@@ -279,7 +279,7 @@ class Monitor:
         self.n_window = max(1, int(round(cfg.t_window / h)))
         self.window = CountSpan()  # the count angle's range in the current window
         self.swinging = 0  # windows in a row whose span exceeded span_max
-        self.nu_max = max(cfg.innovation_counts * q, cfg.sigma) if q > 0 else cfg.sigma
+        self.nu_max = max(cfg.innovation_counts * q, cfg.sigma)  # q 0: an ideal encoder
         self.at_rest_checks = at_rest_checks
         self.a = fixed_math.exp(-h / cfg.t_window)  # window as a first-order average
         self.limit = LimitWatch(i_max, h, cfg.t_window)

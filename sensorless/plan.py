@@ -62,8 +62,12 @@ def experiment_needs(cfg: ControllerConfig, e1: ActuatorExperiment | None = None
     d = cfg.drive
     e1 = e1 if e1 is not None else ActuatorExperiment(d, travel_limit=cfg.identification.travel_limit)
     e2 = ChainExperiment(d, cfg.identification, ActuatorEstimate.nominal(d))
-    return [needs_of(e1, "experiment 1 (actuator)", e1.J_total, d.k_t_nom),
-            chain_needs(cfg, e2)]
+    return [actuator_needs(cfg, e1), chain_needs(cfg, e2)]
+
+
+def actuator_needs(cfg: ControllerConfig, exp: ActuatorExperiment) -> ExperimentNeeds:
+    """Experiment 1's needs, as ``exp`` runs."""
+    return needs_of(exp, "experiment 1 (actuator)", exp.J_total, cfg.drive.k_t_nom)
 
 
 def chain_needs(cfg: ControllerConfig, exp: ChainExperiment) -> ExperimentNeeds:

@@ -41,7 +41,7 @@ from sensorless.measurement import Measurement, Sample
 from sensorless.model import DiscreteModel, IdentifiedModel
 from sensorless.monitor import FaultDetected, Monitor, MonitorConfig, check_identification
 from sensorless.observers import ObserverBank
-from sensorless.plan import chain_needs, check_travel, experiment_needs
+from sensorless.plan import ExperimentNeeds, actuator_needs, chain_needs, check_travel, experiment_needs
 from sensorless.scales import RIG, DriveScales
 
 PHASES: dict[int, str] = {
@@ -154,8 +154,7 @@ class SensorlessController:
         else:
             self._start_actuator_experiment(0.0)
             for needs in experiment_needs(cfg, self.exp):
-                check_travel(cfg, needs)
-                self.notes.append(needs.line(cfg.drive.i_max))
+                self._plan(needs)
             self._set_phase(P_EXP1)
 
     @property
@@ -178,9 +177,7 @@ class SensorlessController:
                                    slowdown=self.loop_slowdown,
                                    periods_factor=self.periods_factor)
         if self.f_init is not None:  # a band of its own: what it needs, before it starts
-            needs = chain_needs(self.cfg, self.exp)
-            check_travel(self.cfg, needs)
-            self.notes.append(needs.line(self.cfg.drive.i_max))
+            self._plan(chain_needs(self.cfg, self.exp))
         self.f_init = self.exp.f_init
 
     def _actuator_again(self, exp: ActuatorExperiment, theta_m: float) -> bool:
@@ -240,6 +237,12 @@ class SensorlessController:
         if not self._rerun_slower(which, f"{what}: stopped,", theta_m):
             raise FaultDetected("current limit", f"{what}, also slowed: this drive's chain "
                                 "lies beyond what the motor loop can damp at this sample time")
+
+    def _plan(self, needs: ExperimentNeeds, prefix: str = "") -> None:
+        """An experiment about to run: refused if it needs more travel than
+        ``travel_limit``, else what it needs noted (``prefix`` first)."""
+        check_travel(self.cfg, needs)
+        self.notes.append(prefix + needs.line(self.cfg.drive.i_max))
 
     def _start_actuator_experiment(self, theta_m0: float) -> None:
         self.exp = ActuatorExperiment(self.cfg.drive, slowdown=self.exp1_slowdown, theta_m0=theta_m0,
@@ -356,10 +359,9 @@ class SensorlessController:
             # softer); again in the chain's time, then experiment 2 on the new band
             self.exp1_time = t_band
             self._start_actuator_experiment(self.measure.angle.value)
-            for needs in experiment_needs(self.cfg, self.exp)[:1]:
-                check_travel(self.cfg, needs)
-                self.notes.append(f"experiment 1 again in the chain's time ({t_band:.3g}x): "
-                                  + needs.line(d.i_max))
+            assert isinstance(self.exp, ActuatorExperiment)
+            self._plan(actuator_needs(self.cfg, self.exp),
+                       f"experiment 1 again in the chain's time ({t_band:.3g}x): ")
             self._set_phase(P_EXP1)
             return True
         self._start_chain_experiment(self.actuator, self.measure.angle.value)
