@@ -224,6 +224,66 @@ def modal_damping(dm: DiscreteModel, w_energy: float, r_v: float, r_dv: float) -
     return K_v
 
 
+def design_gains(cfg: ControllerConfig, dm: DiscreteModel,
+                 weights: LqrWeights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(K_pid, K, closed-loop eigenvalues)`` of :class:`DampedPid` on the model ``dm``
+    with the LQR ``weights`` (already scaled to the drive), ``u = -K z`` for
+    ``z = [x, xi, v_prev]`` (module docstring); refuses given gains whose closed loop is
+    unstable even with the damping.  Solved once per model and weights (``dm.memo``): the
+    observer's tuning (:mod:`sensorless.robustness`) and the law read the same gains
+    (read-only arrays)."""
+    c = cfg.control
+    key = ("damped_pid_design", weights, c.controlled_mass, c.gains_given, c.kp, c.kd, c.ki)
+    if key not in dm.memo:
+        out = _design(cfg, dm, weights)
+        for a in out:
+            a.setflags(write=False)
+        dm.memo[key] = out
+    return dm.memo[key]
+
+
+def law_gains(cfg: ControllerConfig, dm: DiscreteModel, scales: DriveScales,
+              options: ControlOptions | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`design_gains` with the weights :class:`DampedPid` uses on a drive of
+    ``scales`` (``options``' or the defaults', scaled)."""
+    return design_gains(cfg, dm, (options if options is not None else ControlOptions()).scaled(scales).weights)
+
+
+def _design(cfg: ControllerConfig, dm: DiscreteModel,
+            weights: LqrWeights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    mod, w, c = dm.model, weights, cfg.control
+    m = mod.n + 1
+    nc, j = 2 * m, c.controlled_mass
+    Pa, Ga = _augmented(dm, j)
+    K_pid = np.zeros(nc + 2)
+    if c.gains_given:
+        K_pid[j], K_pid[m + j], K_pid[nc] = c.kp, c.kd, c.ki
+        K = K_pid + modal_damping(dm, w.w_energy, 1.0, w.r_du)
+    else:
+        M, _, Kmat = chain_matrices(mod.J_m, mod.J, mod.k, mod.B)
+        Q = np.zeros((nc + 2, nc + 2))
+        Q[:m, :m] = w.w_energy * Kmat
+        Q[m:nc, m:nc] = w.w_energy * M
+        Q[j, j] += w.w_pos
+        Q[nc, nc] = w.w_int
+        K = lqr_rate(Pa, Ga, Q, 1.0, w.r_du)
+    # the closed loop: v_prev+ = v, the chain driven by u = -K z
+    Gc = Ga.copy()
+    Gc[nc + 1, 0] = 0.0
+    A_cl = Pa - Gc * K[None, :]  # outer product: elementwise
+    A_cl[nc + 1, :] = -(K - K_pid)
+    if K[nc] == 0.0:  # ki = 0: xi feeds nothing, its eigenvalue 1 is not the loop's
+        keep = [i for i in range(nc + 2) if i != nc]
+        A_cl = A_cl[np.ix_(keep, keep)]
+    eigs = np.linalg.eigvals(A_cl)
+    rho = float(np.max(np.abs(eigs)))
+    if c.gains_given and rho >= 1.0:
+        raise ParameterError("kp", c.kp, f"with kp = {c.kp:g}, ki = {c.ki:g}, kd = {c.kd:g} "
+                             f"the closed loop is unstable even with the modes damped "
+                             f"(largest |eigenvalue| {rho:.6f} per step)")
+    return K_pid, K, eigs
+
+
 class DampedPid:
     """Law 0 (module docstring).
 
@@ -303,38 +363,7 @@ class DampedPid:
         self._ref_rest: tuple[list[float], float] | None = None
 
     def _design(self, dm: DiscreteModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(K_pid, K, closed-loop eigenvalues)`` (module docstring); refuses gains whose
-        closed loop is unstable even with the damping."""
-        mod, w, c = self.model, self.opt.weights, self.cfg.control
-        m, nc, j = self.m, 2 * self.m, self.j
-        Pa, Ga = _augmented(dm, j)
-        K_pid = np.zeros(nc + 2)
-        if c.gains_given:
-            K_pid[j], K_pid[m + j], K_pid[nc] = c.kp, c.kd, c.ki
-            K = K_pid + modal_damping(dm, w.w_energy, 1.0, w.r_du)
-        else:
-            M, _, Kmat = chain_matrices(mod.J_m, mod.J, mod.k, mod.B)
-            Q = np.zeros((nc + 2, nc + 2))
-            Q[:m, :m] = w.w_energy * Kmat
-            Q[m:nc, m:nc] = w.w_energy * M
-            Q[j, j] += w.w_pos
-            Q[nc, nc] = w.w_int
-            K = lqr_rate(Pa, Ga, Q, 1.0, w.r_du)
-        # the closed loop: v_prev+ = v, the chain driven by u = -K z
-        Gc = Ga.copy()
-        Gc[nc + 1, 0] = 0.0
-        A_cl = Pa - Gc * K[None, :]  # outer product: elementwise
-        A_cl[nc + 1, :] = -(K - K_pid)
-        if K[nc] == 0.0:  # ki = 0: xi feeds nothing, its eigenvalue 1 is not the loop's
-            keep = [i for i in range(nc + 2) if i != nc]
-            A_cl = A_cl[np.ix_(keep, keep)]
-        eigs = np.linalg.eigvals(A_cl)
-        rho = float(np.max(np.abs(eigs)))
-        if c.gains_given and rho >= 1.0:
-            raise ParameterError("kp", c.kp, f"with kp = {c.kp:g}, ki = {c.ki:g}, kd = {c.kd:g} "
-                                 f"the closed loop is unstable even with the modes damped "
-                                 f"(largest |eigenvalue| {rho:.6f} per step)")
-        return K_pid, K, eigs
+        return design_gains(self.cfg, dm, self.opt.weights)
 
     # ------------------------------------------------------------------ per step
     def reference(self, t: float) -> tuple[np.ndarray, float]:

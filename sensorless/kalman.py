@@ -187,6 +187,37 @@ def _prior_covariance(Phi: np.ndarray, C: np.ndarray, Qd: np.ndarray, R: float) 
     raise ParameterError("model", "chain", "the Kalman Riccati equation has no solution")
 
 
+def kalman_gain(dm: DiscreteModel, tuning: KalmanTuning) -> np.ndarray:
+    """The steady-state filter gain ``L`` (nx,) of the count angle on the model ``dm``
+    with the noise model ``tuning``: ``x_post = x_pred + L (y - x_pred[0])``.  The count's
+    quantisation is white noise of variance ``q^2/12``."""
+    h, nx = dm.h, dm.nx
+    Gw = dm.Gam[:, 2:] / h  # noise held over the step -> discrete covariance below
+    t = tuning
+    w2 = np.array([t.w_motor] + [t.w_load] * dm.model.n + [t.w_dm, t.w_ext]) ** 2
+    Qd = fixed_linalg.matmul(Gw * w2[None, :], Gw.T) * h  # white noise of intensity w^2
+    C = np.zeros((1, nx))
+    C[0, 0] = 1.0
+    R = _count_variance(t)
+    P = _prior_covariance(dm.Phi, C, Qd, R)
+    return P[:, 0] / (float(P[0, 0]) + R)  # P C' / (C P C' + R), C = e_0'
+
+
+def innovation_sigma(dm: DiscreteModel, tuning: KalmanTuning) -> float:
+    """The innovation's standard deviation (rad) the noise model ``tuning`` expects on
+    ``dm``: ``sqrt(C P C' + R) = sqrt(R / (1 - L_0))``, ``P`` the a-priori covariance."""
+    return math.sqrt(_count_variance(tuning) / (1.0 - float(kalman_gain(dm, tuning)[0])))
+
+
+def _count_variance(tuning: KalmanTuning) -> float:
+    """The measurement's variance (rad^2): the count's ``q^2/12``, or ``sigma_angle^2``
+    with an ideal encoder."""
+    if tuning.encoder_cpr > 0:
+        q = 2.0 * math.pi / tuning.encoder_cpr
+        return q * q / 12.0
+    return tuning.sigma_angle * tuning.sigma_angle
+
+
 class KalmanChainObserver:
     """Steady-state Kalman filter of the identified chain, corrected by the count angle.
 
@@ -208,7 +239,7 @@ class KalmanChainObserver:
         self.model = dm.model
         self.use_measured_current = bool(use_measured_current)
         self.current = CurrentLoopModel(self.model.current_bandwidth, dm.h, tuning.t_bias)
-        m, nc, nx, h = dm.m, dm.nc, dm.nx, dm.h
+        m, nc, nx = dm.m, dm.nc, dm.nx
         self.m, self.nc, self.nx = m, nc, nx
         self.Phi = dm.Phi
         self.Gam_u = dm.Gam[:, :2].copy()
@@ -216,20 +247,8 @@ class KalmanChainObserver:
         #: (:attr:`~sensorless.model.DiscreteModel.gam_lag`): measured-current mode behind
         #: a current loop that is not ideal
         self.lag = self.use_measured_current and self.model.current_bandwidth > 0.0
-        Gw = dm.Gam[:, 2:] / h  # noise held over the step -> discrete covariance below
-        t = tuning
-        w2 = np.array([t.w_motor] + [t.w_load] * self.model.n + [t.w_dm, t.w_ext]) ** 2
-        Qd = fixed_linalg.matmul(Gw * w2[None, :], Gw.T) * h  # white noise of intensity w^2
-        C = np.zeros((1, nx))
-        C[0, 0] = 1.0
-        if t.encoder_cpr > 0:
-            self.q = 2.0 * math.pi / t.encoder_cpr
-            R = self.q * self.q / 12.0
-        else:
-            self.q = 0.0
-            R = t.sigma_angle * t.sigma_angle
-        P = _prior_covariance(self.Phi, C, Qd, R)
-        self.L = P[:, 0] / (float(P[0, 0]) + R)  # P C' / (C P C' + R), C = e_0'
+        self.q = 2.0 * math.pi / tuning.encoder_cpr if tuning.encoder_cpr > 0 else 0.0
+        self.L = kalman_gain(dm, tuning)
         # per step: x_next = Phi x + Gam_u [i, tau], one fixed-order sum per row.  Phi x
         # is computed once per step: with the command for the prediction handed to the
         # law, and (measured-current mode) with the measured current at the next step.

@@ -268,18 +268,23 @@ class Monitor:
             model's error in the motor's impedance).
         observer: the Kalman observer whose innovation :meth:`step` is given: the
             ``prediction`` check runs on its model and gains (None: no such check).
+        innovation_scale: the innovation bound's factor: the innovation's standard
+            deviation the observer's tuning expects per the default tuning's
+            (:mod:`sensorless.robustness`: a less certain motor, larger innovations).
     """
 
     def __init__(self, model: IdentifiedModel, i_max: float, h: float, q: float,
                  cfg: MonitorConfig = MonitorConfig(), at_rest_checks: bool = True,
-                 dither: float = 0.0, observer: KalmanChainObserver | None = None) -> None:
+                 dither: float = 0.0, observer: KalmanChainObserver | None = None,
+                 innovation_scale: float = 1.0) -> None:
         self.cfg, self.i_max, self.h = cfg, float(i_max), float(h)
         self.reach = model.n * model.k_t * i_max / model.k + cfg.margin
         self.span_max = cfg.angle_still + cfg.still_counts * q + 2.5 * dither
         self.n_window = max(1, int(round(cfg.t_window / h)))
         self.window = CountSpan()  # the count angle's range in the current window
         self.swinging = 0  # windows in a row whose span exceeded span_max
-        self.nu_max = max(cfg.innovation_counts * q, cfg.sigma)  # q 0: an ideal encoder
+        # q 0: an ideal encoder
+        self.nu_max = max(cfg.innovation_counts * q, cfg.sigma) * float(innovation_scale)
         self.at_rest_checks = at_rest_checks
         self.a = fixed_math.exp(-h / cfg.t_window)  # window as a first-order average
         self.limit = LimitWatch(i_max, h, cfg.t_window)

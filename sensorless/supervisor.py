@@ -24,9 +24,9 @@ from typing import Any, Callable
 import numpy as np
 
 from flexdrive_common.chain import modal_frequencies
-from flexdrive_common.errors import FlexDriveError
+from flexdrive_common.errors import FlexDriveError, ParameterError
 from sensorless.config import MODE_CONTROL, MODE_IDENTIFY, LAW_PAPER, LAW_PRODUCT, ControllerConfig
-from sensorless.damped_pid import DampedPid
+from sensorless.damped_pid import DampedPid, law_gains
 from sensorless.dither import PeriodMean, dither_counts
 from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
 from sensorless.experiments import (BAND_RUNS, BAND_TOLERANCE_OCTAVES, EXP1_RUNS, F_INIT_RIG, PERIODS_FACTOR_MAX,
@@ -35,13 +35,14 @@ from sensorless.experiments import (BAND_RUNS, BAND_TOLERANCE_OCTAVES, EXP1_RUNS
                                     highest_band)
 from sensorless.fault_reaction import REACTION_HOLD, FaultHold
 from sensorless.fits import fit_actuator, fit_chain
-from sensorless.kalman import KalmanTuning
+from sensorless.kalman import KalmanTuning, innovation_sigma
 from sensorless.laws import ControlLaw, ControlStart, ForcingTest, PaperPid
 from sensorless.measurement import Measurement, Sample
 from sensorless.model import DiscreteModel, IdentifiedModel
 from sensorless.monitor import FaultDetected, Monitor, MonitorConfig, check_identification
 from sensorless.observers import ObserverBank
 from sensorless.plan import ExperimentNeeds, actuator_needs, chain_needs, check_travel, experiment_needs
+from sensorless.robustness import MOTOR_DAMPING_MARGIN, robust_tuning
 from sensorless.scales import RIG, DriveScales
 
 PHASES: dict[int, str] = {
@@ -385,17 +386,41 @@ class SensorlessController:
         self._set_phase(P_FORCING if self.cfg.test.forcing_amplitude > 0.0 else P_CONTROL)
         self._build_observers(model, self.theta_hold)
 
-    def _build_observers(self, model: IdentifiedModel, theta0: float) -> None:
+    def _build_observers(self, model: IdentifiedModel, theta0: float,
+                         restoring: bool = False) -> None:
         """The discretised model, the reflected torque on it and both observers, every
-        body at rest at ``theta0`` (rad)."""
+        body at rest at ``theta0`` (rad); ``restoring``: from a saved state (its notes
+        were kept with it)."""
         cfg = self.cfg
         testing = cfg.test.forcing_amplitude > 0.0
         # The closed-loop tuning trades estimation accuracy for a quiet command; the
         # estimation test has no loop to disturb and uses the estimation preset.
         cpr = cfg.drive.encoder_cpr
+        scales = self.control_scales(model)
         tuning = (KalmanTuning.for_estimation(cpr) if testing
-                  else KalmanTuning(encoder_cpr=cpr)).scaled(self.control_scales(model))
+                  else KalmanTuning(encoder_cpr=cpr)).scaled(scales)
         self.dm = DiscreteModel(model, self.h, tuning.t_leak)
+        innovation_scale = 1.0
+        gains = None
+        if cfg.control.control_law == LAW_PRODUCT and not testing:
+            try:
+                gains = law_gains(cfg, self.dm, scales)
+            except ParameterError:  # given gains the law refuses: its fault comes with it
+                gains = None
+        if gains is not None:
+            # the loop must tolerate a motor damping the model lacks (sensorless.robustness)
+            K_pid, K, _ = gains
+            default = tuning
+            tuning, doublings = robust_tuning(self.dm, tuning, K, K_pid, cfg.control.controlled_mass,
+                                              scales, cfg.drive.count)
+            if doublings:
+                innovation_scale = innovation_sigma(self.dm, tuning) / innovation_sigma(self.dm, default)
+                if not restoring:
+                    self.notes.append(
+                        f"the observer's motor torque noise {2 ** doublings:g}x the default: the "
+                        f"loop tolerates a motor damping of {MOTOR_DAMPING_MARGIN:g} inertia/time "
+                        f"the model lacks, or its friction cycle is within a count (the "
+                        f"innovation bound x{innovation_scale:.3g})")
         self.measure.set_actuator(model.J_m, model.k_t, model.tau_coulomb, model.b_visc)
         self.observers = ObserverBank(cfg, self.dm, tuning, theta0)
         dither = (dither_counts(cfg, self.dm) * cfg.drive.count
@@ -403,7 +428,7 @@ class SensorlessController:
         self.monitor = (Monitor(model, cfg.drive.i_max, self.h, cfg.drive.count,
                                 MonitorConfig().scaled(self.scales),
                                 at_rest_checks=not testing, dither=dither,
-                                observer=self.observers.kalman)
+                                observer=self.observers.kalman, innovation_scale=innovation_scale)
                         if cfg.control.fail_safe else None)
 
     def control_scales(self, model: IdentifiedModel) -> DriveScales:
@@ -669,7 +694,7 @@ class SensorlessController:
         elif self.phase == P_EXP2:
             self._start_chain_experiment(self.actuator, 0.0)
         elif self.phase in (P_CONTROL, P_FORCING):
-            self._build_observers(self.model, float(st["theta_hold"]))
+            self._build_observers(self.model, float(st["theta_hold"]), restoring=True)
             if st["start"] is not None:
                 self.start = ControlStart(**st["start"])
                 self.law = self._make_law(self.start)

@@ -114,6 +114,8 @@ RATIOS = {
     "dither.DITHER_CURRENT_SHARE", "dither.DITHER_MIN_PER_TOP_MODE", "dither.DITHER_MIN_COUNTS",
     "experiments.SATURATION_SHARE_MAX", "experiments.DUTY_MAX",
     "fault_reaction.HOLD_DUTY_MAX", "fault_reaction.HOLD_SLOWDOWN_MAX",
+    # an unmodelled motor damping per the drive's inertia / time; fractions of it
+    "robustness.MOTOR_DAMPING_MARGIN", "robustness.MARGIN_POINTS", "robustness.LIMIT_CYCLE_COUNTS",
 }
 
 
