@@ -64,7 +64,7 @@ from sensorless.scales import DriveScales
 
 #: The unmodelled motor damping the loop must tolerate, per the drive's
 #: ``inertia / time`` (dimensionless): below the rig's own loop's 0.18 (8000 counts;
-#: 0.26 at 2000) and every standard random rig's (0.116-0.35 on seed 3's 200), so the
+#: 0.26 at 2000) and every standard random rig's (0.116-0.38 on seed 3's 200), so the
 #: drives the defaults were validated on keep them (at 0.15 one of them doubled and
 #: ended 0.0507 deg off).  The single-load drives whose motor was left in a friction
 #: limit cycle tolerated 0.013-0.05.
