@@ -1,5 +1,5 @@
 """The closed loop's tolerance of a motor damping the model does not have, and the
-observer's motor-torque noise raised until the loop has the rig's.
+observer's motor-torque noise raised until the loop has as much as the validated rigs.
 
 Why.  The Kalman observer's closed-loop tuning trusts the motor's model (a quiet
 command), and an LQR on an observer's estimate keeps none of the margins a full-state
