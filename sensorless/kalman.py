@@ -190,7 +190,18 @@ def _prior_covariance(Phi: np.ndarray, C: np.ndarray, Qd: np.ndarray, R: float) 
 def kalman_gain(dm: DiscreteModel, tuning: KalmanTuning) -> np.ndarray:
     """The steady-state filter gain ``L`` (nx,) of the count angle on the model ``dm``
     with the noise model ``tuning``: ``x_post = x_pred + L (y - x_pred[0])``.  The count's
-    quantisation is white noise of variance ``q^2/12``."""
+    quantisation is white noise of variance ``q^2/12``.  Solved once per model and tuning
+    (``dm.memo``): the observer, the loop's margin (:mod:`sensorless.robustness`) and the
+    innovation's scale read the same gain (a read-only array)."""
+    key = ("kalman_gain", tuning)
+    if key not in dm.memo:
+        L = _kalman_gain(dm, tuning)
+        L.setflags(write=False)
+        dm.memo[key] = L
+    return dm.memo[key]
+
+
+def _kalman_gain(dm: DiscreteModel, tuning: KalmanTuning) -> np.ndarray:
     h, nx = dm.h, dm.nx
     Gw = dm.Gam[:, 2:] / h  # noise held over the step -> discrete covariance below
     t = tuning

@@ -128,17 +128,22 @@ def closed_loop(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.ndarr
     return A
 
 
-def _radius(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.ndarray, j: int,
-            b: float) -> float:
-    """The loop's spectral radius (per step) with ``b`` more motor damping."""
-    return float(np.max(np.abs(np.linalg.eigvals(closed_loop(dm, L, K, K_pid, j, b)))))
+def _eigenvalues(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.ndarray, j: int,
+                 b: float) -> np.ndarray:
+    """The loop's eigenvalues (per step) with ``b`` more motor damping."""
+    return np.linalg.eigvals(closed_loop(dm, L, K, K_pid, j, b))
+
+
+def _radius(ev: np.ndarray) -> float:
+    """The spectral radius (per step) of the eigenvalues ``ev``."""
+    return float(np.max(np.abs(ev)))
 
 
 def tolerates(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.ndarray, j: int,
               b: float) -> bool:
     """Whether the loop (:func:`closed_loop`) is stable with ``b`` more motor damping, and
     with each of :data:`MARGIN_POINTS` of it."""
-    return all(_radius(dm, L, K, K_pid, j, f * b) < 1.0 for f in MARGIN_POINTS)
+    return all(_radius(_eigenvalues(dm, L, K, K_pid, j, f * b)) < 1.0 for f in MARGIN_POINTS)
 
 
 def friction_cycle(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.ndarray, j: int,
@@ -149,30 +154,29 @@ def friction_cycle(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.nd
     s/rad) and ``w`` the frequency (rad/s) it turns unstable at; 0 without friction or
     where no damping in that range does."""
     tau_c = dm.model.tau_coulomb
-    def rho(b: float) -> tuple[float, np.ndarray]:
-        ev = np.linalg.eigvals(closed_loop(dm, L, K, K_pid, j, b))
-        return float(np.max(np.abs(ev))), ev
+    def stable(b: float) -> bool:
+        return _radius(_eigenvalues(dm, L, K, K_pid, j, b)) < 1.0
     lo, hi = 1e-6 * b_unit, 1e3 * b_unit
-    if tau_c <= 0.0 or rho(hi)[0] < 1.0:
+    if tau_c <= 0.0 or stable(hi):
         return 0.0
-    if rho(lo)[0] >= 1.0:
+    if not stable(lo):
         return math.inf
     for _ in range(40):  # to 1e-4 of b_crit
         mid = math.sqrt(lo * hi)
-        lo, hi = (mid, hi) if rho(mid)[0] < 1.0 else (lo, mid)
-    ev = rho(hi)[1]
+        lo, hi = (mid, hi) if stable(mid) else (lo, mid)
+    ev = _eigenvalues(dm, L, K, K_pid, j, hi)
     w = abs(float(np.angle(ev[int(np.argmax(np.abs(ev)))]))) / dm.h
     return 4.0 * tau_c / (math.pi * w * lo) if w > 0.0 else math.inf
 
 
-def ringing(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.ndarray, j: int) -> float:
-    """The longest decay time (s, ``-h / ln|z|``) among the nominal loop's oscillations
-    above the chain's top mode (the observer's and the one-step delay's, none the law
-    was designed for)."""
+def ringing(dm: DiscreteModel, ev: np.ndarray) -> float:
+    """The longest decay time (s, ``-h / ln|z|``) among the oscillations of a loop on
+    ``dm`` of eigenvalues ``ev`` above the chain's top mode (the observer's and the
+    one-step delay's, none the law was designed for)."""
     mod = dm.model
     w_top = float(np.max(modal_frequencies(mod.J_m, mod.J, mod.k)))
     out = 0.0
-    for z in np.linalg.eigvals(closed_loop(dm, L, K, K_pid, j, 0.0)):
+    for z in ev:
         if abs(z) == 0.0 or (abs(z.imag) <= 1e-12 and z.real > 0.0):
             continue
         s = complex(np.log(complex(z))) / dm.h
@@ -201,9 +205,10 @@ def robust_tuning(dm: DiscreteModel, tuning: KalmanTuning, K: np.ndarray, K_pid:
     for d in range(W_MOTOR_DOUBLINGS + 1):
         t = replace(tuning, w_motor=tuning.w_motor * 2.0 ** d) if d else tuning
         L = kalman_gain(dm, t)
-        if _radius(dm, L, K, K_pid, j, 0.0) >= 1.0:
+        nominal = _eigenvalues(dm, L, K, K_pid, j, 0.0)
+        if _radius(nominal) >= 1.0:
             return last, max(d - 1, 0)
-        fast = ringing(dm, L, K, K_pid, j)
+        fast = ringing(dm, nominal)
         if d == 0:
             ring = max(period, fast)
         elif fast > ring:

@@ -406,7 +406,7 @@ class SensorlessController:
             try:
                 gains = law_gains(cfg, self.dm, scales)
             except ParameterError:  # given gains the law refuses: its fault comes with it
-                gains = None
+                pass
         if gains is not None:
             # the loop must tolerate a motor damping the model lacks (sensorless.robustness)
             K_pid, K, _ = gains

@@ -9,7 +9,6 @@ drawn by the widened benchmark (seed 4049's draw 58), told its own model (mode 2
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -21,6 +20,7 @@ from sensorless.config import ControllerConfig
 from sensorless.damped_pid import law_gains
 from sensorless.kalman import KalmanTuning, kalman_gain
 from sensorless.model import DiscreteModel
+from sensorless.scales import DriveScales
 from sensorless.robustness import (MOTOR_DAMPING_MARGIN, closed_loop, friction_cycle,
                                    robust_tuning, tolerates)
 from sensorless.supervisor import SensorlessController
@@ -39,16 +39,22 @@ def _default_tuning(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(supervisor, "robust_tuning", lambda dm, tuning, *a: (tuning, 0))
 
 
-def _loop(tuning_factor: float = 1.0) -> tuple[SensorlessController, DiscreteModel, np.ndarray,
-                                               np.ndarray, np.ndarray]:
-    """The controller on the drive, its model, the observer's gain with ``w_motor`` x
-    ``tuning_factor`` of the scaled default, and the law's gains."""
-    c = SensorlessController(ControllerConfig.from_parameters(TOLD))
+def _designed(par: dict) -> tuple[SensorlessController, DriveScales, KalmanTuning, DiscreteModel,
+                                   np.ndarray, np.ndarray]:
+    """The controller told ``par`` (mode 2), its scales, the observer's default tuning
+    scaled to them, the model and the law's gains ``K``, ``K_pid``."""
+    c = SensorlessController(ControllerConfig.from_parameters(par))
     sc = c.control_scales(c.model)
-    tuning = KalmanTuning(encoder_cpr=8000).scaled(sc)
-    tuning = replace(tuning, w_motor=tuning.w_motor * tuning_factor)
+    tuning = KalmanTuning(encoder_cpr=c.cfg.drive.encoder_cpr).scaled(sc)
     dm = DiscreteModel(c.model, c.h, tuning.t_leak)
     K_pid, K, _ = law_gains(c.cfg, dm, sc)
+    return c, sc, tuning, dm, K, K_pid
+
+
+def _loop() -> tuple[SensorlessController, DiscreteModel, np.ndarray, np.ndarray, np.ndarray]:
+    """The controller on the drive, its model, the observer's default gain and the law's
+    gains."""
+    c, _, tuning, dm, K, K_pid = _designed(TOLD)
     return c, dm, kalman_gain(dm, tuning), K, K_pid
 
 
@@ -111,11 +117,7 @@ def test_the_rule_is_the_same_on_the_drive_scaled_in_torque_or_in_time(S: float,
     """Every torque-like quantity x S, or stiffness x F^2, damping x F, sample time / F:
     the same number of doublings and the same margin in the drive's own units."""
     def doublings(par: dict) -> int:
-        c = SensorlessController(ControllerConfig.from_parameters(par))
-        sc = c.control_scales(c.model)
-        tuning = KalmanTuning(encoder_cpr=8000).scaled(sc)
-        dm = DiscreteModel(c.model, c.h, tuning.t_leak)
-        K_pid, K, _ = law_gains(c.cfg, dm, sc)
+        c, sc, tuning, dm, K, K_pid = _designed(par)
         return robust_tuning(dm, tuning, K, K_pid, 1, sc, c.cfg.drive.count)[1]
     scaled = dict(TOLD, J_m_nom=S * TOLD["J_m_nom"], k_t_nom=S * F * F * TOLD["k_t_nom"],
                   J=[S * j for j in TOLD["J"]], k_hat_start=S * F * F * TOLD["k_hat_start"],
@@ -132,11 +134,7 @@ def test_the_rule_is_the_same_on_the_drive_scaled_in_torque_or_in_time(S: float,
 
 def test_the_rig_keeps_its_tuning() -> None:
     """The rig's loop (the defaults' own) already tolerates the margin: no doubling."""
-    c = SensorlessController(ControllerConfig.from_parameters({"mode": 2}))
-    sc = c.control_scales(c.model)
-    tuning = KalmanTuning(encoder_cpr=8000).scaled(sc)
-    dm = DiscreteModel(c.model, c.h, tuning.t_leak)
-    K_pid, K, _ = law_gains(c.cfg, dm, sc)
+    c, sc, tuning, dm, K, K_pid = _designed({"mode": 2})
     assert robust_tuning(dm, tuning, K, K_pid, c.cfg.control.controlled_mass, sc, c.cfg.drive.count)[1] == 0
     b = MOTOR_DAMPING_MARGIN * sc.inertia / sc.time
     assert not tolerates(dm, kalman_gain(dm, tuning), K, K_pid, c.cfg.control.controlled_mass, 3.0 * b)
@@ -157,11 +155,7 @@ def test_a_doubling_that_leaves_the_loop_ringing_is_not_taken() -> None:
     count, so the margin alone would double ``w_motor``; but a doubling leaves its
     half-sample-rate mode ringing longer than a first-mode period, so the rule keeps the
     default, and the loads end within the targets on the plant."""
-    c = SensorlessController(ControllerConfig.from_parameters(STIFF_TOLD))
-    sc = c.control_scales(c.model)
-    tuning = KalmanTuning(encoder_cpr=2 ** 17).scaled(sc)
-    dm = DiscreteModel(c.model, c.h, tuning.t_leak)
-    K_pid, K, _ = law_gains(c.cfg, dm, sc)
+    c, sc, tuning, dm, K, K_pid = _designed(STIFF_TOLD)
     L = kalman_gain(dm, tuning)
     b_unit = sc.inertia / sc.time
     assert not tolerates(dm, L, K, K_pid, 1, MOTOR_DAMPING_MARGIN * b_unit)
