@@ -189,6 +189,15 @@ def velocity_filter_h(current_bandwidth: float, h: float) -> float:
 #: (the chain's ``MOTOR_LOOP_KD_PER_SQRT_KJ`` rule on a stiff chain, or a drive whose
 #: motor is light against its loads) would oscillate there.
 MOTOR_LOOP_KD_MAX_H = MOTOR_LOOP_KD * RIG_SAMPLE_TIME / RIG_MOTOR_INERTIA
+#: The most of the peak torque ``k_t i_max`` one count's step of the count-difference
+#: velocity (``q / h``) may make through ``kd``: half, the other half left to the
+#: experiment's own command and the friction.  The velocity steps by ``q / h`` whenever a
+#: count edge falls in a sample, so on a coarse encoder at a short sample time a ``kd``
+#: made for the chain turns the count noise into a command at the current limit (seen:
+#: a single load at 338-375 rad/s, 500-1000 counts, 0.26-0.3 ms, ``kd q / h`` 1-3.5x the
+#: peak torque: experiment 2 sat at the limit and faulted).  The rig's loop takes 4.8 % at
+#: 8000 counts, 39 % at 1000.
+MOTOR_LOOP_COUNT_TORQUE_SHARE = 0.5
 
 
 class MotorLoop:
@@ -210,16 +219,21 @@ class MotorLoop:
     and the halved ``kd`` keeps the count noise's torque near the filtered loop's.
     ``current_bandwidth`` (rad/s, 0 ideal or unknown), the identified current loop's:
     the velocity filter widens by its lag (:func:`velocity_filter_h`; the fault hold).
+    ``count`` (rad, 0 for an ideal encoder): ``kd`` is also capped so that one count's
+    velocity step makes at most :data:`MOTOR_LOOP_COUNT_TORQUE_SHARE` of ``k_t i_max``.
     """
 
     def __init__(self, J_ff: float, k_t: float, h: float, i_max: float,
                  scales: DriveScales, J_m: float, chain_kd: float | None = None,
-                 slowdown: float = 1.0, current_bandwidth: float = 0.0) -> None:
+                 slowdown: float = 1.0, current_bandwidth: float = 0.0,
+                 count: float = 0.0) -> None:
         if not slowdown >= 1.0:
             raise ParameterError("slowdown", slowdown, "must be >= 1")
         self.J_ff, self.k_t, self.h, self.i_max = J_ff, k_t, h, i_max
         # MOTOR_LOOP_KD_MAX_H J_m / h, as ratios to the rig's (exactly the rig's kd there)
         kd_max = MOTOR_LOOP_KD * (J_m / RIG_MOTOR_INERTIA) * (RIG_SAMPLE_TIME / h) / slowdown
+        if count > 0.0:
+            kd_max = min(kd_max, MOTOR_LOOP_COUNT_TORQUE_SHARE * k_t * i_max * h / count / slowdown)
         kd = MOTOR_LOOP_KD * scales.factor(inertia=1, time=-1)
         if kd > kd_max:  # the rig's loop, slowed until its kd is within the cap
             scales = scales.with_time(scales.time * (kd / kd_max))

@@ -66,8 +66,19 @@ PERIODS_FACTOR_MAX = 4
 #: Samples either side over which experiment 1's fit reads the direction of motion from
 #: the count angle (:func:`sensorless.fits.fit_actuator`).
 DIRECTION_PAD_STEPS = 25
-#: Most runs of experiment 1 (the first, and one slowed after a saturated one).
-EXP1_RUNS = 2
+#: Most runs of experiment 1: the first, and up to three slowed after a saturated one:
+#: 2x (the first rerun: no velocity filter, passive up to ``0.79 / h``), then by
+#: :data:`EXP1_SLOWDOWN_STEP` each, 8x and 32x.
+EXP1_RUNS = 4
+#: How much slower each further rerun of experiment 1 runs.  Beyond ``0.79 / h`` even the
+#: unfiltered velocity path lags more than 90 deg at the chain's top mode (sooner behind a
+#: slow current loop), so the loop's damping there is negative in proportion to ``kd``;
+#: each rerun divides it until the chain's own damping outweighs it (two loads at
+#: 0.82 / h behind a current loop at 3 / h: within the limit at 8x, tests/test_motor_loop.py;
+#: at 0.6 / h behind one at 0.8 / h: at 16x).  A factor of 4, not 2, reaches 32x in three
+#: reruns, each of which oscillates at the limit for up to the monitor's window before it
+#: is stopped, on a drive no slower loop holds.
+EXP1_SLOWDOWN_STEP = 4.0
 #: A run whose command sits at the current limit for more than this share of the
 #: monitor's window (its ``duty_limit``) is stopped at once (``oscillating``).
 DUTY_MAX = MonitorConfig().duty_limit
@@ -299,7 +310,8 @@ class ActuatorExperiment(_Experiment):
         self.n_steps = int(round(self.profile.duration / self.h))
         self.J_total = drive.J_m_nom + float(sum(drive.J))
         self.loop = MotorLoop(self.J_total, drive.k_t_nom, self.h, drive.i_max, scales,
-                              drive.J_m_nom, slowdown=slowdown * float(time_factor))
+                              drive.J_m_nom, slowdown=slowdown * float(time_factor),
+                              count=drive.count)
         self._watch(drive.i_max, MonitorConfig().scaled(scales).t_window * float(time_factor))
         self.theta_m0 = float(theta_m0)
 
@@ -413,8 +425,12 @@ class ChainExperiment(_Experiment):
         # transients leak into the lines; its gains are in the drive's time)
         slow = max(per, ft)
         t_ramp, t_settle, t_final = t_ramp * slow, t_settle * slow, t_final * slow
-        # at most the rig's share of the peak torque, and at most the rig's angle
-        amplitude = amplitude * min(1.0, (per / ft) ** 2)
+        # the rig's share of the peak torque, and at most the rig's angle: in the drive's
+        # own time (the torque's), not the experiments' (no shorter than the rig's in
+        # samples), which at a long sample time would leave a light chain's lines a small
+        # share of the torque and, on a coarse encoder, a fraction of a count
+        ft_own = DriveScales.of(drive).factor(time=1)
+        amplitude = amplitude * min(1.0, (per / ft_own) ** 2)
         self.sine = (MultiSine(self.f_init, h, n_lines, amplitude) if self.multisine
                      else MultiSine(self.f_init, h, 1, sine_amplitude))
         self.N0, self.lines_w = self.sine.N0, self.sine.w
@@ -460,7 +476,7 @@ class ChainExperiment(_Experiment):
         # the motor and leaves the chain undamped by it (docs/design.md, section 3.3)
         self.loop = MotorLoop(drive.J_m_nom + self.S_total, actuator.k_t, h, drive.i_max,
                               DriveScales.for_experiments(drive), drive.J_m_nom, chain_kd,
-                              slowdown * max(1.0, per / ft))
+                              slowdown * max(1.0, per / ft), count=drive.count)
         self.theta_m0 = float(theta_m0)
         self.w_hat = 0.0  # rigid-motion velocity (Eq. 10, c1 = c2 = 0), end of step
         self.theta_hat_rigid = 0.0

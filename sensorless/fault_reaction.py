@@ -72,7 +72,7 @@ class FaultHold:
         d = self.drive
         return MotorLoop(d.J_m_nom + math.fsum(d.J), self.k_t, self.h, self.i_max,
                          DriveScales.of(d), d.J_m_nom, slowdown=self.slowdown,
-                         current_bandwidth=self.current_bandwidth)
+                         current_bandwidth=self.current_bandwidth, count=d.count)
 
     @property
     def held_torque(self) -> float:

@@ -104,6 +104,23 @@ def ols(A: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return x, student_t.ppf(0.975, dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
 
 
+def half_widths(jac: np.ndarray, fun: np.ndarray) -> np.ndarray:
+    """95 % half-widths of a nonlinear least-squares fit from its Jacobian ``jac`` and
+    residual ``fun`` at the solution (``s^2 (J'J)^-1``).  A parameter whose column is
+    exactly zero (the residual does not move with it at all: lines so far below the
+    first mode that k changes nothing the doubles hold) is undetermined: an infinite
+    half-width, so the band's rule moves on (not an error); the others' from the
+    columns that do move."""
+    dof = max(1, jac.shape[0] - jac.shape[1])
+    live = [i for i in range(jac.shape[1]) if np.any(jac[:, i])]
+    ci = np.full(jac.shape[1], math.inf)
+    if live:
+        cov = (float(np.sum(fun ** 2)) / dof
+               * fixed_linalg.lstsq(jac[:, live], np.zeros(jac.shape[0]))[1])
+        ci[live] = student_t.ppf(0.975, dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return ci
+
+
 def fit_actuator(rec: Records, plateaus: Sequence[tuple[int, int, float]],
                  J_total: float) -> ActuatorEstimate:
     """Momentum balance between averaging windows of experiment 1.
@@ -225,10 +242,7 @@ def fit_impedance(T: np.ndarray, Th: np.ndarray, wl: np.ndarray, drive: DriveDat
 
     sol = least_squares(residual, np.array([1.0, 0.0, 1.0] if fit_scale else [1.0, 0.0]),
                         method="lm", x_scale="jac")
-    J = sol.jac
-    dof = max(1, J.shape[0] - J.shape[1])
-    cov = float(np.sum(sol.fun ** 2)) / dof * fixed_linalg.lstsq(J, np.zeros(J.shape[0]))[1]
-    ci = student_t.ppf(0.975, dof) * np.sqrt(np.maximum(np.diag(cov), 0.0))
+    ci = half_widths(sol.jac, sol.fun)
     rms = math.sqrt(float(np.mean(sol.fun ** 2))) * scale_T
     if fit_scale:
         c, c_ci = float(sol.x[2]), float(ci[2])

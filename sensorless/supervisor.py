@@ -29,7 +29,8 @@ from sensorless.config import MODE_CONTROL, MODE_IDENTIFY, LAW_PAPER, LAW_PRODUC
 from sensorless.damped_pid import DampedPid, law_gains
 from sensorless.dither import PeriodMean, dither_counts
 from sensorless.estimates import ActuatorEstimate, ChainEstimate, identify
-from sensorless.experiments import (BAND_RUNS, BAND_TOLERANCE_OCTAVES, EXP1_RUNS, F_INIT_RIG, PERIODS_FACTOR_MAX,
+from sensorless.experiments import (BAND_RUNS, BAND_TOLERANCE_OCTAVES, EXP1_RUNS,
+                                    EXP1_SLOWDOWN_STEP, F_INIT_RIG, PERIODS_FACTOR_MAX,
                                     SATURATION_SHARE_MAX,
                                     ActuatorExperiment, ChainExperiment, band_for, band_stands,
                                     highest_band)
@@ -204,13 +205,14 @@ class SensorlessController:
 
     def _rerun_slower(self, which: int, why: str, theta_m: float) -> bool:
         """Run experiment ``which`` (1 or 2) again from ``theta_m`` (rad) with its motor
-        loop twice slower, if it has runs left (``EXP1_RUNS``; ``BAND_RUNS`` for
-        experiment 2), and say ``why``; False if none is left."""
+        loop twice slower (experiment 1 after its first rerun: ``EXP1_SLOWDOWN_STEP``
+        times), if it has runs left (``EXP1_RUNS``; ``BAND_RUNS`` for experiment 2), and
+        say ``why``; False if none is left."""
         if which == 1:
             if self.exp1_runs >= EXP1_RUNS:
                 return False
             self.exp1_runs += 1
-            self.exp1_slowdown *= 2.0
+            self.exp1_slowdown *= 2.0 if self.exp1_slowdown == 1.0 else EXP1_SLOWDOWN_STEP
             slow = self.exp1_slowdown
         else:
             if self.band_runs >= BAND_RUNS:

@@ -26,7 +26,7 @@ so ``sensorless.fits.told_stiffness`` is the plant's ``k``) and its true angles.
 * Joints 16x stiffer with the current loop at 0.8 / h: the top mode at 0.36 / h lies
   where the velocity path with the current loop lags 90 deg; experiment 1's loop
   oscillated (88 % of its commands at the limit) and identification faulted.  Experiment
-  1 is now stopped and runs again once, slower and with no velocity filter.
+  1 is now stopped and runs again slower and with no velocity filter.
 * Joints 4x and 5x softer (the first mode 2x lower, the law's time 2x the rig's): the
   integrator held from the rig's 2 s after arriving, before the slower loop had settled
   it, and the load stayed 0.078 / 0.081 deg off.  ``integral_hold``'s default is now the

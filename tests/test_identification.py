@@ -200,6 +200,29 @@ def test_durations_and_return_to_start() -> None:
     assert np.max(np.abs(end2.omega)) < 0.2
 
 
+@pytest.mark.parametrize("n_loads", [1, 3])
+def test_the_multisine_takes_its_share_of_the_torque_at_any_sample_time(n_loads: int) -> None:
+    """On a band above the rig's (a stiffer chain) the multi-sine's lines take the same
+    share of the peak torque whatever the sample time (their angle falls with the band
+    squared): the experiments' time, no shorter than the rig's in samples, sets the
+    ramps and settling, not the torque.  (A single load at 2 ms had its lines at a fifth
+    of that share, on a 500-count encoder a fraction of a count: k undetermined.)  The
+    peak current is the reference's rigid-body torque (plan.chain_needs), the same
+    quantity on both."""
+    from sensorless.plan import chain_needs
+    from sensorless.config import ControllerConfig
+
+    def share(h: float) -> float:
+        cfg = ControllerConfig.from_parameters({"J": list(DEFAULT_J[:n_loads]), "sample_time": h,
+                                                "controlled_mass": 1})
+        e = ChainExperiment(cfg.drive, cfg.identification, ActuatorEstimate.nominal(cfg.drive),
+                            f_init=8.0)
+        return chain_needs(cfg, e).peak_current / cfg.drive.i_max
+
+    assert share(2e-3) == pytest.approx(share(1e-3), rel=0.05)
+    assert share(1e-3) > 0.2
+
+
 def test_no_reversal_in_analysis_windows() -> None:
     *_, e2, _, _ = identified("realistic")
     w = np.asarray(e2.omega_m)
@@ -319,3 +342,21 @@ def test_fits_are_pure_functions_of_the_records() -> None:
     # the same minimum reached along another path: least_squares stops at xtol = 1e-8
     assert swapped.k_hat == pytest.approx(ch.k_hat, rel=1e-7)
     assert np.array_equal(rec.i_a, before)
+
+
+def test_an_undetermined_parameter_has_an_infinite_interval() -> None:
+    """A Jacobian column that is exactly zero (the fit's residual does not move with k:
+    a band far below a very stiff chain's first mode) gives k an infinite half-width,
+    not an error that stopped the identification; the other parameters keep the
+    half-widths of the fit without k (the same least squares on the remaining columns)."""
+    from scipy.stats import t as student_t
+    from sensorless.fits import half_widths
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(10, 3))
+    fun = rng.normal(size=10)
+    J[:, 0] = 0.0
+    ci = half_widths(J, fun)
+    assert ci[0] == np.inf
+    Jl = J[:, 1:]
+    cov = float(np.sum(fun ** 2)) / 7 * np.linalg.inv(Jl.T @ Jl)
+    assert ci[1:] == pytest.approx(student_t.ppf(0.975, 7) * np.sqrt(np.diag(cov)), rel=1e-9)

@@ -53,6 +53,7 @@ KIND = {
     "excitation.MOTOR_LOOP_KI_PER_KP": CARRIED, "excitation.MOTOR_LOOP_GVEL_H": DIMENSIONLESS,
     "excitation.MOTOR_LOOP_KD_MAX_H": DIMENSIONLESS, "excitation.MOTOR_LOOP_PASSIVE_H": DIMENSIONLESS,
     "excitation.MOTOR_LOOP_GVEL_MAX_H": DIMENSIONLESS,
+    "excitation.MOTOR_LOOP_COUNT_TORQUE_SHARE": DIMENSIONLESS,
     "laws.FORCING_LINES": CARRIED, "laws.FORCING_WB": CARRIED,
     "kalman.W_EXT": CARRIED,
     **{f"damped_pid.LqrWeights.{f}": CARRIED for f in ("w_energy", "w_pos", "w_int")},
@@ -112,7 +113,7 @@ RATIOS = {
     "monitor.MonitorConfig.prediction_horizon", "monitor.MonitorConfig.prediction_window",
     # shares of i_max, per top mode, counts; a share of a run's samples
     "dither.DITHER_CURRENT_SHARE", "dither.DITHER_MIN_PER_TOP_MODE", "dither.DITHER_MIN_COUNTS",
-    "experiments.SATURATION_SHARE_MAX", "experiments.DUTY_MAX",
+    "experiments.SATURATION_SHARE_MAX", "experiments.DUTY_MAX", "experiments.EXP1_SLOWDOWN_STEP",
     "fault_reaction.HOLD_DUTY_MAX", "fault_reaction.HOLD_SLOWDOWN_MAX",
     # an unmodelled motor damping per the drive's inertia / time; fractions of it
     "robustness.MOTOR_DAMPING_MARGIN", "robustness.MARGIN_POINTS", "robustness.LIMIT_CYCLE_COUNTS",
