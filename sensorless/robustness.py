@@ -29,11 +29,12 @@ bit for bit.  Where the identified friction is too small to cycle, a raised
 toggling its count (the loads 0.08-0.16 deg p-p against 0.01-0.05).
 
 Each doubling also lets the loop's fastest oscillation (at half the sample rate, the
-one-step delay's) ring longer.  A doubling that leaves it decaying more slowly than over
-a period of the chain's first mode is not taken: a loop mode that outlasts the slowest
-motion it controls is kept ringing by the friction and the quantiser (at 2^17 counts a
-32x ``w_motor`` left a mode at ``|z|`` 0.9993 per step, a decay time of 0.5 s against a
-first-mode period of 26 ms, and the command alternated by +-0.5 ``i_max`` every step).
+one-step delay's) ring longer.  That is not a reason to stop: a guard that refused a
+doubling leaving it decaying more slowly than over a first-mode period (made on one
+drive at 2^17 counts, whose command then alternated by +-0.5 ``i_max``) kept five
+fine-encoder single loads of a fresh seed in their friction cycle, 0.1-0.7 deg p-p, which
+end at 0.003-0.03 deg without it, and the drive it was made on ends at 0.002 deg with
+the identification as it now is (docs/design.md, section 3.4).
 
 Since the observer then expects larger innovations (its motor is less certain), the
 fail-safe's innovation bound grows with the innovation's standard deviation the tuning
@@ -56,7 +57,6 @@ from dataclasses import replace
 
 import numpy as np
 
-from flexdrive_common.chain import modal_frequencies
 from sensorless.current import pole
 from sensorless.kalman import KalmanTuning, kalman_gain
 from sensorless.model import DiscreteModel
@@ -169,50 +169,23 @@ def friction_cycle(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.nd
     return 4.0 * tau_c / (math.pi * w * lo) if w > 0.0 else math.inf
 
 
-def ringing(dm: DiscreteModel, ev: np.ndarray) -> float:
-    """The longest decay time (s, ``-h / ln|z|``) among the oscillations of a loop on
-    ``dm`` of eigenvalues ``ev`` above the chain's top mode (the observer's and the
-    one-step delay's, none the law was designed for)."""
-    mod = dm.model
-    w_top = float(np.max(modal_frequencies(mod.J_m, mod.J, mod.k)))
-    out = 0.0
-    for z in ev:
-        if abs(z) == 0.0 or (abs(z.imag) <= 1e-12 and z.real > 0.0):
-            continue
-        s = complex(np.log(complex(z))) / dm.h
-        if abs(s) > w_top:
-            out = max(out, -1.0 / s.real if s.real < 0.0 else math.inf)
-    return out
-
-
 def robust_tuning(dm: DiscreteModel, tuning: KalmanTuning, K: np.ndarray, K_pid: np.ndarray,
                   j: int, scales: DriveScales, q: float) -> tuple[KalmanTuning, int]:
     """``(tuning, doublings)``: ``tuning`` with ``w_motor`` doubled the fewest times (at
     most :data:`W_MOTOR_DOUBLINGS`) for the loop to tolerate :data:`MOTOR_DAMPING_MARGIN`
     ``inertia / time`` of unmodelled motor damping, or to let the identified friction
     cycle the motor by :data:`LIMIT_CYCLE_COUNTS` counts of ``q`` (rad; 0, an ideal
-    encoder: the margin alone) at most.  A doubling that leaves the nominal loop unstable,
-    or a fast oscillation of it (:func:`ringing`) decaying more slowly than over a period
-    of the chain's first mode and than the default's, is not taken: the one before it is
-    kept.  Where the default's nominal loop is not stable already (behind a current loop
-    so slow that the loop leans on the friction's damping), the linear loop says nothing
-    of a margin: the default is kept."""
+    encoder: the margin alone) at most.  A doubling that leaves the nominal loop unstable
+    is not taken: the one before it is kept.  Where the default's nominal loop is not
+    stable already (behind a current loop so slow that the loop leans on the friction's
+    damping), the linear loop says nothing of a margin: the default is kept."""
     b_unit = scales.inertia / scales.time
-    mod = dm.model
-    period = 2.0 * math.pi / float(modal_frequencies(mod.J_m, mod.J, mod.k)[0])
-    ring = period
     last = tuning
     for d in range(W_MOTOR_DOUBLINGS + 1):
         t = replace(tuning, w_motor=tuning.w_motor * 2.0 ** d) if d else tuning
         L = kalman_gain(dm, t)
-        nominal = _eigenvalues(dm, L, K, K_pid, j, 0.0)
-        if _radius(nominal) >= 1.0:
+        if _radius(_eigenvalues(dm, L, K, K_pid, j, 0.0)) >= 1.0:
             return last, max(d - 1, 0)
-        fast = ringing(dm, nominal)
-        if d == 0:
-            ring = max(period, fast)
-        elif fast > ring:
-            return last, d - 1
         if tolerates(dm, L, K, K_pid, j, MOTOR_DAMPING_MARGIN * b_unit):
             return t, d
         if q > 0.0 and friction_cycle(dm, L, K, K_pid, j, b_unit) <= LIMIT_CYCLE_COUNTS * q:

@@ -150,17 +150,18 @@ STIFF_TOLD = dict(mode=2, J_m_nom=9.5e-6, k_t_nom=0.0185, J=[2.51e-4], i_max=1.6
                   current_bandwidth_start=8400.0, tau_load_start=-3.3e-5)
 
 
-def test_a_doubling_that_leaves_the_loop_ringing_is_not_taken() -> None:
+def test_a_stiff_fine_encoder_drive_is_doubled_and_ends_within_the_targets() -> None:
     """The stiff drive lacks the margin and its friction could cycle it by more than a
-    count, so the margin alone would double ``w_motor``; but a doubling leaves its
-    half-sample-rate mode ringing longer than a first-mode period, so the rule keeps the
-    default, and the loads end within the targets on the plant."""
+    count, so the rule doubles ``w_motor``, which leaves the loop's half-sample-rate mode
+    ringing far longer than a first-mode period (the guard that refused such a doubling
+    is gone: it kept fine-encoder single loads in their friction cycle); on the plant the
+    loads end within the targets with it."""
     c, sc, tuning, dm, K, K_pid = _designed(STIFF_TOLD)
     L = kalman_gain(dm, tuning)
     b_unit = sc.inertia / sc.time
     assert not tolerates(dm, L, K, K_pid, 1, MOTOR_DAMPING_MARGIN * b_unit)
     assert friction_cycle(dm, L, K, K_pid, 1, b_unit) > c.cfg.drive.count
-    assert robust_tuning(dm, tuning, K, K_pid, 1, sc, c.cfg.drive.count)[1] == 0
+    assert robust_tuning(dm, tuning, K, K_pid, 1, sc, c.cfg.drive.count)[1] >= 1
     pp, err, ctrl = supervised_rest(STIFF, STIFF_TOLD, seconds=8.0)
-    assert not any("motor torque noise" in n for n in ctrl.notes)
+    assert any("motor torque noise" in n for n in ctrl.notes)
     assert not ctrl.out.fault and pp <= 0.05 and abs(err) <= 0.05, (pp, err, ctrl.messages[-1:])
