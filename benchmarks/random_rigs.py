@@ -202,7 +202,7 @@ def main() -> None:
           "and p-p targets without a fault (k_hat aside)")
     print_classes(res)
     dith = [r for r in res if r["dithered"]]
-    print(f"the dither at rest ran in {len(dith)} rigs (from rest at 2000-4000 counts, "
+    print(f"the dither at rest ran in {len(dith)} rigs (from rest at 2000-4000 counts and from 16384 on, "
           f"elsewhere once the motor hunted); "
           f"{sum(r['still'] for r in dith)} of them end still, "
           f"{sum(r['still'] for r in res if not r['dithered'])} of the other {len(res) - len(dith)}")

@@ -39,6 +39,13 @@ INTEGRAL_HOLD_AUTO = -1.0
 #: by the geometric means with 1000 and 8000, where the hunting trigger does better
 #: (docs/design.md, section 3.7).
 DITHER_FROM_REST = (1000.0 * math.sqrt(2.0), 4000.0 * math.sqrt(2.0))
+#: From this resolution (counts/rev) on the default dither runs from rest as well: the
+#: geometric mean of the rig's 8000 and 16384.  A count there is under half the loads'
+#: 0.05 deg, so the dither's own count toggling costs little, while the friction holds a
+#: sitting motor off its set-point or lets a soft chain settle by stick-slip without a
+#: count moving that the hunting detector would see (widened benchmark, the same saved
+#: identifications: 16384-2^20 counts 15 drives better, none worse, over three seeds).
+DITHER_FROM_REST_FINE = 8000.0 * math.sqrt(2.0)
 
 
 def auto_dither_counts(encoder_cpr: int) -> float:
@@ -66,12 +73,14 @@ DITHER_TRIGGER_COUNTS = 1.5
 def auto_dither_trigger(encoder_cpr: int) -> float:
     """When the default dither starts for an encoder of ``encoder_cpr`` counts/rev, as a
     ``dither_trigger`` (counts; 0: from the moment of rest): from rest within
-    :data:`DITHER_FROM_REST` (1415-5656 counts/rev), elsewhere once the motor hunts
-    (more than :data:`DITHER_TRIGGER_COUNTS` counts).  Why: at 2000 and 4000 counts a
-    motor that toggles one count edge, which no hunting window sees, still carries the
-    count noise's command into the chain; at 8000 counts and at 1000 a motor that sits
-    is best left alone (docs/design.md, section 3.7)."""
-    if DITHER_FROM_REST[0] <= encoder_cpr < DITHER_FROM_REST[1]:
+    :data:`DITHER_FROM_REST` (1415-5656 counts/rev) and from
+    :data:`DITHER_FROM_REST_FINE` (11314) on, elsewhere once the motor hunts (more than
+    :data:`DITHER_TRIGGER_COUNTS` counts).  Why: at 2000 and 4000 counts a motor that
+    toggles one count edge, which no hunting window sees, still carries the count
+    noise's command into the chain; on a finer encoder the friction holds a motor that
+    no window sees move off its set-point; at the rig's 8000 counts and at 1000 a motor
+    that sits is best left alone (docs/design.md, section 3.7)."""
+    if DITHER_FROM_REST[0] <= encoder_cpr < DITHER_FROM_REST[1] or encoder_cpr >= DITHER_FROM_REST_FINE:
         return 0.0
     return DITHER_TRIGGER_COUNTS
 

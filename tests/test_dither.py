@@ -154,12 +154,12 @@ def test_the_default_amplitude_follows_the_encoder(cpr: int, counts: float) -> N
 
 @pytest.mark.parametrize("cpr,trigger", [(1000, 1.5), (1414, 1.5), (1415, 0.0), (2000, 0.0),
                                          (4000, 0.0), (5656, 0.0), (5657, 1.5), (8000, 1.5),
-                                         (0, 1.5)])
+                                         (11313, 1.5), (11314, 0.0), (2 ** 20, 0.0), (0, 1.5)])
 def test_the_default_trigger_follows_the_encoder(cpr: int, trigger: float) -> None:
     """``dither_trigger`` -1 (the default) resolves to the start measured for the encoder
     (``auto_dither_trigger``' docstring: from rest between the geometric means of 1000
-    and 2000 and of 4000 and 8000 counts, the hunting trigger elsewhere); a given value
-    to itself."""
+    and 2000 and of 4000 and 8000 counts and from that of 8000 and 16384 on, the hunting
+    trigger elsewhere); a given value to itself."""
     from sensorless.dither import dither_trigger
     cfg = ControllerConfig.from_parameters({"encoder_cpr": cpr})
     assert cfg.control.dither_trigger == -1.0 and dither_trigger(cfg) == trigger

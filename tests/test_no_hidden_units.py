@@ -100,7 +100,7 @@ def _is_zero_or_flag(name: str, v: object) -> bool:
 #: dimensionless by what they are (ratios, counts, angles, per-step poles) - named, so a
 #: new one must be looked at
 RATIOS = {
-    "config.DITHER_FROM_REST", "config.DITHER_TRIGGER_COUNTS", "config.FF_SHARE",
+    "config.DITHER_FROM_REST", "config.DITHER_FROM_REST_FINE", "config.DITHER_TRIGGER_COUNTS", "config.FF_SHARE",
     "current.POLE_IDEAL", "current.POLE_MAX", "damped_pid.LqrWeights.r_du",
     "damped_pid.ControlOptions.demand_eps", "dither.DITHER_PER_TOP_MODE",
     "dither.DITHER_FRICTION_RATIO", "excitation.MOTOR_LOOP_KD_PER_SQRT_KJ",
