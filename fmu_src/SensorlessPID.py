@@ -71,7 +71,7 @@ _REALS = (
     ("dither_trigger", None, "the dither starts once the motor, 1 s after arriving, spans more "
                              "than this many counts in three of the last six 0.25 s windows (it "
                              "hunts); 0: from the moment of rest; -1 (default): from rest "
-                             "from 1415 to 5656 counts/rev, 1.5 elsewhere"),
+                             "from 1415 to 5656 and from 11314 counts/rev on, 1.5 elsewhere"),
     ("integral_hold", "s", "law 0: the integrator holds its value from this long after arriving "
                            "(the integral and the motor's friction make a stick-slip limit "
                            "cycle at rest), and integrates again for 3 s when the torque the "

@@ -272,7 +272,7 @@ class ControlConfig:
             windows (it hunts; a motor that sits toggles one count edge), and runs on;
             0: it runs from the moment of rest; -1 (:data:`DITHER_AUTO`, the default):
             the start measured best for the encoder (:func:`auto_dither_trigger`: from
-            rest from 1415 to 5656 counts/rev, 1.5 counts elsewhere).
+            rest from 1415 to 5656 and from 11314 counts/rev on, 1.5 counts elsewhere).
         integral_hold: law 0: the integrator holds its value from this long (s) after
             the reference came to rest, and integrates again for a while when the torque
             the observer holds changes (:mod:`sensorless.integral`: at rest the integral
