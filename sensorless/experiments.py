@@ -398,7 +398,8 @@ class ChainExperiment(_Experiment):
         super().__init__(drive.sample_time)
         if int(periods_factor) != periods_factor or periods_factor < 1:
             raise ParameterError("periods_factor", periods_factor, "must be an integer >= 1")
-        self._watch(drive.i_max, MonitorConfig().scaled(DriveScales.for_experiments(drive)).t_window)
+        scales = DriveScales.for_experiments(drive)  # the experiments' time (and the loop's)
+        self._watch(drive.i_max, MonitorConfig().scaled(scales).t_window)
         if int(n_lines) != n_lines or n_lines < 1:
             raise ParameterError("n_lines", n_lines, "must be an integer >= 1")
         for name, val in (("amplitude", amplitude), ("sine_amplitude", sine_amplitude),
@@ -412,7 +413,7 @@ class ChainExperiment(_Experiment):
         self.multisine = ident.excitation == 1
         h = self.h
         if f_init is None:  # the first band of f_init -1: the rig's, in this drive's time
-            f_init = (F_INIT_RIG * DriveScales.for_experiments(drive).factor(time=-1) if ident.auto_band
+            f_init = (F_INIT_RIG * scales.factor(time=-1) if ident.auto_band
                       else ident.f_init)
         require_positive("f_init", f_init)
         self.f_init = float(f_init)
@@ -420,7 +421,7 @@ class ChainExperiment(_Experiment):
         # the rig's values carried to this band and drive (sensorless.scales; the
         # rigid-body torque of a line is J_total a w^2, a share of torque = inertia/time^2)
         per = F_INIT_RIG / self.f_init
-        ft = DriveScales.for_experiments(drive).factor(time=1)
+        ft = scales.factor(time=1)
         # settling: the slower of the band's and the motor loop's time (the loop's
         # transients leak into the lines; its gains are in the drive's time)
         slow = max(per, ft)
@@ -437,7 +438,7 @@ class ChainExperiment(_Experiment):
         lines_n = n_lines if self.multisine else 1
         # whole periods analysed per direction: as many as take the rig's one period in
         # this drive's time (a band above the rig's gets more periods: the same data)
-        rig_period = 2.0 * math.pi / F_INIT_RIG * DriveScales.for_experiments(drive).factor(time=1)
+        rig_period = 2.0 * math.pi / F_INIT_RIG * ft
         self.periods = max(1, int(round(rig_period / (self.N0 * h)))) * int(periods_factor)
         n_win = self.periods * self.N0
         T1 = t_settle + n_win * h
@@ -475,7 +476,7 @@ class ChainExperiment(_Experiment):
         # against a chain that much softer than the rig's, a loop in the drive's time pins
         # the motor and leaves the chain undamped by it (docs/design.md, section 3.3)
         self.loop = MotorLoop(drive.J_m_nom + self.S_total, actuator.k_t, h, drive.i_max,
-                              DriveScales.for_experiments(drive), drive.J_m_nom, chain_kd,
+                              scales, drive.J_m_nom, chain_kd,
                               slowdown * max(1.0, per / ft), count=drive.count)
         self.theta_m0 = float(theta_m0)
         self.w_hat = 0.0  # rigid-motion velocity (Eq. 10, c1 = c2 = 0), end of step

@@ -29,12 +29,8 @@ bit for bit.  Where the identified friction is too small to cycle, a raised
 toggling its count (the loads 0.08-0.16 deg p-p against 0.01-0.05).
 
 Each doubling also lets the loop's fastest oscillation (at half the sample rate, the
-one-step delay's) ring longer.  That is not a reason to stop: a guard that refused a
-doubling leaving it decaying more slowly than over a first-mode period (made on one
-drive at 2^17 counts, whose command then alternated by +-0.5 ``i_max``) kept five
-fine-encoder single loads of a fresh seed in their friction cycle, 0.1-0.7 deg p-p, which
-end at 0.003-0.03 deg without it, and the drive it was made on ends at 0.002 deg with
-the identification as it now is (docs/design.md, section 3.4).
+one-step delay's) ring longer; that alone is no reason to stop (docs/design.md, section
+3.4: a guard on it kept fine-encoder single loads in their friction cycle).
 
 Since the observer then expects larger innovations (its motor is less certain), the
 fail-safe's innovation bound grows with the innovation's standard deviation the tuning
@@ -140,10 +136,11 @@ def _radius(ev: np.ndarray) -> float:
 
 
 def tolerates(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.ndarray, j: int,
-              b: float) -> bool:
-    """Whether the loop (:func:`closed_loop`) is stable with ``b`` more motor damping, and
-    with each of :data:`MARGIN_POINTS` of it."""
-    return all(_radius(_eigenvalues(dm, L, K, K_pid, j, f * b)) < 1.0 for f in MARGIN_POINTS)
+              b: float, points: tuple[float, ...] = MARGIN_POINTS) -> bool:
+    """Whether the loop (:func:`closed_loop`) is stable with each of ``points``
+    (:data:`MARGIN_POINTS`: none, fractions of it and all of it) of ``b`` more motor
+    damping."""
+    return all(_radius(_eigenvalues(dm, L, K, K_pid, j, f * b)) < 1.0 for f in points)
 
 
 def friction_cycle(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.ndarray, j: int,
@@ -186,7 +183,9 @@ def robust_tuning(dm: DiscreteModel, tuning: KalmanTuning, K: np.ndarray, K_pid:
         L = kalman_gain(dm, t)
         if _radius(_eigenvalues(dm, L, K, K_pid, j, 0.0)) >= 1.0:
             return last, max(d - 1, 0)
-        if tolerates(dm, L, K, K_pid, j, MOTOR_DAMPING_MARGIN * b_unit):
+        # the nominal point just checked: the margin's others
+        if tolerates(dm, L, K, K_pid, j, MOTOR_DAMPING_MARGIN * b_unit,
+                     tuple(f for f in MARGIN_POINTS if f != 0.0)):
             return t, d
         if q > 0.0 and friction_cycle(dm, L, K, K_pid, j, b_unit) <= LIMIT_CYCLE_COUNTS * q:
             return t, d

@@ -152,9 +152,8 @@ STIFF_TOLD = dict(mode=2, J_m_nom=9.5e-6, k_t_nom=0.0185, J=[2.51e-4], i_max=1.6
 
 def test_a_stiff_fine_encoder_drive_is_doubled_and_ends_within_the_targets() -> None:
     """The stiff drive lacks the margin and its friction could cycle it by more than a
-    count, so the rule doubles ``w_motor``, which leaves the loop's half-sample-rate mode
-    ringing far longer than a first-mode period (the guard that refused such a doubling
-    is gone: it kept fine-encoder single loads in their friction cycle); on the plant the
+    count, so the rule doubles ``w_motor``, although the doubling leaves the loop's
+    half-sample-rate mode ringing far longer than a first-mode period; on the plant the
     loads end within the targets with it."""
     c, sc, tuning, dm, K, K_pid = _designed(STIFF_TOLD)
     L = kalman_gain(dm, tuning)
