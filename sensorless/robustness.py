@@ -32,6 +32,18 @@ Each doubling also lets the loop's fastest oscillation (at half the sample rate,
 one-step delay's) ring longer; that alone is no reason to stop (docs/design.md, section
 3.4: a guard on it kept fine-encoder single loads in their friction cycle).
 
+The count's own noise is the other limit.  The law cancels the observer's disturbance
+torques (``d_m``, ``tau_ext``), and their estimates follow the count at the rate their
+random walks (``w_dm``, ``w_ext``) allow: on a stiff chain at a long sample time that
+rate nears the sample rate and the count's quantisation reaches the command nearly
+undivided.  On stiff single loads of the widened benchmark the linear loop put 0.4-0.96
+``i_max`` rms of command from the count alone; the command clipped, and the chain ran away
+during the move (docs/design.md, section 3.4).  :func:`quiet_tuning` halves both random
+walks until the count's noise (white, ``q^2/12``) makes a command of at most
+:data:`COUNT_NOISE_COMMAND_SHARE` ``i_max`` rms: three standard deviations within the
+feedback's share of the limit (``1 - FF_SHARE``, the feed-forward having the rest).
+Every standard random rig's loop makes 0.032 ``i_max`` or less and keeps its tuning.
+
 Since the observer then expects larger innovations (its motor is less certain), the
 fail-safe's innovation bound grows with the innovation's standard deviation the tuning
 predicts (:func:`~sensorless.kalman.innovation_sigma`); with the default bound it stopped
@@ -53,6 +65,9 @@ from dataclasses import replace
 
 import numpy as np
 
+import scipy.linalg
+
+from sensorless.config import FF_SHARE
 from sensorless.current import pole
 from sensorless.kalman import KalmanTuning, kalman_gain
 from sensorless.model import DiscreteModel
@@ -75,6 +90,12 @@ LIMIT_CYCLE_COUNTS = 1.0
 #: behind its current loop), and below the margin (a loop stable at the margin and
 #: unstable below it would still cycle at the amplitudes between).
 MARGIN_POINTS = (0.0, 1.0 / 9.0, 1.0 / 3.0, 1.0)
+#: The command's rms (per ``i_max``) the count's quantisation noise may make through the
+#: loop: three standard deviations within the feedback's share of the limit.
+COUNT_NOISE_COMMAND_SHARE = (1.0 - FF_SHARE) / 3.0
+#: How many times ``w_dm`` and ``w_ext`` are halved at most (1/64): a bound on the search,
+#: past the 1/8 the traced drives needed.
+DISTURBANCE_HALVINGS = 6
 
 
 def closed_loop(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.ndarray,
@@ -141,6 +162,44 @@ def tolerates(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.ndarray
     (:data:`MARGIN_POINTS`: none, fractions of it and all of it) of ``b`` more motor
     damping."""
     return all(_radius(_eigenvalues(dm, L, K, K_pid, j, f * b)) < 1.0 for f in points)
+
+
+def command_noise(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.ndarray,
+                  j: int, q: float) -> float:
+    """The rms (A) of the command that the count's quantisation, white noise of variance
+    ``q^2/12`` (``q`` in rad) on the angle the observer reads, makes in the nominal loop
+    (:func:`closed_loop`, stable): from the discrete Lyapunov equation of its state."""
+    A = closed_loop(dm, L, K, K_pid, j, 0.0)
+    nc, nx = dm.nc, dm.nx
+    noise = A[:, 0].copy()  # the plant's motor angle enters the observer's rows only so
+    noise[:nc] = 0.0
+    i_u = nc + nx + 2 - (1 if K[nc] == 0.0 else 0)  # without an integral, no xi state
+    P = scipy.linalg.solve_discrete_lyapunov(A, np.outer(noise, noise) * (q * q / 12.0))
+    return math.sqrt(max(float(P[i_u, i_u]), 0.0))
+
+
+def quiet_tuning(dm: DiscreteModel, tuning: KalmanTuning, K: np.ndarray, K_pid: np.ndarray,
+                 j: int, scales: DriveScales, q: float) -> tuple[KalmanTuning, int]:
+    """``(tuning, halvings)``: ``tuning`` with ``w_dm`` and ``w_ext`` halved the fewest
+    times (at most :data:`DISTURBANCE_HALVINGS`) for the count's noise to make at most
+    :data:`COUNT_NOISE_COMMAND_SHARE` ``i_max`` (``scales.current``) rms of command
+    (:func:`command_noise`; ``q`` in rad, 0: an ideal encoder, nothing to do).  A halving
+    that leaves the nominal loop unstable is not taken."""
+    if q <= 0.0:
+        return tuning, 0
+    limit = COUNT_NOISE_COMMAND_SHARE * scales.current
+    t, L = tuning, kalman_gain(dm, tuning)
+    if _radius(_eigenvalues(dm, L, K, K_pid, j, 0.0)) >= 1.0:
+        return tuning, 0  # the linear loop says nothing of its noise
+    for d in range(1, DISTURBANCE_HALVINGS + 1):
+        if command_noise(dm, L, K, K_pid, j, q) <= limit:
+            return t, d - 1
+        halved = replace(tuning, w_dm=tuning.w_dm * 0.5 ** d, w_ext=tuning.w_ext * 0.5 ** d)
+        L_halved = kalman_gain(dm, halved)
+        if _radius(_eigenvalues(dm, L_halved, K, K_pid, j, 0.0)) >= 1.0:
+            return t, d - 1
+        t, L = halved, L_halved
+    return t, DISTURBANCE_HALVINGS
 
 
 def friction_cycle(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.ndarray, j: int,

@@ -43,7 +43,8 @@ from sensorless.model import DiscreteModel, IdentifiedModel
 from sensorless.monitor import FaultDetected, Monitor, MonitorConfig, check_identification
 from sensorless.observers import ObserverBank
 from sensorless.plan import ExperimentNeeds, actuator_needs, chain_needs, check_travel, experiment_needs
-from sensorless.robustness import MOTOR_DAMPING_MARGIN, robust_tuning
+from sensorless.robustness import (COUNT_NOISE_COMMAND_SHARE, MOTOR_DAMPING_MARGIN, quiet_tuning,
+                                   robust_tuning)
 from sensorless.scales import RIG, DriveScales
 
 PHASES: dict[int, str] = {
@@ -413,16 +414,23 @@ class SensorlessController:
             # the loop must tolerate a motor damping the model lacks (sensorless.robustness)
             K_pid, K, _ = gains
             default = tuning
-            tuning, doublings = robust_tuning(self.dm, tuning, K, K_pid, cfg.control.controlled_mass,
-                                              scales, cfg.drive.count)
-            if doublings:
+            j = cfg.control.controlled_mass
+            tuning, doublings = robust_tuning(self.dm, tuning, K, K_pid, j, scales, cfg.drive.count)
+            # and the count's noise must leave the command room (sensorless.robustness)
+            tuning, halvings = quiet_tuning(self.dm, tuning, K, K_pid, j, scales, cfg.drive.count)
+            if doublings or halvings:
                 innovation_scale = innovation_sigma(self.dm, tuning) / innovation_sigma(self.dm, default)
-                if not restoring:
-                    self.notes.append(
-                        f"the observer's motor torque noise {2 ** doublings:g}x the default: the "
-                        f"loop tolerates a motor damping of {MOTOR_DAMPING_MARGIN:g} inertia/time "
-                        f"the model lacks, or its friction cycle is within a count (the "
-                        f"innovation bound x{innovation_scale:.3g})")
+            if doublings and not restoring:
+                self.notes.append(
+                    f"the observer's motor torque noise {2 ** doublings:g}x the default: the "
+                    f"loop tolerates a motor damping of {MOTOR_DAMPING_MARGIN:g} inertia/time "
+                    f"the model lacks, or its friction cycle is within a count (the "
+                    f"innovation bound x{innovation_scale:.3g})")
+            if halvings and not restoring:
+                self.notes.append(
+                    f"the observer's disturbance random walks {0.5 ** halvings:g}x the default: "
+                    f"the count's noise makes at most {COUNT_NOISE_COMMAND_SHARE:.3g} i_max rms "
+                    f"of command (the innovation bound x{innovation_scale:.3g})")
         self.measure.set_actuator(model.J_m, model.k_t, model.tau_coulomb, model.b_visc)
         self.observers = ObserverBank(cfg, self.dm, tuning, theta0)
         dither = (dither_counts(cfg, self.dm) * cfg.drive.count

@@ -49,6 +49,7 @@ import pytest
 from flexdrive_common.chain import modal_frequencies
 from plain_loops import rest_figures, supervised_rest
 from plant_models.flexible_drive_model import DEFAULT_J, DriveParameters, FlexibleDriveModel
+from sensorless import supervisor
 from sensorless.config import ControllerConfig
 from sensorless.experiments import F_INIT_RIG, band_for
 from sensorless.supervisor import SensorlessController
@@ -109,14 +110,19 @@ TINY_FAST_ONE_LOAD = (
 
 
 @pytest.mark.slow
-def test_a_dither_that_clips_at_the_limit_is_halved_and_the_drive_ends_still() -> None:
+def test_a_dither_that_clips_at_the_limit_is_halved_and_the_drive_ends_still(monkeypatch) -> None:
     """The count noise through the loop that damps a mode at 0.115 / h takes about half of
-    ``i_max``; the default dither (0.71 ``i_max``) on top of it clipped in every period,
-    the feedback answered the clipped dither as motion of the chain, the motor swung 80
-    counts and the controller stopped itself ("not still").  A dither that makes the
-    command clip in two periods in a row is now halved (``RestDither.watch``).  Judged as
-    ``supervised_rest`` judges, on the plant's true angles over the last of 10 s of
-    control; the state saved after the halving continues bit for bit."""
+    ``i_max`` with the observer's default disturbance random walks; the default dither
+    (0.71 ``i_max``) on top of it clipped in every period, the feedback answered the
+    clipped dither as motion of the chain, the motor swung 80 counts and the controller
+    stopped itself ("not still").  A dither that makes the command clip in two periods in
+    a row is now halved (``RestDither.watch``).  The count-noise rule
+    (:func:`~sensorless.robustness.quiet_tuning`) would quiet this drive's command so
+    that the dither no longer clips (it then ends at 0.053 deg p-p); it is left out here,
+    for a drive whose noise no quieter observer removes.  Judged as ``supervised_rest``
+    judges, on the plant's true angles over the last of 10 s of control; the state saved
+    after the halving continues bit for bit."""
+    monkeypatch.setattr(supervisor, "quiet_tuning", lambda dm, tuning, *a: (tuning, 0))
     rig, par = TINY_FAST_ONE_LOAD
     ctrl = SensorlessController(ControllerConfig.from_parameters(par))
     plant = FlexibleDriveModel(DriveParameters(**rig))
