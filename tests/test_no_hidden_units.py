@@ -117,8 +117,8 @@ RATIOS = {
     "fault_reaction.HOLD_DUTY_MAX", "fault_reaction.HOLD_SLOWDOWN_MAX",
     # an unmodelled motor damping per the drive's inertia / time; fractions of it
     "robustness.MOTOR_DAMPING_MARGIN", "robustness.MARGIN_POINTS", "robustness.LIMIT_CYCLE_COUNTS",
-    # the count noise's command per i_max
-    "robustness.COUNT_NOISE_COMMAND_SHARE",
+    # the count noise's command per i_max; experiment 1's current-loop probe per i_max
+    "robustness.COUNT_NOISE_COMMAND_SHARE", "experiments.CURRENT_PROBE_SHARE",
 }
 
 
