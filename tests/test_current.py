@@ -14,7 +14,7 @@ import pytest
 
 from flexdrive_common.errors import ParameterError
 from sensorless.config import DriveData
-from sensorless.current import CurrentLoopModel, fit_current_loop
+from sensorless.current import CurrentLoopModel, _residuals, fit_current_loop
 from sensorless.experiments import ActuatorExperiment
 from sensorless.fits import fit_actuator
 from sensorless.measurement import Measurement
@@ -37,6 +37,43 @@ def test_experiment1_finds_the_current_loop(bandwidth: float, cpr: int, noise: f
     act = fit_actuator(exp.records(), exp.plateaus, exp.J_total)
     assert act.current_bandwidth == pytest.approx(bandwidth, rel=0.05)
     assert act.current_noise == pytest.approx(noise, rel=0.05)
+
+
+#: A drive 34x the rig in torque, two loads, 1.64 ms, 131072 counts/rev, behind a loop of
+#: 3 / h (pole 0.05 per step): the widened benchmark's seed 8181, draw 25, whose fit found
+#: an ideal loop before the probe (and whose control then oscillated at half the sample rate).
+FINE = (dict(k=6.961, B=6.05e-4, J=(0.01763, 0.01802), k_t=1.2705, J_m=6.097e-4,
+             tau_coulomb=0.0165, b_visc=1.5e-4, tau_load=(0.0, 0.0169), encoder_cpr=131072,
+             current_noise=2.15e-3, current_bandwidth=1829.49, seed=344432353),
+        DriveData(J_m_nom=7.014e-4, k_t_nom=1.3625, J=(0.017469, 0.018056), i_max=3.6407,
+                  sample_time=0.0016398, encoder_cpr=131072))
+
+
+@pytest.mark.parametrize("probe", [True, False], ids=["probe", "without"])
+def test_a_fine_encoder_sees_the_loop_through_the_probe(probe: bool) -> None:
+    """Behind a fine encoder the motor loop's command hardly moves between steps (0.4 mA
+    rms against 2.1 mA of sensor noise on this drive), so only experiment 1's current probe
+    shows the loop's lag.  Without it (the probe's amplitude 0) an ideal loop explains the
+    currents within 0.1 % of the plant's own loop (the fit's answer is the noise's); with
+    it an ideal loop leaves twice the residual, and the fit is within 5 %."""
+    rig, drive = FINE
+    exp = ActuatorExperiment(drive)
+    if not probe:
+        exp.probe_amplitude = 0.0
+    plant, meas, h = FlexibleDriveModel(DriveParameters(**rig)), Measurement(G_DIST, drive.sample_time), drive.sample_time
+    u_prev, y = 0.0, plant.outputs
+    while not exp.done:
+        u = exp.step(meas.step(y.i_a, y.omega_m))
+        y, u_prev = plant.step(u_prev, 0.0, h), u
+    rec = exp.records()
+    u, i_a = list(rec.i_ref), list(rec.i_a)
+    excess = _residuals(0.0, u, i_a) / _residuals(math.exp(-rig["current_bandwidth"] * h), u, i_a) - 1.0
+    if probe:
+        assert excess > 1.0, excess
+        est = fit_current_loop(rec.i_ref, rec.i_a, rec.h)
+        assert est.bandwidth == pytest.approx(rig["current_bandwidth"], rel=0.05)
+    else:
+        assert excess < 1e-3, excess
 
 
 @pytest.mark.parametrize("cpr", [2000, 8000])
