@@ -31,7 +31,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.signal import max_len_seq
 
 from flexdrive_common.errors import ParameterError, require_non_negative, require_positive
 from flexdrive_common.chain import modal_frequencies
@@ -64,17 +63,14 @@ SATURATION_SHARE_MAX = 0.01
 #: The most analysis periods a rerun of experiment 2 takes, per the first run's: k's
 #: interval falls as one over the root of the data (4x: half the interval).
 PERIODS_FACTOR_MAX = 4
-#: Experiment 1's rest after its last ramp adds to the motor loop's command a
-#: maximum-length binary sequence of this share of ``i_max`` (a step each sample): the
-#: current loop's lag shows only where the command moves between steps by more than the
-#: current sensor's noise, and a motor loop holding a fine encoder's count barely moves it
-#: (widened seed 8181's draw 25, 131072 counts: 0.4 mA rms between steps against 2.1 mA
-#: of noise; the fit found an ideal loop where the plant's pole was 0.05 per step, and in
-#: control the law, blind to that lag, oscillated at half the sample rate).  A jump of a
-#: tenth of ``i_max`` shows a pole of 0.05 as 0.005 ``i_max`` per switch, above the
-#: benchmark's worst noise (0.0067 ``i_max``) over the rest's 300 or more switches; the
-#: motor moves by ``0.05 (J/J_m) (h/time)^2`` rad per step, under a count.  After the
-#: plateaus, so the friction and torque-constant fit reads what it read without it.
+#: Over the first half of experiment 1's final rest the motor loop's command carries a
+#: square wave at half the sample rate of this share of ``i_max``, so that the current
+#: loop's lag shows behind a fine encoder too (the loop then hardly moves its command
+#: between steps).  A jump of a tenth of ``i_max`` every step shows a pole of 0.05 per step
+#: as 0.005 ``i_max``, above a sensor noise of 0.0067 ``i_max``, over 600 or more steps;
+#: at half the sample rate the motor only jiggles by about ``0.05 (J/J_m) (h/time)^2 / 4``
+#: rad, and the second half of the rest lets the loop settle before experiment 2
+#: (docs/design.md, section 3.2).
 CURRENT_PROBE_SHARE = 0.05
 #: Samples either side over which experiment 1's fit reads the direction of motion from
 #: the count angle (:func:`sensorless.fits.fit_actuator`).
@@ -327,11 +323,11 @@ class ActuatorExperiment(_Experiment):
                               count=drive.count)
         self._watch(drive.i_max, MonitorConfig().scaled(scales).t_window * float(time_factor))
         self.theta_m0 = float(theta_m0)
-        #: the current-loop probe: over the rest after the last ramp (samples), of
-        #: amplitude (A), the sequence's bits (a 10-bit maximum-length sequence, tiled)
-        self.n_probe = min(int(round(times[4] / self.h)), self.n_steps)
+        #: the current-loop probe (:data:`CURRENT_PROBE_SHARE`): its first sample and
+        #: length (the first half of the final rest) and its amplitude (A)
+        n_final = min(int(round(times[4] / self.h)), self.n_steps)
+        self.probe_from, self.n_probe = self.n_steps - n_final, n_final // 2
         self.probe_amplitude = CURRENT_PROBE_SHARE * drive.i_max
-        self._probe = max_len_seq(10)[0]
 
     def _segments(self, v1: float, v2: float, centre: float, t_rest: float, t_ramp: float,
                   t_plateau: float, t_window: float, t_final: float
@@ -369,12 +365,13 @@ class ActuatorExperiment(_Experiment):
 
     def step(self, s: Sample) -> float:
         """Record the sample and return the current command (A): the motor loop's, with
-        the current-loop probe (:data:`CURRENT_PROBE_SHARE`) over the final rest."""
+        the current-loop probe (:data:`CURRENT_PROBE_SHARE`) over the final rest's first
+        half."""
         k = self.k
         self._record(s, tau=False)
         u = self.loop.step(s.theta_m, s.omega_m, self.reference(self.k))
-        if k >= self.n_steps - self.n_probe:  # within the limit the loop's command keeps
-            u += self.probe_amplitude * (2.0 * float(self._probe[k % len(self._probe)]) - 1.0)
+        if self.probe_from <= k < self.probe_from + self.n_probe:  # within the loop's limit
+            u += self.probe_amplitude if k % 2 else -self.probe_amplitude
             u = max(-self.loop.i_max, min(self.loop.i_max, u))
         return self._command(u)
 

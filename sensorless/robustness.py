@@ -36,9 +36,8 @@ The count's own noise is the other limit.  The law cancels the observer's distur
 torques (``d_m``, ``tau_ext``), and their estimates follow the count at the rate their
 random walks (``w_dm``, ``w_ext``) allow: on a stiff chain at a long sample time that
 rate nears the sample rate and the count's quantisation reaches the command nearly
-undivided.  On stiff single loads of the widened benchmark the linear loop put 0.4-0.96
-``i_max`` rms of command from the count alone; the command clipped, and the chain ran away
-during the move (docs/design.md, section 3.4).  :func:`quiet_tuning` halves both random
+undivided: the command clips, and the chain runs away during the move (docs/design.md,
+section 3.4).  :func:`quiet_tuning` halves both random
 walks until the count's noise (white, ``q^2/12``) makes a command of at most
 :data:`COUNT_NOISE_COMMAND_SHARE` ``i_max`` rms: three standard deviations within the
 feedback's share of the limit (``1 - FF_SHARE``, the feed-forward having the rest).
@@ -55,8 +54,9 @@ The loop is the one :class:`~sensorless.damped_pid.DampedPid` runs on
 law acts on the observer's prediction for ``t_{k+1}``, integrates the filtered
 controlled load and cancels the estimated disturbance torques; the friction, the dither,
 the sensors' noise and the limit are left out (a linear loop).  Its eigenvalues come from
-LAPACK, whose last bits may differ between CPUs: they only decide how many doublings are
-taken (comparisons with margins), never a value the controller computes with.
+LAPACK, whose last bits may differ between CPUs, as does the Lyapunov solution of
+:func:`command_noise`: they only decide how many doublings and halvings are taken
+(comparisons with margins), never a value the controller computes with.
 """
 from __future__ import annotations
 
@@ -168,8 +168,11 @@ def command_noise(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.nda
                   j: int, q: float) -> float:
     """The rms (A) of the command that the count's quantisation, white noise of variance
     ``q^2/12`` (``q`` in rad) on the angle the observer reads, makes in the nominal loop
-    (:func:`closed_loop`, stable): from the discrete Lyapunov equation of its state."""
+    (:func:`closed_loop`): from the discrete Lyapunov equation of its state; infinite
+    where that loop is not stable."""
     A = closed_loop(dm, L, K, K_pid, j, 0.0)
+    if _radius(np.linalg.eigvals(A)) >= 1.0:
+        return math.inf
     nc, nx = dm.nc, dm.nx
     noise = A[:, 0].copy()  # the plant's motor angle enters the observer's rows only so
     noise[:nc] = 0.0

@@ -36,15 +36,15 @@ from sensorless.experiments import (BAND_RUNS, BAND_TOLERANCE_OCTAVES, EXP1_RUNS
                                     highest_band)
 from sensorless.fault_reaction import REACTION_HOLD, FaultHold
 from sensorless.fits import fit_actuator, fit_chain
-from sensorless.kalman import KalmanTuning, innovation_sigma
+from sensorless.kalman import KalmanTuning, innovation_sigma, kalman_gain
 from sensorless.laws import ControlLaw, ControlStart, ForcingTest, PaperPid
 from sensorless.measurement import Measurement, Sample
 from sensorless.model import DiscreteModel, IdentifiedModel
 from sensorless.monitor import FaultDetected, Monitor, MonitorConfig, check_identification
 from sensorless.observers import ObserverBank
 from sensorless.plan import ExperimentNeeds, actuator_needs, chain_needs, check_travel, experiment_needs
-from sensorless.robustness import (COUNT_NOISE_COMMAND_SHARE, MOTOR_DAMPING_MARGIN, quiet_tuning,
-                                   robust_tuning)
+from sensorless.robustness import (COUNT_NOISE_COMMAND_SHARE, MOTOR_DAMPING_MARGIN, command_noise,
+                                   quiet_tuning, robust_tuning)
 from sensorless.scales import RIG, DriveScales
 
 PHASES: dict[int, str] = {
@@ -418,8 +418,8 @@ class SensorlessController:
             tuning, doublings = robust_tuning(self.dm, tuning, K, K_pid, j, scales, cfg.drive.count)
             # and the count's noise must leave the command room (sensorless.robustness)
             tuning, halvings = quiet_tuning(self.dm, tuning, K, K_pid, j, scales, cfg.drive.count)
-            if doublings or halvings:
-                innovation_scale = innovation_sigma(self.dm, tuning) / innovation_sigma(self.dm, default)
+            if doublings or halvings:  # never below the validated default's bound
+                innovation_scale = max(1.0, innovation_sigma(self.dm, tuning) / innovation_sigma(self.dm, default))
             if doublings and not restoring:
                 self.notes.append(
                     f"the observer's motor torque noise {2 ** doublings:g}x the default: the "
@@ -427,10 +427,12 @@ class SensorlessController:
                     f"the model lacks, or its friction cycle is within a count (the "
                     f"innovation bound x{innovation_scale:.3g})")
             if halvings and not restoring:
+                rms = command_noise(self.dm, kalman_gain(self.dm, tuning), K, K_pid, j,
+                                    cfg.drive.count) / cfg.drive.i_max
                 self.notes.append(
                     f"the observer's disturbance random walks {0.5 ** halvings:g}x the default: "
-                    f"the count's noise makes at most {COUNT_NOISE_COMMAND_SHARE:.3g} i_max rms "
-                    f"of command (the innovation bound x{innovation_scale:.3g})")
+                    f"the count's noise makes {rms:.3g} i_max rms of command (the rule's bound "
+                    f"{COUNT_NOISE_COMMAND_SHARE:.3g}; the innovation bound x{innovation_scale:.3g})")
         self.measure.set_actuator(model.J_m, model.k_t, model.tau_coulomb, model.b_visc)
         self.observers = ObserverBank(cfg, self.dm, tuning, theta0)
         dither = (dither_counts(cfg, self.dm) * cfg.drive.count

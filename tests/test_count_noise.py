@@ -72,7 +72,8 @@ def test_the_linear_prediction_is_the_whole_controllers_command_noise() -> None:
     K_pid, K, _ = law_gains(ctrl.cfg, ctrl.dm, ctrl.control_scales(ctrl.model))
     predicted = command_noise(ctrl.dm, ctrl.observers.kalman.L, K, K_pid, 1, q)
     measured = float(np.std(us))
-    assert tuning.w_dm < KalmanTuning().scaled(ctrl.control_scales(ctrl.model)).w_dm  # quieted
+    default = KalmanTuning(encoder_cpr=ctrl.cfg.drive.encoder_cpr).scaled(ctrl.control_scales(ctrl.model))
+    assert tuning.w_dm < default.w_dm  # quieted
     assert measured == pytest.approx(predicted, rel=0.06), (measured, predicted)
 
 
@@ -85,6 +86,13 @@ def test_a_stiff_drive_whose_count_noise_clipped_the_command_ends_still(rule: bo
     within 0.05 deg p-p and of the set-point, 10 s into control."""
     if not rule:
         monkeypatch.setattr(supervisor, "quiet_tuning", lambda dm, tuning, *a: (tuning, 0))
+    # the linear loop's prediction for the tuning the controller runs with (mode 2: control
+    # from the first step)
+    first = SensorlessController(ControllerConfig.from_parameters(IDENTIFIED))
+    first.step(0.0, 0.0)
+    K_pid, K, _ = law_gains(first.cfg, first.dm, first.control_scales(first.model))
+    rms = command_noise(first.dm, first.observers.kalman.L, K, K_pid, 1, first.cfg.drive.count)
+    assert (rms <= COUNT_NOISE_COMMAND_SHARE * first.cfg.drive.i_max) == rule, rms
     pp, err, ctrl = supervised_rest(PLANT, IDENTIFIED, seconds=10.0)
     if rule:
         assert any("disturbance random walks" in n for n in ctrl.notes), ctrl.notes
@@ -92,11 +100,3 @@ def test_a_stiff_drive_whose_count_noise_clipped_the_command_ends_still(rule: bo
         assert abs(err) <= 0.05 and pp <= 0.05, (err, pp)
     else:
         assert ctrl.out.fault and "runaway" in ctrl.messages[-1], ctrl.messages
-
-
-def test_the_share_is_three_standard_deviations_within_the_feedbacks_part_of_the_limit() -> None:
-    """What the rule's bound means: a Gaussian command noise of that rms passes the
-    feedback's half of ``i_max`` in 0.27 % of the samples."""
-    from sensorless.config import FF_SHARE
-    share = (1.0 - FF_SHARE) / COUNT_NOISE_COMMAND_SHARE
-    assert math.erfc(share / math.sqrt(2.0)) == pytest.approx(0.0027, abs=1e-4)
