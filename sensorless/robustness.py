@@ -187,19 +187,23 @@ def quiet_tuning(dm: DiscreteModel, tuning: KalmanTuning, K: np.ndarray, K_pid: 
     times (at most :data:`DISTURBANCE_HALVINGS`) for the count's noise to make at most
     :data:`COUNT_NOISE_COMMAND_SHARE` ``i_max`` (``scales.current``) rms of command
     (:func:`command_noise`; ``q`` in rad, 0: an ideal encoder, nothing to do).  A halving
-    that leaves the nominal loop unstable is not taken."""
+    that leaves the nominal loop unstable, or that loses :func:`robust_tuning`'s aim which
+    ``tuning`` met, is not taken."""
     if q <= 0.0:
         return tuning, 0
     limit = COUNT_NOISE_COMMAND_SHARE * scales.current
+    b_unit = scales.inertia / scales.time
     t, L = tuning, kalman_gain(dm, tuning)
     if _radius(_eigenvalues(dm, L, K, K_pid, j, 0.0)) >= 1.0:
         return tuning, 0  # the linear loop says nothing of its noise
+    keep_robust = _robust(dm, L, K, K_pid, j, b_unit, q)
     for d in range(1, DISTURBANCE_HALVINGS + 1):
         if command_noise(dm, L, K, K_pid, j, q) <= limit:
             return t, d - 1
         halved = replace(tuning, w_dm=tuning.w_dm * 0.5 ** d, w_ext=tuning.w_ext * 0.5 ** d)
         L_halved = kalman_gain(dm, halved)
-        if _radius(_eigenvalues(dm, L_halved, K, K_pid, j, 0.0)) >= 1.0:
+        if (_radius(_eigenvalues(dm, L_halved, K, K_pid, j, 0.0)) >= 1.0
+                or (keep_robust and not _robust(dm, L_halved, K, K_pid, j, b_unit, q))):
             return t, d - 1
         t, L = halved, L_halved
     return t, DISTURBANCE_HALVINGS
@@ -245,11 +249,18 @@ def robust_tuning(dm: DiscreteModel, tuning: KalmanTuning, K: np.ndarray, K_pid:
         L = kalman_gain(dm, t)
         if _radius(_eigenvalues(dm, L, K, K_pid, j, 0.0)) >= 1.0:
             return last, max(d - 1, 0)
-        # the nominal point just checked: the margin's others
-        if tolerates(dm, L, K, K_pid, j, MOTOR_DAMPING_MARGIN * b_unit,
-                     tuple(f for f in MARGIN_POINTS if f != 0.0)):
-            return t, d
-        if q > 0.0 and friction_cycle(dm, L, K, K_pid, j, b_unit) <= LIMIT_CYCLE_COUNTS * q:
+        if _robust(dm, L, K, K_pid, j, b_unit, q):
             return t, d
         last = t
     return last, W_MOTOR_DOUBLINGS
+
+
+def _robust(dm: DiscreteModel, L: np.ndarray, K: np.ndarray, K_pid: np.ndarray, j: int,
+            b_unit: float, q: float) -> bool:
+    """:func:`robust_tuning`'s aim for a loop whose nominal point is stable: it tolerates
+    :data:`MOTOR_DAMPING_MARGIN` ``b_unit`` (N m s/rad) at the margin's other points, or
+    its friction cycle is within :data:`LIMIT_CYCLE_COUNTS` counts of ``q`` (rad)."""
+    if tolerates(dm, L, K, K_pid, j, MOTOR_DAMPING_MARGIN * b_unit,
+                 tuple(f for f in MARGIN_POINTS if f != 0.0)):
+        return True
+    return q > 0.0 and friction_cycle(dm, L, K, K_pid, j, b_unit) <= LIMIT_CYCLE_COUNTS * q
