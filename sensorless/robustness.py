@@ -194,18 +194,19 @@ def quiet_tuning(dm: DiscreteModel, tuning: KalmanTuning, K: np.ndarray, K_pid: 
     limit = COUNT_NOISE_COMMAND_SHARE * scales.current
     b_unit = scales.inertia / scales.time
     t, L = tuning, kalman_gain(dm, tuning)
-    if _radius(_eigenvalues(dm, L, K, K_pid, j, 0.0)) >= 1.0:
+    rms = command_noise(dm, L, K, K_pid, j, q)  # infinite: the nominal loop is unstable
+    if math.isinf(rms):
         return tuning, 0  # the linear loop says nothing of its noise
     keep_robust = _robust(dm, L, K, K_pid, j, b_unit, q)
     for d in range(1, DISTURBANCE_HALVINGS + 1):
-        if command_noise(dm, L, K, K_pid, j, q) <= limit:
+        if rms <= limit:
             return t, d - 1
         halved = replace(tuning, w_dm=tuning.w_dm * 0.5 ** d, w_ext=tuning.w_ext * 0.5 ** d)
         L_halved = kalman_gain(dm, halved)
-        if (_radius(_eigenvalues(dm, L_halved, K, K_pid, j, 0.0)) >= 1.0
-                or (keep_robust and not _robust(dm, L_halved, K, K_pid, j, b_unit, q))):
+        rms_halved = command_noise(dm, L_halved, K, K_pid, j, q)
+        if math.isinf(rms_halved) or (keep_robust and not _robust(dm, L_halved, K, K_pid, j, b_unit, q)):
             return t, d - 1
-        t, L = halved, L_halved
+        t, L, rms = halved, L_halved, rms_halved
     return t, DISTURBANCE_HALVINGS
 
 

@@ -139,9 +139,10 @@ def control_loop(p: DriveParameters, model: IdentifiedModel, cfg: ControllerConf
 
 
 def run_experiment(exp: ActuatorExperiment | ChainExperiment, plant: FlexibleDriveModel,
-                   meas: Measurement) -> float:
-    """Drive ``exp`` to completion on ``plant`` through ``meas`` (one-step delay);
-    returns the mean CPU time per step of measurement + experiment (s)."""
+                   meas: Measurement, h: float = H) -> float:
+    """Drive ``exp`` to completion on ``plant`` through ``meas`` (one-step delay), the
+    plant stepped by ``h`` (s, the experiment's sample time); returns the mean CPU time
+    per step of measurement + experiment (s)."""
     u_prev = 0.0
     y = plant.outputs
     busy, n = 0.0, 0
@@ -150,7 +151,7 @@ def run_experiment(exp: ActuatorExperiment | ChainExperiment, plant: FlexibleDri
         u = exp.step(meas.step(y.i_a, y.omega_m))
         busy += time.perf_counter() - t0
         n += 1
-        y = plant.step(u_prev, 0.0, H)
+        y = plant.step(u_prev, 0.0, h)
         u_prev = u
     return busy / max(n, 1)
 

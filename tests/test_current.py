@@ -60,11 +60,8 @@ def test_a_fine_encoder_sees_the_loop_through_the_probe(probe: bool) -> None:
     exp = ActuatorExperiment(drive)
     if not probe:
         exp.probe_amplitude = 0.0
-    plant, meas, h = FlexibleDriveModel(DriveParameters(**rig)), Measurement(G_DIST, drive.sample_time), drive.sample_time
-    u_prev, y = 0.0, plant.outputs
-    while not exp.done:
-        u = exp.step(meas.step(y.i_a, y.omega_m))
-        y, u_prev = plant.step(u_prev, 0.0, h), u
+    h = drive.sample_time
+    run_experiment(exp, FlexibleDriveModel(DriveParameters(**rig)), Measurement(G_DIST, h), h)
     rec = exp.records()
     u, i_a = list(rec.i_ref), list(rec.i_a)
     excess = _residuals(0.0, u, i_a) / _residuals(math.exp(-rig["current_bandwidth"] * h), u, i_a) - 1.0
